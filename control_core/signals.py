@@ -33,8 +33,10 @@ class Measurement:
     """What the station measured during one tick.
 
     ``emg_frames`` holds one float64 frame per muscle, ``EMG_FRAME_SAMPLES`` long, in volts,
-    sample 0 at the onset of that tick's stimulus. A frame is ``None`` when the amplifier
-    delivered none (dropped frame, dead channel).
+    sample 0 at the onset of the stimulus that evoked it. A frame is ``None`` when the amplifier
+    delivered none (dropped frame, dead channel). The frame measured during tick k was evoked by
+    the pulse of tick k, so the controller sees it at tick k+1: the one-pulse delay of the
+    paper's Fig. 2 (lambda-hat(k) = rc(v(k-1))).
     """
 
     t_s: float
@@ -42,3 +44,5 @@ class Measurement:
     theta_dot_rad_s: float
     emg_frames: tuple[np.ndarray | None, np.ndarray | None]
     angle_valid: bool = True
+    lambda_features: tuple[float | None, float | None] | None = None
+    """Feature-level mode: the recruitment estimates themselves (None = invalid), bypassing eEMG."""

@@ -1,0 +1,96 @@
+"""Reference profiles for the simulation studies, and their resampling onto the Ta grid.
+
+The built-in profiles imitate the paper's studies: torques like Figs. 5-6 (fast reversals of
+Td, which activate the constraints, and a co-contraction step) and angle steps of growing size
+like Fig. 7.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+# A time stamp within this fraction of Ta of k*Ta counts as sample k ("up to rounding").
+ON_GRID_TOLERANCE = 1e-6
+
+
+@dataclass(frozen=True, slots=True)
+class Reference:
+    """Reference signals sampled at t = t0 + k Ta, k = 0 .. n-1."""
+
+    t: np.ndarray
+    signals: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+def _piecewise(t: np.ndarray, knots: Sequence[tuple[float, float]]) -> np.ndarray:
+    """Piecewise-linear interpolation through (time, value) knots, constant outside."""
+    times, values = zip(*knots, strict=True)
+    return np.interp(t, times, values)
+
+
+def default_torque_reference(Ta: float, duration_s: float = 8.0) -> Reference:
+    """Td and Tcc_d like the paper's Figs. 5-6 (normalised torques in -0.5 .. 0.6).
+
+    Ramps, holds and quick reversals of Td (a muscle cannot relax as fast as Td falls, so the
+    constraints r_i >= 0 become active), a sine, and a co-contraction rise from 0 to 0.1 at
+    4 s, so the second half tests tracking of Td and Tcc_d together. Every demand is reachable
+    with r_i <= 1 when the extension is on, as in Fig. 6.
+    """
+    t = np.arange(round(duration_s / Ta) + 1) * Ta
+    Td = _piecewise(
+        t,
+        [
+            (0.5, 0.0),
+            (1.0, 0.5),
+            (2.0, 0.5),
+            (2.4, -0.4),
+            (3.0, -0.4),
+            (3.3, 0.0),
+            (6.0, 0.0),
+            (6.3, 0.55),
+            (7.0, 0.55),
+            (7.3, -0.2),
+        ],
+    )
+    sine = (t >= 3.5) & (t < 6.0)
+    Td = np.where(sine, 0.3 * np.sin(2.0 * np.pi * 0.8 * (t - 3.5)), Td)
+    Tcc_d = _piecewise(t, [(4.0, 0.0), (4.3, 0.1)])
+    return Reference(t=t, signals={"Td": Td, "Tcc_d": Tcc_d})
+
+
+def default_angle_reference(Ta: float, step_s: float = 4.0) -> Reference:
+    """A step sequence of growing size like Fig. 7: 0, +0.1, 0, -0.1, ... up to +-0.3 rad."""
+    levels = [0.0, 0.1, 0.0, -0.1, 0.0, 0.2, 0.0, -0.2, 0.0, 0.3, 0.0, -0.3, 0.0]
+    n_per_step = round(step_s / Ta)
+    theta_ref = np.repeat(np.asarray(levels, dtype=float), n_per_step)
+    t = np.arange(len(theta_ref)) * Ta
+    return Reference(t=t, signals={"theta_ref": theta_ref})
+
+
+def on_sample_grid(t: np.ndarray, Ta: float) -> bool:
+    """True when t = k Ta for consecutive k, up to rounding: use the samples as they are."""
+    k = t / Ta
+    rounded = np.round(k)
+    return bool(
+        np.all(np.abs(k - rounded) <= ON_GRID_TOLERANCE) and np.all(np.diff(rounded) == 1.0)
+    )
+
+
+def to_sample_grid(t: np.ndarray, signals: dict[str, np.ndarray], Ta: float) -> Reference:
+    """Put a reference onto the Ta grid starting at t[0].
+
+    A reference already on the grid is used sample for sample; any other is resampled with a
+    zero-order hold (each grid point takes the last given sample at or before it), up to the
+    last given time. ``t`` must be strictly increasing (checked by the caller's parser).
+    """
+    if on_sample_grid(t, Ta):
+        return Reference(t=np.round(t / Ta) * Ta, signals={k: v.copy() for k, v in signals.items()})
+    n = int(np.floor((t[-1] - t[0]) / Ta * (1.0 + ON_GRID_TOLERANCE))) + 1
+    grid = t[0] + np.arange(n) * Ta
+    index = np.searchsorted(t, grid + ON_GRID_TOLERANCE * Ta, side="right") - 1
+    return Reference(t=grid, signals={k: v[index] for k, v in signals.items()})
