@@ -63,9 +63,15 @@ def default_torque_reference(Ta: float, duration_s: float = 8.0) -> Reference:
     return Reference(t=t, signals={"Td": Td, "Tcc_d": Tcc_d})
 
 
-def default_angle_reference(Ta: float, step_s: float = 4.0) -> Reference:
-    """A step sequence of growing size like Fig. 7: 0, +0.1, 0, -0.1, ... up to +-0.3 rad."""
-    levels = [0.0, 0.1, 0.0, -0.1, 0.0, 0.2, 0.0, -0.2, 0.0, 0.3, 0.0, -0.3, 0.0]
+def default_angle_reference(Ta: float, step_s: float = 3.0) -> Reference:
+    """A step sequence of growing size like Fig. 7: 0, +0.05, 0, -0.05, ... up to +-0.2 rad.
+
+    +0.2 rad is near the largest angle the Table I(b) adductor can hold at full recruitment
+    (ks1 theta_max1 / (Km + ks1) = 0.22 rad), so the last steps show saturation.
+    """
+    levels = [0.0]
+    for size in (0.05, 0.1, 0.15, 0.2):
+        levels += [size, 0.0, -size, 0.0]
     n_per_step = round(step_s / Ta)
     theta_ref = np.repeat(np.asarray(levels, dtype=float), n_per_step)
     t = np.arange(len(theta_ref)) * Ta

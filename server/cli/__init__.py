@@ -1,0 +1,42 @@
+"""The ``fes-station`` command line.
+
+Each sub-command group lives in its own module and registers itself on the parser; a command
+returns its exit status. Bad input ends with one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from control_core.errors import ParameterError
+from server.cli import simulate
+from server.study_inputs import InputError
+
+EXIT_BAD_INPUT = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fes-station",
+        description="FES Station: closed-loop FES of an antagonistic muscle pair "
+        "(linearizing torque control on lambda-controlled muscles).",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    simulate.register(commands)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args))
+    except (InputError, ParameterError) as error:
+        print(f"fes-station: error: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

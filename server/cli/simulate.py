@@ -1,0 +1,231 @@
+"""``fes-station simulate``: the paper's simulation studies (Sec. VI) from the shell."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from control_core.errors import ParameterError
+from control_core.linearizing import LinearizerOptions
+from control_core.parameters import PRESETS, ParameterSet, PlantParameters
+from control_core.references import (
+    Reference,
+    default_angle_reference,
+    default_torque_reference,
+    to_sample_grid,
+)
+from control_core.studies import (
+    ANGLE_STUDY_COLUMNS,
+    TORQUE_STUDY_COLUMNS,
+    StudyResult,
+    run_angle_study,
+    run_torque_study,
+)
+from server.figures import angle_study_figure, torque_study_figure
+from server.study_inputs import ColumnRule, load_parameter_set, read_reference_csv
+
+PRESET_HELP = f"a preset ({', '.join(sorted(PRESETS))}) or a JSON file of named fields"
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    group = commands.add_parser(
+        "simulate", help="run simulation studies", description="Run simulation studies."
+    )
+    studies = group.add_subparsers(dest="study", required=True, metavar="STUDY")
+
+    torque = studies.add_parser(
+        "torque-study",
+        help="linearizer on the nominal plant (paper, Figs. 5-6)",
+        description="Td and Tcc_d drive the linearizing controller on the nominal plant of "
+        "Sec. III, both starting at rest. Writes DIR/result.csv and DIR/figure.png.",
+    )
+    _add_common(torque)
+    torque.add_argument(
+        "--reference", type=Path, help="CSV with columns t,Td,Tcc_d (default: like Figs. 5-6)"
+    )
+    torque.add_argument(
+        "--no-extension", action="store_true", help="only clip negative r (Fig. 5 baseline)"
+    )
+    torque.set_defaults(run=run_torque_command)
+
+    angle = studies.add_parser(
+        "angle-study",
+        help="joint-angle controller on the linearizer (paper, Fig. 7)",
+        description="The joint-angle controller of Sec. V on the linearizer (extension on) on "
+        "the nominal plant. Writes DIR/result.csv and DIR/figure.png.",
+    )
+    _add_common(angle)
+    angle.add_argument(
+        "--plant-params",
+        metavar="PRESET|FILE",
+        help="parameters of the simulated plant, if not those the controller was designed on",
+    )
+    angle.add_argument(
+        "--reference", type=Path, help="CSV with columns t,theta_ref (default: steps like Fig. 7)"
+    )
+    angle.add_argument(
+        "--tcc", type=float, default=0.0, metavar="X", help="desired co-contraction Tcc_d (>= 0)"
+    )
+    angle.set_defaults(run=run_angle_command)
+
+    demo = studies.add_parser(
+        "demo",
+        help="both studies with their defaults, with and without the extension",
+        description="Runs the torque study with and without the extension and the angle "
+        "study, and says where the results went.",
+    )
+    demo.add_argument("--out", type=Path, default=Path("var/demo"), metavar="DIR")
+    demo.set_defaults(run=run_demo_command)
+
+
+def _add_common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--params", default="table-1a", metavar="PRESET|FILE", help=PRESET_HELP)
+    parser.add_argument(
+        "--plant",
+        choices=("euler", "continuous"),
+        default="euler",
+        help="arm model of the simulated plant (default: euler, the design model)",
+    )
+    parser.add_argument(
+        "--r-max",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="upper bound of the recruitment references (default 1; 'inf' allowed)",
+    )
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+
+
+def _options(args: argparse.Namespace, *, extension: bool) -> LinearizerOptions:
+    try:
+        return LinearizerOptions(extension=extension, r_max=args.r_max)
+    except ParameterError as error:
+        raise ParameterError("--r-max", error.reason) from None
+
+
+def run_torque_command(args: argparse.Namespace) -> int:
+    params = load_parameter_set(args.params)
+    options = _options(args, extension=not args.no_extension)
+    Ta = params.plant.Ta
+    if args.reference is None:
+        reference = default_torque_reference(Ta)
+    else:
+        t, signals = read_reference_csv(
+            args.reference, [ColumnRule("Td"), ColumnRule("Tcc_d", minimum=0.0)]
+        )
+        reference = to_sample_grid(t, signals, Ta)
+    result = _torque_study(params.plant, reference, options, args.plant)
+    title = "extended linearizing controller" if options.extension else "without the extension"
+    _write(args.out, result, TORQUE_STUDY_COLUMNS)
+    torque_study_figure(result.columns, args.out / "figure.png", title=title, Ta=Ta)
+    _report_torque(args.out, result)
+    return 0
+
+
+def _torque_study(
+    plant: PlantParameters, reference: Reference, options: LinearizerOptions, arm: str
+) -> StudyResult:
+    return run_torque_study(
+        plant,
+        reference.t,
+        reference.signals["Td"],
+        reference.signals["Tcc_d"],
+        options=options,
+        arm=arm,
+    )
+
+
+def run_angle_command(args: argparse.Namespace) -> int:
+    params = load_parameter_set(args.params)
+    plant = load_parameter_set(args.plant_params).plant if args.plant_params else params.plant
+    options = _options(args, extension=True)
+    if not (math.isfinite(args.tcc) and args.tcc >= 0.0):
+        raise ParameterError(
+            "--tcc", f"must be a finite co-contraction torque >= 0, got {args.tcc}"
+        )
+    Ta = params.plant.Ta
+    if args.reference is None:
+        reference = default_angle_reference(Ta)
+    else:
+        low = max(params.plant.theta_max2, plant.theta_max2)
+        high = min(params.plant.theta_max1, plant.theta_max1)
+        rule = ColumnRule("theta_ref", minimum=low, maximum=high, open_interval=True)
+        t, signals = read_reference_csv(args.reference, [rule])
+        reference = to_sample_grid(t, signals, Ta)
+    result = _angle_study(params, plant, reference, options, args.plant, args.tcc)
+    _write(args.out, result, ANGLE_STUDY_COLUMNS)
+    angle_study_figure(result.columns, args.out / "figure.png", title="joint-angle control")
+    columns = result.columns
+    rms = float(np.sqrt(np.mean((columns["theta"] - columns["theta_nom"]) ** 2)))
+    print(f"wrote {args.out / 'result.csv'} and {args.out / 'figure.png'}")
+    print(f"RMS(theta - theta_nom) = {rms:.4f} rad over {len(columns['t'])} samples")
+    return 0
+
+
+def _angle_study(
+    params: ParameterSet,
+    plant: PlantParameters,
+    reference: Reference,
+    options: LinearizerOptions,
+    arm: str,
+    Tcc_d: float,
+) -> StudyResult:
+    return run_angle_study(
+        params,
+        plant,
+        reference.t,
+        reference.signals["theta_ref"],
+        Tcc_d=Tcc_d,
+        options=options,
+        arm=arm,
+    )
+
+
+def run_demo_command(args: argparse.Namespace) -> int:
+    params = PRESETS["table-1a"]
+    Ta = params.plant.Ta
+    torque_reference = default_torque_reference(Ta)
+    for name, extension in (("torque-without-extension", False), ("torque-with-extension", True)):
+        out = args.out / name
+        result = _torque_study(
+            params.plant, torque_reference, LinearizerOptions(extension=extension), "euler"
+        )
+        _write(out, result, TORQUE_STUDY_COLUMNS)
+        title = "extended linearizing controller" if extension else "without the extension"
+        torque_study_figure(result.columns, out / "figure.png", title=title, Ta=Ta)
+        _report_torque(out, result)
+    subject = PRESETS["table-1b"]
+    out = args.out / "angle"
+    result = _angle_study(
+        subject, subject.plant, default_angle_reference(Ta), LinearizerOptions(), "continuous", 0.0
+    )
+    _write(out, result, ANGLE_STUDY_COLUMNS)
+    angle_study_figure(result.columns, out / "figure.png", title="joint-angle control")
+    print(f"wrote {out / 'result.csv'} and {out / 'figure.png'}")
+    print(f"demo output is in {args.out.resolve()}")
+    return 0
+
+
+def _write(out: Path, result: StudyResult, names: tuple[str, ...]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    table = np.column_stack([result.columns[name] for name in names])
+    formats = ["%d", *(["%.17g"] * (len(names) - 1))]
+    np.savetxt(
+        out / "result.csv", table, fmt=formats, delimiter=",", header=",".join(names), comments=""
+    )
+
+
+def _report_torque(out: Path, result: StudyResult) -> None:
+    columns = result.columns
+    error = np.abs(columns["T"][2:] - columns["Td"][:-2])
+    feasible = result.feasible[:-2]
+    cases = ", ".join(f"{case} {count}" for case, count in sorted(Counter(result.cases).items()))
+    print(f"wrote {out / 'result.csv'} and {out / 'figure.png'}")
+    print(f"max |T(k+2) - Td(k)| = {error.max():.3g} overall", end="")
+    if feasible.any():
+        print(f", {error[feasible].max():.3g} where feasible", end="")
+    print(f" ({feasible.mean():.1%} of samples feasible); cases: {cases}")
