@@ -20,9 +20,11 @@ REQUIRE_OPTIONAL = os.environ.get("FES_REQUIRE_OPTIONAL") == "1"
 
 
 @pytest.hookimpl(hookwrapper=True)
-def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):  # noqa: ARG001
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]):
     outcome = yield
     report = outcome.get_result()
     if REQUIRE_OPTIONAL and report.skipped:
         report.outcome = "failed"
-        report.longrepr = f"skipped, but FES_REQUIRE_OPTIONAL=1 requires it to run: {report.longrepr}"
+        report.longrepr = (
+            f"skipped, but FES_REQUIRE_OPTIONAL=1 requires it to run: {report.longrepr}"
+        )
