@@ -15,8 +15,9 @@ $(STAMP): requirements.lock pyproject.toml
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation --config-settings editable_mode=compat -e .
 	touch $(STAMP)
 
+# Until the server exists: the simulation demo, which says where its output went.
 serve: install
-	$(BIN)/fes-station serve
+	$(BIN)/fes-station simulate demo --out var/demo
 
 test: install
 	$(BIN)/python -m pytest
@@ -28,8 +29,12 @@ lint: install
 bench: install
 	$(BIN)/python bench/control_step.py
 
+# The README's figures: the paper's Figs. 5-7 regenerated.
 figures: install
-	$(BIN)/fes-station docs figures --out docs/figures
+	$(BIN)/fes-station simulate demo --out var/figures
+	cp var/figures/torque-without-extension/figure.png docs/figures/fig5-without-extension.png
+	cp var/figures/torque-with-extension/figure.png docs/figures/fig6-with-extension.png
+	cp var/figures/angle/figure.png docs/figures/fig7-angle-control.png
 
 clean:
 	rm -rf $(VENV) var out .pytest_cache .ruff_cache .hypothesis
