@@ -30,8 +30,8 @@ class Arm(Protocol):
     def step(self, sigma1: float, sigma2: float) -> None: ...
 
 
-class EulerArm:
-    """The Euler-discretised arm, eqs. (20)-(21) (x1 = theta, x2 = theta')."""
+class _ArmState:
+    """The state both discretisations carry: theta and theta' at the current sample."""
 
     __slots__ = ("_p", "theta", "theta_dot")
 
@@ -39,6 +39,12 @@ class EulerArm:
         self._p = params
         self.theta = theta
         self.theta_dot = theta_dot
+
+
+class EulerArm(_ArmState):
+    """The Euler-discretised arm, eqs. (20)-(21) (x1 = theta, x2 = theta')."""
+
+    __slots__ = ()
 
     def step(self, sigma1: float, sigma2: float) -> None:
         """Advance with T(k) = sigma_1 f_1(theta(k)) + sigma_2 f_2(theta(k)), eq. (9)."""
@@ -59,15 +65,10 @@ class EulerArm:
 _SERIES_LIMIT = 1e-8
 
 
-class ContinuousArm:
+class ContinuousArm(_ArmState):
     """Eq. (6) integrated exactly over each sample with sigma_i held (zero-order hold)."""
 
-    __slots__ = ("_p", "theta", "theta_dot")
-
-    def __init__(self, params: PlantParameters, theta: float = 0.0, theta_dot: float = 0.0) -> None:
-        self._p = params
-        self.theta = theta
-        self.theta_dot = theta_dot
+    __slots__ = ()
 
     def step(self, sigma1: float, sigma2: float) -> None:
         """Advance by Ta: the matrix exponential of the damped oscillator, in closed form.

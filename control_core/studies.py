@@ -8,6 +8,7 @@ Both start at rest. The loops are the same tick as the station's: measure, contr
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,7 +16,7 @@ import numpy as np
 from control_core.joint_angle import make_angle_controller
 from control_core.linearizing import LinearizerOptions, LinearizerOutput, LinearizingController
 from control_core.parameters import ParameterSet, PlantParameters
-from control_core.plant import NominalPlant
+from control_core.plant import NominalPlant, PlantSample
 
 TORQUE_STUDY_COLUMNS = (
     "k",
@@ -54,9 +55,46 @@ class StudyResult:
     feasible: np.ndarray
 
 
-def _record(columns: dict[str, list[float]], **values: float) -> None:
-    for name, value in values.items():
-        columns[name].append(value)
+Demand = Callable[
+    [int, PlantSample, LinearizerOutput | None], tuple[float, float, dict[str, float]]
+]
+"""(k, plant at k, linearizer's previous report) -> (Td(k), Tcc_d(k), extra columns)."""
+
+
+def _run(
+    plant: NominalPlant,
+    linearizer: LinearizingController,
+    t: np.ndarray,
+    names: tuple[str, ...],
+    demand: Demand,
+) -> StudyResult:
+    """The tick of every study: measure the plant, decide, linearize, apply, record."""
+    columns: dict[str, list[float]] = {name: [] for name in names}
+    reports: list[LinearizerOutput] = []
+    out: LinearizerOutput | None = None
+    for k in range(len(t)):
+        now = plant.sample()
+        Td, Tcc_d, extra = demand(k, now, out)
+        out = linearizer.step(Td, Tcc_d, now.theta, now.theta_dot)
+        plant.step(out.r1, out.r2)
+        reports.append(out)
+        row = {
+            "k": k,
+            "t": float(t[k]),
+            "Td": Td,
+            "Tcc_d": Tcc_d,
+            "T": now.T,
+            "Tcc": now.Tcc,
+            "r_lambda1": out.r1,
+            "r_lambda2": out.r2,
+            "r_lambda1_demand": out.r1_demand,
+            "r_lambda2_demand": out.r2_demand,
+            "theta": now.theta,
+            "theta_dot": now.theta_dot,
+        } | extra
+        for name in names:
+            columns[name].append(row[name])
+    return _result(columns, reports)
 
 
 def run_torque_study(
@@ -72,29 +110,13 @@ def run_torque_study(
     options = options or LinearizerOptions()
     plant = NominalPlant(params, arm=arm, r_max=options.r_max)
     linearizer = LinearizingController(params, options)
-    columns: dict[str, list[float]] = {name: [] for name in TORQUE_STUDY_COLUMNS}
-    reports: list[LinearizerOutput] = []
-    for k in range(len(t)):
-        now = plant.sample()
-        out = linearizer.step(float(Td[k]), float(Tcc_d[k]), now.theta, now.theta_dot)
-        plant.step(out.r1, out.r2)
-        reports.append(out)
-        _record(
-            columns,
-            k=k,
-            t=float(t[k]),
-            Td=float(Td[k]),
-            Tcc_d=float(Tcc_d[k]),
-            T=now.T,
-            Tcc=now.Tcc,
-            r_lambda1=out.r1,
-            r_lambda2=out.r2,
-            r_lambda1_demand=out.r1_demand,
-            r_lambda2_demand=out.r2_demand,
-            theta=now.theta,
-            theta_dot=now.theta_dot,
-        )
-    return _result(columns, reports)
+    return _run(
+        plant,
+        linearizer,
+        t,
+        TORQUE_STUDY_COLUMNS,
+        lambda k, _now, _out: (float(Td[k]), float(Tcc_d[k]), {}),
+    )
 
 
 def run_angle_study(
@@ -113,30 +135,16 @@ def run_angle_study(
     plant = NominalPlant(plant_params, arm=arm, r_max=options.r_max)
     linearizer = LinearizingController(controller_params.plant, options)
     angle = make_angle_controller(controller_params.plant, controller_params.controller)
-    columns: dict[str, list[float]] = {name: [] for name in ANGLE_STUDY_COLUMNS}
-    reports: list[LinearizerOutput] = []
-    achieved: float | None = None
-    for k in range(len(t)):
-        now = plant.sample()
+
+    def demand(
+        k: int, now: PlantSample, previous: LinearizerOutput | None
+    ) -> tuple[float, float, dict[str, float]]:
+        achieved = previous.T_achievable if previous else None
         command = angle.step(float(theta_ref[k]), now.theta, achieved)
-        out = linearizer.step(command.Td, Tcc_d, now.theta, now.theta_dot)
-        achieved = out.T_achievable
-        plant.step(out.r1, out.r2)
-        reports.append(out)
-        _record(
-            columns,
-            k=k,
-            t=float(t[k]),
-            theta_ref=float(theta_ref[k]),
-            theta=now.theta,
-            theta_nom=command.theta_nom,
-            Td=command.Td,
-            T=now.T,
-            Tcc=now.Tcc,
-            r_lambda1=out.r1,
-            r_lambda2=out.r2,
-        )
-    return _result(columns, reports)
+        extra = {"theta_ref": float(theta_ref[k]), "theta_nom": command.theta_nom}
+        return command.Td, Tcc_d, extra
+
+    return _run(plant, linearizer, t, ANGLE_STUDY_COLUMNS, demand)
 
 
 def _result(columns: dict[str, list[float]], reports: list[LinearizerOutput]) -> StudyResult:

@@ -14,6 +14,18 @@ import numpy as np
 _DPI = 130
 
 
+def _save(fig: plt.Figure, path: Path) -> None:
+    fig.savefig(path, dpi=_DPI)
+    plt.close(fig)  # figures are made in loops: free each one
+
+
+def _finish(axes: plt.Axes, ylabel: str) -> None:
+    """Label, legend outside on the right (it never hides a curve), light grid."""
+    axes.set_ylabel(ylabel)
+    axes.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    axes.grid(alpha=0.3)
+
+
 def torque_study_figure(
     columns: dict[str, np.ndarray], path: Path, *, title: str, Ta: float
 ) -> None:
@@ -29,9 +41,7 @@ def torque_study_figure(
     top.plot(t, columns["T"], color="tab:red", lw=1.2, label=r"$T$")
     top.plot(t, columns["Tcc_d"], color="tab:green", lw=1.0, label=r"$T_{cc,d}$")
     top.plot(t, columns["Tcc"], color="tab:orange", lw=1.2, label=r"$T_{cc}$")
-    top.set_ylabel("normalised torques [1/s²]")
-    top.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    top.grid(alpha=0.3)
+    _finish(top, "normalised torques [1/s²]")
     top.set_title(title)
 
     bottom.plot(t, columns["r_lambda1"], color="tab:purple", lw=1.2, label=r"$r_{\lambda 1}$")
@@ -43,12 +53,9 @@ def torque_study_figure(
         t, columns["r_lambda2_demand"], color="tab:brown", lw=0.8, ls="--", label="demanded 2"
     )
     bottom.axhline(0.0, color="black", lw=0.6)
-    bottom.set_ylabel("actuation variables")
+    _finish(bottom, "actuation variables")
     bottom.set_xlabel("time [s]")
-    bottom.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    bottom.grid(alpha=0.3)
-    fig.savefig(path, dpi=_DPI)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def angle_study_figure(columns: dict[str, np.ndarray], path: Path, *, title: str) -> None:
@@ -60,23 +67,16 @@ def angle_study_figure(columns: dict[str, np.ndarray], path: Path, *, title: str
     angle.plot(t, columns["theta_ref"], color="black", lw=0.8, ls="--", label=r"$\vartheta_{ref}$")
     angle.plot(t, columns["theta_nom"], color="tab:green", lw=1.2, label=r"$\vartheta_{nom}$")
     angle.plot(t, columns["theta"], color="tab:red", lw=1.2, label=r"$\vartheta$")
-    angle.set_ylabel("joint angle [rad]")
-    angle.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    angle.grid(alpha=0.3)
+    _finish(angle, "joint angle [rad]")
     angle.set_title(title)
 
     torque.plot(t, columns["Td"], color="tab:blue", lw=1.0, label=r"$T_d$")
     torque.plot(t, columns["T"], color="tab:red", lw=1.0, label=r"$T$")
     torque.plot(t, columns["Tcc"], color="tab:orange", lw=1.0, label=r"$T_{cc}$")
-    torque.set_ylabel("normalised torques [1/s²]")
-    torque.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    torque.grid(alpha=0.3)
+    _finish(torque, "normalised torques [1/s²]")
 
     actuation.plot(t, columns["r_lambda1"], color="tab:purple", lw=1.0, label=r"$r_{\lambda 1}$")
     actuation.plot(t, columns["r_lambda2"], color="tab:brown", lw=1.0, label=r"$r_{\lambda 2}$")
-    actuation.set_ylabel("actuation variables")
+    _finish(actuation, "actuation variables")
     actuation.set_xlabel("time [s]")
-    actuation.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    actuation.grid(alpha=0.3)
-    fig.savefig(path, dpi=_DPI)
-    plt.close(fig)
+    _save(fig, path)
