@@ -1,0 +1,1 @@
+"""FES Station server: settings, persistence, security, the control runtime and the API."""

@@ -1,0 +1,7 @@
+"""Persistence (DESIGN.md §7): models, engine and session factories, migrations, and the
+services that own the versioning, audit and recording rules."""
+
+from server.db.engine import make_engine, make_session_factory
+from server.db.migrate import alembic_config, migrate
+
+__all__ = ["alembic_config", "make_engine", "make_session_factory", "migrate"]

@@ -1,0 +1,640 @@
+"""The persistence rules, in one place: versioning, active pointers, the audit trail, sessions.
+
+Every function works inside the caller's transaction: it adds and flushes rows but never commits,
+so that a change and its audit entry are committed together or not at all::
+
+    with session_factory.begin() as db:
+        calibration = create_calibration_version(db, subject=s, muscle="anterior_deltoid", ...)
+
+On :class:`VersionConflictError` (another writer saved the same version first) roll back and
+retry; on any other error the transaction must be rolled back as well.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from control_core.errors import ParameterError
+from server.db.base import utcnow
+from server.db.errors import (
+    AlreadyExistsError,
+    InvalidSessionTransitionError,
+    NotFoundError,
+    VersionConflictError,
+)
+from server.db.models import (
+    MUSCLE_LENGTH,
+    SUBJECT_CODE_LENGTH,
+    TERMINAL_SESSION_STATES,
+    ActiveCalibration,
+    ActiveIdentification,
+    ActiveStimulationSetup,
+    AuditEntry,
+    Event,
+    LambdaCalibration,
+    ModelIdentification,
+    ReferenceProfile,
+    SessionState,
+    StimulationChannelLimit,
+    StimulationSession,
+    StimulationSetup,
+    Subject,
+    User,
+)
+from server.security import Role, hash_password
+
+SYSTEM_ACTOR = "system"  # audit actor for what the station does by itself
+
+# Pseudonymous codes only: letters, digits, "-" and "_", no spaces (so no "Jane Doe").
+_SUBJECT_CODE = re.compile(rf"[A-Za-z0-9][A-Za-z0-9_-]{{0,{SUBJECT_CODE_LENGTH - 1}}}")
+
+# Which state a session may move to from each open state. The runtime decides *when*; this table
+# only refuses transitions that make no sense (running without arming, leaving a terminal state).
+# Any open session may also be found interrupted after a crash.
+SESSION_TRANSITIONS: dict[SessionState, frozenset[SessionState]] = {
+    state: frozenset(targets) | {SessionState.INTERRUPTED}
+    for state, targets in {
+        SessionState.CREATED: {SessionState.ARMED, SessionState.ABORTED},
+        SessionState.ARMED: {SessionState.RUNNING, SessionState.FINISHED, SessionState.ABORTED},
+        SessionState.RUNNING: {SessionState.PAUSED, SessionState.FINISHED, SessionState.ABORTED},
+        # A pause is a latched stop; going on needs an explicit re-arm (DESIGN.md §6.3).
+        SessionState.PAUSED: {SessionState.ARMED, SessionState.FINISHED, SessionState.ABORTED},
+    }.items()
+}
+
+
+# --- audit ---------------------------------------------------------------------------------------
+
+
+def append_audit(
+    db: Session,
+    *,
+    actor: User | None,
+    action: str,
+    target: str,
+    before: dict[str, Any] | None = None,
+    after: dict[str, Any] | None = None,
+    station_id: str | None = None,
+    at: datetime | None = None,
+) -> AuditEntry:
+    """Append an audit entry; ``actor=None`` is the station itself (:data:`SYSTEM_ACTOR`)."""
+    entry = AuditEntry(
+        at=at or utcnow(),
+        user_id=None if actor is None else actor.id,
+        actor=SYSTEM_ACTOR if actor is None else actor.username,
+        station_id=station_id,
+        action=action,
+        target=target,
+        before=before,
+        after=after,
+    )
+    db.add(entry)
+    db.flush()
+    return entry
+
+
+def list_audit(db: Session, *, target: str | None = None) -> list[AuditEntry]:
+    """Audit entries in the order they were written, optionally for one ``target``."""
+    query = select(AuditEntry).order_by(AuditEntry.id)
+    if target is not None:
+        query = query.where(AuditEntry.target == target)
+    return list(db.scalars(query))
+
+
+# --- users and subjects --------------------------------------------------------------------------
+
+
+def create_user(
+    db: Session, *, username: str, password: str, role: Role | str, actor: User | None
+) -> User:
+    """Create an active user with an Argon2 password hash; an unknown role raises
+    :class:`server.security.UnknownRoleError`."""
+    parsed_role = Role.parse(role)
+    if not username or username != username.strip():
+        raise ParameterError("username", "must be non-empty without surrounding spaces")
+    user = User(username=username, hashed_password=hash_password(password), role=parsed_role)
+    db.add(user)
+    _flush_unique(db, f"a user named {username!r} already exists")
+    append_audit(
+        db,
+        actor=actor,
+        action="user.create",
+        target=f"user:{username}",
+        after={"username": username, "role": parsed_role.value},
+    )
+    return user
+
+
+def get_user(db: Session, username: str) -> User:
+    """The user called ``username``."""
+    user = db.scalar(select(User).where(User.username == username))
+    if user is None:
+        raise NotFoundError(f"no user named {username!r}")
+    return user
+
+
+def create_subject(db: Session, *, code: str, actor: User, notes: str = "") -> Subject:
+    """Register a subject under a pseudonymous ``code``."""
+    if _SUBJECT_CODE.fullmatch(code) is None:
+        raise ParameterError(
+            "code",
+            f"a pseudonymous code of 1-{SUBJECT_CODE_LENGTH} letters, digits, '-' or '_' "
+            "(never the subject's name)",
+        )
+    subject = Subject(code=code, notes=notes)
+    db.add(subject)
+    _flush_unique(db, f"a subject with code {code!r} already exists")
+    append_audit(
+        db, actor=actor, action="subject.create", target=f"subject:{code}", after={"code": code}
+    )
+    return subject
+
+
+def get_subject(db: Session, code: str) -> Subject:
+    """The subject with pseudonymous ``code``."""
+    subject = db.scalar(select(Subject).where(Subject.code == code))
+    if subject is None:
+        raise NotFoundError(f"no subject with code {code!r}")
+    return subject
+
+
+# --- λ-calibrations, one version line per (subject, muscle) --------------------------------------
+
+
+def create_calibration_version(
+    db: Session,
+    *,
+    subject: Subject,
+    muscle: str,
+    values: dict[str, Any],
+    actor: User,
+    quality: float | None = None,
+    raw_data: dict[str, Any] | None = None,
+) -> LambdaCalibration:
+    """Save a new calibration version of ``subject``'s ``muscle`` and make it the active one."""
+    _check_muscle(muscle)
+    version = _next_version(
+        db,
+        LambdaCalibration.version,
+        LambdaCalibration.subject_id == subject.id,
+        LambdaCalibration.muscle == muscle,
+    )
+    calibration = LambdaCalibration(
+        subject_id=subject.id,
+        muscle=muscle,
+        version=version,
+        values=values,
+        quality=quality,
+        raw_data=raw_data,
+        created_by_id=actor.id,
+    )
+    db.add(calibration)
+    _flush_version(db, f"calibration v{version} of {subject.code}/{muscle}")
+    _activate_calibration(db, subject, calibration, actor, action="calibration.create")
+    return calibration
+
+
+def set_active_calibration(db: Session, calibration: LambdaCalibration, actor: User) -> None:
+    """Make an existing (e.g. last session's) calibration version the active one again."""
+    subject = db.get_one(Subject, calibration.subject_id)
+    _activate_calibration(db, subject, calibration, actor, action="calibration.activate")
+
+
+def get_active_calibration(db: Session, subject: Subject, muscle: str) -> LambdaCalibration | None:
+    """The active calibration of ``subject``'s ``muscle``, or None if it was never calibrated."""
+    return db.scalar(
+        select(LambdaCalibration)
+        .join(ActiveCalibration, ActiveCalibration.calibration_id == LambdaCalibration.id)
+        .where(ActiveCalibration.subject_id == subject.id, ActiveCalibration.muscle == muscle)
+    )
+
+
+def list_calibration_versions(
+    db: Session, subject: Subject, muscle: str
+) -> list[LambdaCalibration]:
+    """Every calibration version of ``subject``'s ``muscle``, oldest first."""
+    return list(
+        db.scalars(
+            select(LambdaCalibration)
+            .where(LambdaCalibration.subject_id == subject.id, LambdaCalibration.muscle == muscle)
+            .order_by(LambdaCalibration.version)
+        )
+    )
+
+
+def _activate_calibration(
+    db: Session, subject: Subject, calibration: LambdaCalibration, actor: User, *, action: str
+) -> None:
+    before = _move_pointer(
+        db,
+        ActiveCalibration,
+        {"subject_id": subject.id, "muscle": calibration.muscle},
+        "calibration_id",
+        calibration,
+        actor,
+        f"the active calibration of {subject.code}/{calibration.muscle}",
+    )
+    append_audit(
+        db,
+        actor=actor,
+        action=action,
+        target=f"subject:{subject.code}/calibration:{calibration.muscle}",
+        before=before,
+        after=_version_ref(calibration),
+    )
+
+
+# --- model identifications, one version line per subject -----------------------------------------
+
+
+def create_identification_version(
+    db: Session,
+    *,
+    subject: Subject,
+    parameters: dict[str, Any],
+    fit_metrics: dict[str, Any],
+    provenance: dict[str, Any],
+    actor: User,
+) -> ModelIdentification:
+    """Save a new identified parameter set of ``subject`` and make it the active one."""
+    version = _next_version(
+        db, ModelIdentification.version, ModelIdentification.subject_id == subject.id
+    )
+    identification = ModelIdentification(
+        subject_id=subject.id,
+        version=version,
+        parameters=parameters,
+        fit_metrics=fit_metrics,
+        provenance=provenance,
+        created_by_id=actor.id,
+    )
+    db.add(identification)
+    _flush_version(db, f"identification v{version} of {subject.code}")
+    _activate_identification(db, subject, identification, actor, action="identification.create")
+    return identification
+
+
+def set_active_identification(
+    db: Session, identification: ModelIdentification, actor: User
+) -> None:
+    """Make an existing identification version the active one again."""
+    subject = db.get_one(Subject, identification.subject_id)
+    _activate_identification(db, subject, identification, actor, action="identification.activate")
+
+
+def get_active_identification(db: Session, subject: Subject) -> ModelIdentification | None:
+    """The active model identification of ``subject``, or None."""
+    return db.scalar(
+        select(ModelIdentification)
+        .join(
+            ActiveIdentification,
+            ActiveIdentification.identification_id == ModelIdentification.id,
+        )
+        .where(ActiveIdentification.subject_id == subject.id)
+    )
+
+
+def _activate_identification(
+    db: Session,
+    subject: Subject,
+    identification: ModelIdentification,
+    actor: User,
+    *,
+    action: str,
+) -> None:
+    before = _move_pointer(
+        db,
+        ActiveIdentification,
+        {"subject_id": subject.id},
+        "identification_id",
+        identification,
+        actor,
+        f"the active identification of {subject.code}",
+    )
+    append_audit(
+        db,
+        actor=actor,
+        action=action,
+        target=f"subject:{subject.code}/identification",
+        before=before,
+        after=_version_ref(identification),
+    )
+
+
+# --- stimulation set-ups and channel limits ------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelLimits:
+    """The clinician's limits for one stimulator channel (all strictly positive)."""
+
+    channel: int
+    muscle: str
+    max_current_mA: float
+    max_pulse_width_us: float
+    max_charge_nC: float
+    max_current_slew_mA_per_pulse: float
+    max_pulse_width_slew_us_per_pulse: float
+
+    def __post_init__(self) -> None:
+        if self.channel < 0:
+            raise ParameterError("channel", f"must be >= 0, got {self.channel}")
+        _check_muscle(self.muscle)
+        for name, value in asdict(self).items():
+            if name not in ("channel", "muscle") and not value > 0:
+                raise ParameterError(name, f"must be > 0, got {value}")
+
+
+def create_setup_version(
+    db: Session,
+    *,
+    subject: Subject,
+    channel_limits: Sequence[ChannelLimits],
+    actor: User,
+    notes: str = "",
+) -> StimulationSetup:
+    """Save a new set-up (channels and their limits) of ``subject`` and make it active."""
+    if not channel_limits:
+        raise ParameterError("channel_limits", "a set-up needs at least one channel")
+    channels = [limits.channel for limits in channel_limits]
+    if len(set(channels)) != len(channels):
+        raise ParameterError("channel_limits", f"each channel at most once, got {channels}")
+    version = _next_version(db, StimulationSetup.version, StimulationSetup.subject_id == subject.id)
+    setup = StimulationSetup(
+        subject_id=subject.id,
+        version=version,
+        notes=notes,
+        created_by_id=actor.id,
+        channel_limits=[StimulationChannelLimit(**asdict(limits)) for limits in channel_limits],
+    )
+    db.add(setup)
+    _flush_version(db, f"set-up v{version} of {subject.code}")
+
+    before = _move_pointer(
+        db,
+        ActiveStimulationSetup,
+        {"subject_id": subject.id},
+        "setup_id",
+        setup,
+        actor,
+        f"the active set-up of {subject.code}",
+    )
+    append_audit(
+        db,
+        actor=actor,
+        action="setup.create",
+        target=f"subject:{subject.code}/setup",
+        before=before,
+        after={
+            **_version_ref(setup),
+            "channel_limits": [asdict(limits) for limits in channel_limits],
+        },
+    )
+    return setup
+
+
+def get_active_setup(db: Session, subject: Subject) -> StimulationSetup | None:
+    """The active stimulation set-up of ``subject`` (with its channel limits), or None."""
+    return db.scalar(
+        select(StimulationSetup)
+        .join(ActiveStimulationSetup, ActiveStimulationSetup.setup_id == StimulationSetup.id)
+        .where(ActiveStimulationSetup.subject_id == subject.id)
+    )
+
+
+# --- reference profiles --------------------------------------------------------------------------
+
+
+def create_reference_profile(
+    db: Session,
+    *,
+    name: str,
+    kind: str,
+    parameters: dict[str, Any],
+    actor: User,
+    samples: Sequence[float] | None = None,
+) -> ReferenceProfile:
+    """Save a reference profile as the next version of ``name``."""
+    version = _next_version(db, ReferenceProfile.version, ReferenceProfile.name == name)
+    profile = ReferenceProfile(
+        name=name,
+        version=version,
+        kind=kind,
+        parameters=parameters,
+        samples=None if samples is None else [float(sample) for sample in samples],
+        created_by_id=actor.id,
+    )
+    db.add(profile)
+    _flush_version(db, f"reference profile {name!r} v{version}")
+    append_audit(
+        db,
+        actor=actor,
+        action="profile.create",
+        target=f"profile:{name}",
+        after={**_version_ref(profile), "kind": kind, "parameters": parameters},
+    )
+    return profile
+
+
+# --- sessions and events -------------------------------------------------------------------------
+
+
+def create_session(
+    db: Session,
+    *,
+    subject: Subject,
+    clinician: User,
+    station_id: str,
+    protocol: dict[str, Any],
+    parameter_snapshot: dict[str, Any],
+) -> StimulationSession:
+    """Open a session in state ``created`` with its protocol and full parameter snapshot."""
+    stim_session = StimulationSession(
+        subject_id=subject.id,
+        clinician_id=clinician.id,
+        station_id=station_id,
+        protocol=protocol,
+        state=SessionState.CREATED,
+        parameter_snapshot=parameter_snapshot,
+    )
+    db.add(stim_session)
+    db.flush()
+    append_audit(
+        db,
+        actor=clinician,
+        action="session.create",
+        target=f"session:{stim_session.id}",
+        after={"subject": subject.code, "protocol": protocol},
+        station_id=station_id,
+    )
+    return stim_session
+
+
+def transition_session(
+    db: Session,
+    stim_session: StimulationSession,
+    new_state: SessionState,
+    *,
+    actor: User | None,
+    end_reason: str | None = None,
+    now: datetime | None = None,
+) -> None:
+    """Move ``stim_session`` to ``new_state``, stamp the time and audit it."""
+    old_state = stim_session.state
+    if new_state not in SESSION_TRANSITIONS.get(old_state, frozenset()):
+        raise InvalidSessionTransitionError(
+            f"session {stim_session.id} cannot go from {old_state.value} to {new_state.value}"
+        )
+    now = now or utcnow()
+    stim_session.state = new_state
+    if new_state is SessionState.ARMED:
+        stim_session.armed_at = now
+    elif new_state is SessionState.RUNNING and stim_session.started_at is None:
+        stim_session.started_at = now
+    elif new_state in TERMINAL_SESSION_STATES:
+        stim_session.ended_at = now
+        stim_session.end_reason = end_reason
+    db.flush()
+    append_audit(
+        db,
+        actor=actor,
+        action=f"session.{new_state.value}",
+        target=f"session:{stim_session.id}",
+        before={"state": old_state.value},
+        after={"state": new_state.value, "end_reason": end_reason},
+        station_id=stim_session.station_id,
+        at=now,
+    )
+
+
+def interrupt_open_sessions(
+    db: Session, station_id: str, *, now: datetime | None = None
+) -> list[StimulationSession]:
+    """Mark the sessions this station left open (crash, power cut) as ``interrupted``.
+
+    Call once at start-up, before the runtime accepts a new session.
+    """
+    open_sessions = list(
+        db.scalars(
+            select(StimulationSession)
+            .where(
+                StimulationSession.station_id == station_id,
+                StimulationSession.state.not_in(TERMINAL_SESSION_STATES),
+            )
+            .order_by(StimulationSession.id)
+            .with_for_update()
+        )
+    )
+    for stim_session in open_sessions:
+        transition_session(
+            db,
+            stim_session,
+            SessionState.INTERRUPTED,
+            actor=None,
+            end_reason="station restarted while the session was open",
+            now=now,
+        )
+    return open_sessions
+
+
+def add_event(
+    db: Session,
+    *,
+    session_id: int,
+    t_s: float,
+    kind: str,
+    message: str = "",
+    data: dict[str, Any] | None = None,
+) -> Event:
+    """Record that ``kind`` happened at session time ``t_s``."""
+    event = Event(session_id=session_id, t_s=t_s, kind=kind, message=message, data=data)
+    db.add(event)
+    db.flush()
+    return event
+
+
+# --- helpers -------------------------------------------------------------------------------------
+
+
+def _check_muscle(muscle: str) -> None:
+    if not muscle or len(muscle) > MUSCLE_LENGTH:
+        raise ParameterError("muscle", f"a muscle name of 1-{MUSCLE_LENGTH} characters")
+
+
+def _next_version(db: Session, version_column: Any, *where: Any) -> int:
+    """One more than the newest version of the line selected by ``where`` (1 for the first)."""
+    newest = db.scalar(select(func.max(version_column)).where(*where))
+    return 1 if newest is None else newest + 1
+
+
+VersionedRow = LambdaCalibration | ModelIdentification | StimulationSetup | ReferenceProfile
+ActivePointer = ActiveCalibration | ActiveIdentification | ActiveStimulationSetup
+
+
+def _version_ref(row: VersionedRow) -> dict[str, int]:
+    return {"id": row.id, "version": row.version}
+
+
+def _move_pointer(
+    db: Session,
+    pointer_type: type[ActivePointer],
+    key: dict[str, Any],
+    target_field: str,
+    target: VersionedRow,
+    actor: User,
+    what: str,
+) -> dict[str, int] | None:
+    """Point the ``pointer_type`` row identified by ``key`` at ``target`` (creating the row the
+    first time) and return a reference to the version it pointed at before; ``what`` names the
+    pointer in a conflict message."""
+    pointer = db.scalar(
+        select(pointer_type).filter_by(**key).with_for_update()  # serialise on PostgreSQL
+    )
+    before = None
+    if pointer is None:
+        pointer = pointer_type(**key)
+        db.add(pointer)
+    else:
+        before = _version_ref(db.get_one(type(target), getattr(pointer, target_field)))
+    setattr(pointer, target_field, target.id)
+    pointer.updated_by_id = actor.id
+    pointer.updated_at = utcnow()
+    _flush_version(db, what)
+    return before
+
+
+def _is_unique_violation(error: IntegrityError) -> bool:
+    # PostgreSQL reports SQLSTATE 23505; SQLite only says so in the message.
+    sqlstate = getattr(error.orig, "sqlstate", None)
+    if sqlstate is not None:
+        return sqlstate == "23505"
+    return "UNIQUE constraint failed" in str(error.orig)
+
+
+def _flush_version(db: Session, what: str) -> None:
+    """Flush; a unique violation here means a concurrent writer saved the same version."""
+    try:
+        db.flush()
+    except IntegrityError as error:
+        if _is_unique_violation(error):
+            raise VersionConflictError(
+                f"{what} was saved concurrently by another user or station; reload and retry"
+            ) from error
+        raise
+
+
+def _flush_unique(db: Session, message: str) -> None:
+    try:
+        db.flush()
+    except IntegrityError as error:
+        if _is_unique_violation(error):
+            raise AlreadyExistsError(message) from error
+        raise

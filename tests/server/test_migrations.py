@@ -1,0 +1,129 @@
+"""Alembic is the only way tables are made: up to head, down to base, up again, on both backends;
+the migrated schema equals the models; the migrations run from any working directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from alembic import command
+from alembic.autogenerate import compare_metadata
+from alembic.config import Config
+from alembic.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from sqlalchemy import inspect
+from sqlalchemy.engine import URL
+
+from server.db import alembic_config, make_engine, migrate
+from server.db.base import Base
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+APP_TABLES = {
+    "users",
+    "subjects",
+    "stimulation_setups",
+    "stimulation_channel_limits",
+    "active_stimulation_setups",
+    "lambda_calibrations",
+    "active_calibrations",
+    "model_identifications",
+    "active_identifications",
+    "reference_profiles",
+    "sessions",
+    "recording_chunks",
+    "events",
+    "audit_log",
+}
+POSTGRES_IDENTIFIER_LIMIT = 63
+
+
+def _tables(url: URL) -> set[str]:
+    engine = make_engine(url)
+    try:
+        return set(inspect(engine).get_table_names())
+    finally:
+        engine.dispose()
+
+
+def _revision(url: URL) -> str | None:
+    engine = make_engine(url)
+    try:
+        with engine.connect() as connection:
+            return MigrationContext.configure(connection).get_current_revision()
+    finally:
+        engine.dispose()
+
+
+def test_models_cover_exactly_the_app_tables() -> None:
+    assert set(Base.metadata.tables) == APP_TABLES
+
+
+def test_single_head_is_the_initial_revision() -> None:
+    script = ScriptDirectory.from_config(alembic_config("sqlite:///unused.sqlite3"))
+    assert script.get_heads() == ["0001"]
+
+
+def test_upgrade_downgrade_upgrade(database_url: URL) -> None:
+    migrate(database_url)
+    assert _tables(database_url) == APP_TABLES | {"alembic_version"}
+    assert _revision(database_url) == "0001"
+
+    command.downgrade(alembic_config(database_url), "base")
+    assert _tables(database_url) == {"alembic_version"}
+    assert _revision(database_url) is None
+
+    migrate(database_url)
+    assert _tables(database_url) == APP_TABLES | {"alembic_version"}
+    assert _revision(database_url) == "0001"
+
+
+def test_migrated_schema_matches_the_models(database_url: URL) -> None:
+    migrate(database_url)
+    engine = make_engine(database_url)
+    try:
+        with engine.connect() as connection:
+            differences = compare_metadata(MigrationContext.configure(connection), Base.metadata)
+    finally:
+        engine.dispose()
+    assert differences == []
+
+
+def test_migrate_is_idempotent(sqlite_url: URL) -> None:
+    migrate(sqlite_url)
+    migrate(sqlite_url)
+    assert _revision(sqlite_url) == "0001"
+
+
+def test_every_constraint_and_index_is_named_within_postgres_limits() -> None:
+    names: list[str] = []
+    for table in Base.metadata.tables.values():
+        for item in [*table.constraints, *table.indexes]:
+            assert item.name is not None, f"unnamed {type(item).__name__} on {table.name}"
+            names.append(str(item.name))
+    assert max(len(name) for name in names) <= POSTGRES_IDENTIFIER_LIMIT
+    assert len(names) == len(set(names))
+
+
+def test_migrate_works_from_any_working_directory(
+    sqlite_url: URL, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    migrate(sqlite_url)
+    assert _tables(sqlite_url) == APP_TABLES | {"alembic_version"}
+    assert list(elsewhere.iterdir()) == []
+
+
+def test_alembic_ini_reads_the_url_from_settings(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # What `alembic -c alembic.ini upgrade head` does, from a directory that is not the repo.
+    data_dir = tmp_path / "data"
+    monkeypatch.setenv("FES_DATA_DIR", str(data_dir))
+    monkeypatch.delenv("FES_DATABASE_URL", raising=False)
+    monkeypatch.chdir(tmp_path)
+    command.upgrade(Config(str(REPO_ROOT / "alembic.ini")), "head")
+    database = data_dir / "fes-station.sqlite3"
+    assert database.is_file()
+    assert _tables(URL.create("sqlite", database=str(database))) == APP_TABLES | {"alembic_version"}
