@@ -1,0 +1,452 @@
+"""Configurable framed serial streams for sensors without a public protocol (EMG, angle sensors).
+
+The EMG amplifier (TU Berlin "PhysioSense") and the exoskeleton angle sensors have no published
+protocol (``notes/devices-safety.md`` §3.1), so their streams are described by a
+:class:`FrameSpec` — a frozen, validated dataclass — and handled by one encoder (for emulators and
+tests) and one incremental decoder. A real device becomes a new spec; a device with a structure
+this layout cannot express (stuffing, footer, variable length) becomes one small subclass of
+:class:`FrameDecoder` overriding :meth:`FrameDecoder._check` and/or :meth:`FrameDecoder._parse`.
+
+Byte layout of one frame (all fields fixed-size, no stuffing)::
+
+    +------+---------+------------------------------------------------+----------+
+    | sync | counter | samples_per_frame × sample block               | checksum |
+    +------+---------+------------------------------------------------+----------+
+    sample block = channel_0 | channel_1 | … | channel_{n-1} | [trigger]
+
+=============  =================  ========================================================
+Field          Size (bytes)       Meaning
+=============  =================  ========================================================
+sync           ``len(sync)`` ≥ 1  fixed header; the decoder searches for it to (re)synchronise
+counter        0, 1, 2 or 4       frame counter, unsigned big-endian, wraps; gaps are reported
+channel value  2, 3, 4 or 4       ``int16``/``int24``/``int32`` two's complement or ``float32``,
+                                  in the spec's byte order; physical = value × ``scale[ch]``
+trigger        0 or 1             per-sample status bits; bit 0 = stimulation pulse marker
+checksum       0, 1, 1 or 2       none / XOR-8 / CRC-8 (poly 0x07, init 0) / CRC-16/XMODEM
+                                  (poly 0x1021, init 0, big-endian) over counter … last sample
+=============  =================  ========================================================
+
+Without a checksum the sync header is the only protection: a corrupted frame is accepted. Use a
+checksum for anything that feeds the control loop.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from enum import Enum
+
+from devices.errors import ArgumentRangeError
+
+#: Serial bits per byte with 8N1 framing (start + 8 data + stop).
+BITS_PER_BYTE_8N1 = 10
+#: Discarded bytes are reported in records of at most this size.
+MAX_DISCARD_RECORD_BYTES = 4096
+TRIGGER_STIMULUS_BIT = 0x01
+
+
+# --- Checksums --------------------------------------------------------------------------------
+
+
+def _crc_table(polynomial: int, width: int) -> tuple[int, ...]:
+    top, mask = 1 << (width - 1), (1 << width) - 1
+    table = []
+    for value in range(256):
+        crc = value << (width - 8)
+        for _ in range(8):
+            crc = ((crc << 1) ^ polynomial) & mask if crc & top else (crc << 1) & mask
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC8_TABLE = _crc_table(0x07, 8)
+_CRC16_TABLE = _crc_table(0x1021, 16)
+
+
+def crc8_07(data: bytes) -> int:
+    """CRC-8, polynomial 0x07, init 0, no reflection, no final XOR ("123456789" → 0xF4)."""
+    crc = 0
+    for byte in data:
+        crc = _CRC8_TABLE[crc ^ byte]
+    return crc
+
+
+def crc16_xmodem(data: bytes) -> int:
+    """CRC-16/XMODEM: polynomial 0x1021, init 0, no reflection ("123456789" → 0x31C3)."""
+    crc = 0
+    for byte in data:
+        crc = ((crc << 8) & 0xFFFF) ^ _CRC16_TABLE[(crc >> 8) ^ byte]
+    return crc
+
+
+def xor8(data: bytes) -> int:
+    """XOR of all bytes (detects every single-bit error, but not two flips in one bit column)."""
+    value = 0
+    for byte in data:
+        value ^= byte
+    return value
+
+
+class Checksum(Enum):
+    """Frame checksum; ``value`` is (name, size in bytes)."""
+
+    NONE = ("none", 0)
+    XOR8 = ("xor8", 1)
+    CRC8 = ("crc8-07", 1)
+    CRC16 = ("crc16-xmodem", 2)
+
+    @property
+    def size(self) -> int:
+        return self.value[1]
+
+    def compute(self, data: bytes) -> bytes:
+        """The checksum bytes for ``data`` (empty for NONE)."""
+        if self is Checksum.XOR8:
+            return bytes((xor8(data),))
+        if self is Checksum.CRC8:
+            return bytes((crc8_07(data),))
+        if self is Checksum.CRC16:
+            return crc16_xmodem(data).to_bytes(2, "big")
+        return b""
+
+
+class SampleFormat(Enum):
+    """Channel value encoding; ``value`` is (name, size in bytes)."""
+
+    INT16 = ("int16", 2)
+    INT24 = ("int24", 3)
+    INT32 = ("int32", 4)
+    FLOAT32 = ("float32", 4)
+
+    @property
+    def size(self) -> int:
+        return self.value[1]
+
+
+class ByteOrder(Enum):
+    BIG = "big"
+    LITTLE = "little"
+
+
+_COUNTER_SIZES = (0, 1, 2, 4)
+
+
+@dataclass(frozen=True)
+class FrameSpec:
+    """A framed stream, validated on construction (see the module docstring for the layout).
+
+    ``scale`` converts a channel value to ``unit`` (one entry per channel, or one number for
+    all). Unknown fields are rejected by the dataclass constructor.
+    """
+
+    name: str
+    sample_rate_hz: float
+    channel_names: tuple[str, ...]
+    sample_format: SampleFormat
+    byte_order: ByteOrder
+    scale: tuple[float, ...] | float
+    unit: str
+    sync: bytes
+    samples_per_frame: int = 1
+    counter_bytes: int = 0
+    trigger: bool = False
+    checksum: Checksum = Checksum.NONE
+    _scales: tuple[float, ...] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ArgumentRangeError("name", self.name, "a non-empty string")
+        rate = self.sample_rate_hz
+        if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 < rate < math.inf:
+            raise ArgumentRangeError("sample_rate_hz", rate, "a finite number > 0 Hz")
+        names = self.channel_names
+        if (
+            not isinstance(names, tuple)
+            or not names
+            or not all(isinstance(n, str) and n for n in names)
+            or len(set(names)) != len(names)
+        ):
+            raise ArgumentRangeError("channel_names", names, "a tuple of distinct non-empty names")
+        if not isinstance(self.sample_format, SampleFormat):
+            raise ArgumentRangeError("sample_format", self.sample_format, "a SampleFormat")
+        if not isinstance(self.byte_order, ByteOrder):
+            raise ArgumentRangeError("byte_order", self.byte_order, "a ByteOrder")
+        scales = self.scale if isinstance(self.scale, tuple) else (self.scale,) * len(names)
+        if len(scales) != len(names) or not all(
+            isinstance(s, int | float) and not isinstance(s, bool) and math.isfinite(s) and s != 0
+            for s in scales
+        ):
+            raise ArgumentRangeError(
+                "scale", self.scale, f"a finite non-zero number, or {len(names)} of them"
+            )
+        object.__setattr__(self, "_scales", tuple(float(s) for s in scales))
+        if not isinstance(self.unit, str) or not self.unit:
+            raise ArgumentRangeError("unit", self.unit, "a non-empty unit string, e.g. 'uV'")
+        if not isinstance(self.sync, bytes) or not self.sync:
+            raise ArgumentRangeError("sync", self.sync, "one or more header bytes")
+        if isinstance(self.samples_per_frame, bool) or not isinstance(self.samples_per_frame, int):
+            raise ArgumentRangeError("samples_per_frame", self.samples_per_frame, "an integer ≥ 1")
+        if self.samples_per_frame < 1:
+            raise ArgumentRangeError("samples_per_frame", self.samples_per_frame, "an integer ≥ 1")
+        if self.counter_bytes not in _COUNTER_SIZES or isinstance(self.counter_bytes, bool):
+            raise ArgumentRangeError("counter_bytes", self.counter_bytes, "0, 1, 2 or 4")
+        if not isinstance(self.trigger, bool):
+            raise ArgumentRangeError("trigger", self.trigger, "True or False")
+        if not isinstance(self.checksum, Checksum):
+            raise ArgumentRangeError("checksum", self.checksum, "a Checksum")
+
+    @property
+    def scales(self) -> tuple[float, ...]:
+        """Per-channel scale, physical unit per count."""
+        return self._scales
+
+    @property
+    def sample_block_bytes(self) -> int:
+        return len(self.channel_names) * self.sample_format.size + int(self.trigger)
+
+    @property
+    def frame_bytes(self) -> int:
+        return (
+            len(self.sync)
+            + self.counter_bytes
+            + self.samples_per_frame * self.sample_block_bytes
+            + self.checksum.size
+        )
+
+    @property
+    def bytes_per_second(self) -> float:
+        return self.frame_bytes * self.sample_rate_hz / self.samples_per_frame
+
+    @property
+    def min_baud_8n1(self) -> float:
+        """Lowest 8N1 baud rate that carries the stream (choose a standard rate ≥ 1.25× this)."""
+        return self.bytes_per_second * BITS_PER_BYTE_8N1
+
+
+#: Placeholder EMG amplifier: 2 channels at 4 kHz, 24-bit big-endian, stimulus-trigger byte,
+#: 8 samples (2 ms) per 60-byte frame = 30 kB/s ≈ 300 kbaud, so 460 800 baud has 35 % margin
+#: (notes §3.1). Scale 4.5 V / 24 / (2²³ − 1) = 0.02235 µV per count is the Cyton ADS1299 formula
+#: at gain 24 (Cyton-Doc), to be replaced by the PhysioSense data sheet once known.
+EMG_INT24_2CH_4KHZ = FrameSpec(
+    name="generic-emg-int24-2ch-4k",
+    sample_rate_hz=4000.0,
+    channel_names=("emg_anterior_deltoid", "emg_posterior_deltoid"),
+    sample_format=SampleFormat.INT24,
+    byte_order=ByteOrder.BIG,
+    scale=4.5e6 / 24 / (2**23 - 1),
+    unit="uV",
+    sync=b"\xa5\x5a",
+    samples_per_frame=8,
+    counter_bytes=1,
+    trigger=True,
+    checksum=Checksum.CRC8,
+)
+
+#: Placeholder absolute angle encoder for the exoskeleton's horizontal shoulder joint: 200 Hz,
+#: int16 little-endian over one turn (2π / 2¹⁶ rad per count, ±π), 16-bit counter, CRC-16.
+ANGLE_ENCODER_INT16_200HZ = FrameSpec(
+    name="generic-angle-encoder-int16-200hz",
+    sample_rate_hz=200.0,
+    channel_names=("shoulder_horizontal_angle",),
+    sample_format=SampleFormat.INT16,
+    byte_order=ByteOrder.LITTLE,
+    scale=2 * math.pi / 2**16,
+    unit="rad",
+    sync=b"\xaa\x55",
+    counter_bytes=2,
+    checksum=Checksum.CRC16,
+)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One decoded frame: ``samples[i][ch]`` in the spec's unit, per-sample ``triggers``.
+
+    ``dropped_frames`` counts the frames missing before this one according to the counter
+    (0 for the first frame or without a counter).
+    """
+
+    counter: int | None
+    samples: tuple[tuple[float, ...], ...]
+    triggers: tuple[int, ...] | None
+    dropped_frames: int
+
+
+@dataclass(frozen=True)
+class FrameDecodeError:
+    """Bytes the decoder discarded, and why. Returned by :class:`FrameDecoder`, never raised."""
+
+    reason: str
+    data: bytes
+
+
+def _value_limits(sample_format: SampleFormat) -> tuple[int, int]:
+    bits = 8 * sample_format.size
+    return -(1 << (bits - 1)), (1 << (bits - 1)) - 1
+
+
+def encode_frame(
+    spec: FrameSpec,
+    samples: Sequence[Sequence[float]],
+    *,
+    counter: int = 0,
+    triggers: Sequence[int] | None = None,
+) -> bytes:
+    """Encode ``samples_per_frame`` samples given in physical units (for emulators and tests).
+
+    Integer formats round to the nearest count; a value beyond the format's range raises
+    :class:`ArgumentRangeError` (the emulated device would clip, which would hide a test bug).
+    """
+    n_channels = len(spec.channel_names)
+    if len(samples) != spec.samples_per_frame or any(len(s) != n_channels for s in samples):
+        raise ArgumentRangeError(
+            "samples",
+            samples,
+            f"{spec.samples_per_frame} samples of {n_channels} channel values each",
+        )
+    if spec.trigger != (triggers is not None) or (
+        triggers is not None and len(triggers) != spec.samples_per_frame
+    ):
+        raise ArgumentRangeError(
+            "triggers", triggers, f"{spec.samples_per_frame} values if the spec has a trigger"
+        )
+    counter_max = (1 << (8 * spec.counter_bytes)) - 1
+    if isinstance(counter, bool) or not isinstance(counter, int) or not 0 <= counter <= counter_max:
+        raise ArgumentRangeError("counter", counter, f"an integer 0…{counter_max}")
+    body = bytearray(counter.to_bytes(spec.counter_bytes, "big"))
+    low, high = _value_limits(spec.sample_format)
+    order = spec.byte_order.value
+    for index, sample in enumerate(samples):
+        for channel, (value, scale) in enumerate(zip(sample, spec.scales, strict=True)):
+            raw = value / scale
+            if not math.isfinite(raw):
+                raise ArgumentRangeError(f"samples[{index}][{channel}]", value, "a finite number")
+            if spec.sample_format is SampleFormat.FLOAT32:
+                body += struct.pack("<f" if order == "little" else ">f", raw)
+                continue
+            count = round(raw)
+            if not low <= count <= high:
+                raise ArgumentRangeError(
+                    f"samples[{index}][{channel}]",
+                    value,
+                    f"{low * scale:.6g}…{high * scale:.6g} {spec.unit}",
+                )
+            body += count.to_bytes(spec.sample_format.size, order, signed=True)
+        if triggers is not None:
+            trigger = triggers[index]
+            if isinstance(trigger, bool) or not isinstance(trigger, int) or not 0 <= trigger <= 255:
+                raise ArgumentRangeError(f"triggers[{index}]", trigger, "an integer 0…255")
+            body.append(trigger)
+    return spec.sync + bytes(body) + spec.checksum.compute(bytes(body))
+
+
+class FrameDecoder:
+    """Incremental decoder: ``feed(bytes) -> list[Frame | FrameDecodeError]``, never raises.
+
+    Searches for the sync header, takes ``frame_bytes`` bytes and checks the checksum. On a
+    mismatch it abandons only the header's first byte and searches again from the next byte, so
+    a real frame overlapping a false sync match is not lost. Discarded bytes are reported as one
+    record when the next candidate header is found (or by :meth:`flush`), which makes the output
+    independent of how the stream is split into chunks.
+    """
+
+    def __init__(self, spec: FrameSpec) -> None:
+        self.spec = spec
+        self._buffer = bytearray()
+        self._discarded = bytearray()
+        self._reason = ""
+        self._last_counter: int | None = None
+        self._sample_offsets = [
+            len(spec.sync) + spec.counter_bytes + i * spec.sample_block_bytes
+            for i in range(spec.samples_per_frame)
+        ]
+        if spec.sample_format is SampleFormat.FLOAT32:
+            order = "<" if spec.byte_order is ByteOrder.LITTLE else ">"
+            self._float = struct.Struct(f"{order}{len(spec.channel_names)}f")
+
+    def feed(self, data: bytes) -> list[Frame | FrameDecodeError]:
+        """Add received bytes; return every frame and error record completed by them."""
+        self._buffer += data
+        out: list[Frame | FrameDecodeError] = []
+        sync, size = self.spec.sync, self.spec.frame_bytes
+        while self._buffer:
+            start = self._buffer.find(sync)
+            if start != 0:
+                # Keep a possible partial header at the end of the buffer.
+                end = start if start > 0 else max(0, len(self._buffer) - len(sync) + 1)
+                self._discard(end, "bytes outside a frame (no sync header)", out)
+                if start < 0:
+                    break
+                continue
+            self._emit_discarded(out)
+            if len(self._buffer) < size:
+                break
+            frame = bytes(self._buffer[:size])
+            reason = self._check(frame)
+            if reason:
+                self._discard(1, reason, out)
+                continue
+            out.append(self._parse(frame))
+            del self._buffer[:size]
+        return out
+
+    def flush(self) -> list[FrameDecodeError]:
+        """End of stream: report whatever is still buffered as discarded."""
+        out: list[Frame | FrameDecodeError] = []
+        self._discard(len(self._buffer), "incomplete frame at end of stream", out)
+        self._emit_discarded(out)
+        return [record for record in out if isinstance(record, FrameDecodeError)]
+
+    def _check(self, frame: bytes) -> str:
+        """Reason why a complete candidate frame is invalid, or "" if it is valid."""
+        checksum = self.spec.checksum
+        if not checksum.size:
+            return ""
+        body = frame[len(self.spec.sync) : -checksum.size]
+        return "" if checksum.compute(body) == frame[-checksum.size :] else "checksum mismatch"
+
+    def _parse(self, frame: bytes) -> Frame:
+        spec = self.spec
+        counter = None
+        dropped = 0
+        if spec.counter_bytes:
+            start = len(spec.sync)
+            counter = int.from_bytes(frame[start : start + spec.counter_bytes], "big")
+            if self._last_counter is not None:
+                dropped = (counter - self._last_counter - 1) % (1 << (8 * spec.counter_bytes))
+            self._last_counter = counter
+        width, order = spec.sample_format.size, spec.byte_order.value
+        n_channels = len(spec.channel_names)
+        samples = []
+        triggers = []
+        for offset in self._sample_offsets:
+            if spec.sample_format is SampleFormat.FLOAT32:
+                raw: Sequence[float] = self._float.unpack_from(frame, offset)
+            else:
+                raw = [
+                    int.from_bytes(frame[o : o + width], order, signed=True)
+                    for o in range(offset, offset + n_channels * width, width)
+                ]
+            samples.append(tuple(r * s for r, s in zip(raw, spec.scales, strict=True)))
+            if spec.trigger:
+                triggers.append(frame[offset + n_channels * width])
+        return Frame(counter, tuple(samples), tuple(triggers) if spec.trigger else None, dropped)
+
+    def _discard(self, count: int, reason: str, out: list[Frame | FrameDecodeError]) -> None:
+        data = bytes(self._buffer[:count])
+        del self._buffer[:count]
+        while data:
+            if not self._discarded:
+                self._reason = reason
+            room = MAX_DISCARD_RECORD_BYTES - len(self._discarded)
+            self._discarded += data[:room]
+            data = data[room:]
+            if len(self._discarded) >= MAX_DISCARD_RECORD_BYTES:
+                self._emit_discarded(out)
+
+    def _emit_discarded(self, out: list[Frame | FrameDecodeError]) -> None:
+        if self._discarded:
+            out.append(FrameDecodeError(self._reason, bytes(self._discarded)))
+            self._discarded.clear()
