@@ -1,0 +1,187 @@
+"""The small interfaces every device of the station implements (DESIGN.md §2-§3, §6).
+
+Real drivers (ScienceMode 1/2 over serial, the EMG amplifier, the Razor IMU, the exoskeleton's
+angle sensors), the byte-level emulators behind them, and the simulated subject all implement
+these same protocols, chosen by configuration (STYLE.md: BrainFlow/MNE-LSL pattern). The
+runtime sees nothing else.
+
+Rules that hold for every implementation:
+
+* nothing ever hangs: every call that waits takes a timeout and raises :class:`DeviceTimeout`
+  when it runs out;
+* a device reports its :class:`DeviceState`; a fault is latched in ``FAULTED`` until ``close``;
+* a stimulator used as a context manager stops stimulation on every exit path
+  (DESIGN.md §6.5: ScienceMode 1 has no link watchdog).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from enum import IntEnum, StrEnum
+from types import TracebackType
+from typing import Protocol, Self, runtime_checkable
+
+import numpy as np
+
+
+class DeviceState(StrEnum):
+    """Lifecycle of a device connection, as shown to the therapist."""
+
+    ABSENT = "absent"
+    """No port, or nothing answers on it."""
+    WRONG_DEVICE = "wrong_device"
+    """Something answers, but not the expected device or protocol."""
+    CONNECTING = "connecting"
+    READY = "ready"
+    """Connected and initialised; not stimulating (or not streaming)."""
+    STIMULATING = "stimulating"
+    """A stimulator with an active channel list (sensors: streaming)."""
+    STALLED = "stalled"
+    """Connected, but data or acknowledgements stopped arriving in time."""
+    FAULTED = "faulted"
+    """A latched fault: stimulation is off; ``close`` and reconnect to recover."""
+
+
+class DeviceError(Exception):
+    """Base class of device failures; the message tells the user what to check."""
+
+
+class DeviceAbsent(DeviceError):
+    """The port cannot be opened, or nothing answers on it."""
+
+
+class WrongDevice(DeviceError):
+    """The device on the port is not the one configured."""
+
+
+class DeviceTimeout(DeviceError):
+    """A reply, acknowledgement or sample did not arrive within its deadline."""
+
+
+class DeviceFault(DeviceError):
+    """The device reported an error (e.g. electrode error, emergency switch) or the link broke."""
+
+
+class PulseMode(IntEnum):
+    """Pulses per stimulation period on one channel (ScienceMode channel-list mode)."""
+
+    SINGLE = 0
+    DOUBLET = 1
+    TRIPLET = 2
+
+
+@dataclass(frozen=True, slots=True)
+class PulseCommand:
+    """One channel's pulses for the next period, after the stimulation guard."""
+
+    pulse_width_us: float
+    current_mA: float
+    mode: PulseMode = PulseMode.SINGLE
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceEvent:
+    """Something a device reported asynchronously (e.g. a ScienceMode 2 StimulationError)."""
+
+    t_s: float
+    kind: str
+    message: str
+
+
+class Stimulator(Protocol):
+    """A current-controlled multi-channel stimulator (RehaStim 1/2 or a stand-in).
+
+    Channels are numbered from 1. ``init`` sets up channel-list mode with the period nearest
+    ``period_s`` the device supports (returned); ``update`` sets every listed channel's next
+    pulses; ``stop`` ends stimulation; ``emergency_stop`` bypasses anything queued.
+    """
+
+    @property
+    def state(self) -> DeviceState: ...
+
+    def connect(self, timeout_s: float) -> None: ...
+
+    def init(self, channels: Sequence[int], period_s: float, timeout_s: float) -> float: ...
+
+    def update(self, pulses: Mapping[int, PulseCommand], timeout_s: float) -> None: ...
+
+    def single_pulse(
+        self, channel: int, pulse_width_us: float, current_mA: float, timeout_s: float
+    ) -> None: ...
+
+    def stop(self, timeout_s: float) -> None: ...
+
+    def emergency_stop(self) -> None: ...
+
+    def events(self) -> list[DeviceEvent]:
+        """Drain the events reported since the last call."""
+        ...
+
+    def close(self) -> None: ...
+
+    def __enter__(self) -> Self: ...
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None: ...
+
+
+@dataclass(frozen=True, slots=True)
+class EmgFrames:
+    """The stimulus-locked eEMG of one stimulation period: one frame per muscle channel.
+
+    ``frames[i]`` is None when channel i delivered no valid frame (gap, dead channel).
+    """
+
+    t_s: float
+    frames: tuple[np.ndarray | None, ...]
+    dropped_samples: int = 0
+
+
+@runtime_checkable
+class EmgAmplifier(Protocol):
+    """An EMG amplifier delivering stimulus-aligned frames (from a trigger channel)."""
+
+    @property
+    def state(self) -> DeviceState: ...
+
+    @property
+    def sample_rate_hz(self) -> float: ...
+
+    def start(self, timeout_s: float) -> None: ...
+
+    def read_frames(self, timeout_s: float) -> EmgFrames:
+        """The frames of the latest stimulus; raises DeviceTimeout when none arrives in time."""
+        ...
+
+    def stop(self) -> None: ...
+
+
+@dataclass(frozen=True, slots=True)
+class AngleSample:
+    """Joint angle and its rate at a time stamp (host monotonic seconds or virtual time)."""
+
+    t_s: float
+    theta_rad: float
+    theta_dot_rad_s: float
+    valid: bool = True
+
+
+@runtime_checkable
+class AngleSource(Protocol):
+    """The joint angle theta and its rate (exoskeleton sensors fused with the IMU, or stand-ins)."""
+
+    @property
+    def state(self) -> DeviceState: ...
+
+    def start(self, timeout_s: float) -> None: ...
+
+    def read(self, timeout_s: float) -> AngleSample:
+        """The latest sample; raises DeviceTimeout when none arrives in time."""
+        ...
+
+    def stop(self) -> None: ...
