@@ -134,12 +134,15 @@ class Stimulator(Protocol):
 class EmgFrames:
     """The stimulus-locked eEMG of one stimulation period: one frame per muscle channel.
 
-    ``frames[i]`` is None when channel i delivered no valid frame (gap, dead channel).
+    ``frames[i]`` is None when channel i delivered no valid frame (gap, dead channel). A
+    feature-level stand-in (the simulated subject's cheap mode) delivers the recruitment
+    estimates themselves in ``lambda_features`` instead (None = invalid).
     """
 
     t_s: float
     frames: tuple[np.ndarray | None, ...]
     dropped_samples: int = 0
+    lambda_features: tuple[float | None, ...] | None = None
 
 
 @runtime_checkable
