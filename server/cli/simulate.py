@@ -25,6 +25,7 @@ from control_core.studies import (
     run_angle_study,
     run_torque_study,
 )
+from devices.simulated import list_presets
 from server.figures import angle_study_figure, torque_study_figure
 from server.study_inputs import ColumnRule, load_parameter_set, read_reference_csv
 
@@ -71,6 +72,14 @@ def register(commands: argparse._SubParsersAction) -> None:
         "--tcc", type=float, default=0.0, metavar="X", help="desired co-contraction Tcc_d (>= 0)"
     )
     angle.set_defaults(run=run_angle_command)
+
+    presets = studies.add_parser(
+        "presets",
+        help="list the virtual subjects",
+        description="The shipped virtual-subject presets, one per line: name, then what it "
+        "stresses. Use a name (or a TOML/JSON file of the same fields) with --subject.",
+    )
+    presets.set_defaults(run=run_presets_command)
 
     demo = studies.add_parser(
         "demo",
@@ -183,6 +192,14 @@ def _angle_study(
         options=options,
         arm=arm,
     )
+
+
+def run_presets_command(_args: argparse.Namespace) -> int:
+    entries = list_presets()
+    width = max(len(name) for name, _ in entries)
+    for name, description in entries:
+        print(f"{name:<{width}}  {description}")
+    return 0
 
 
 def run_demo_command(args: argparse.Namespace) -> int:

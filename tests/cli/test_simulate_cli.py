@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from control_core.parameters import PRESETS, parameter_set_to_mapping
+from devices.simulated import load_subject_config
 from server.cli import build_parser, main
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -283,3 +284,15 @@ def test_console_script_runs() -> None:
     )
     assert result.returncode == 0
     assert "torque-study" in result.stdout
+
+
+def test_presets_lists_every_shipped_subject(capsys) -> None:
+    assert main(["simulate", "presets"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) >= 5
+    names = [line.split()[0] for line in lines]
+    for required in ("nominal", "strong_fatigue", "threshold_drift", "noisy_emg", "weak_posterior"):
+        assert required in names
+    for line, name in zip(lines, names, strict=True):
+        assert len(line) > len(name) + 10  # a description follows the name
+        assert load_subject_config(name).name == name
