@@ -35,6 +35,7 @@ from __future__ import annotations
 import cmath
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from control_core.parameters import AngleControllerParameters, PlantParameters
 
@@ -105,8 +106,7 @@ def design_angle_controller(
     )
 
 
-@dataclass(frozen=True, slots=True)
-class AngleControlOutput:
+class AngleControlOutput(NamedTuple):
     """One sample of the joint-angle controller."""
 
     Td: float
@@ -130,9 +130,14 @@ class JointAngleController:
         self._Km_J = Km_J
         self.reset(theta0)
 
-    def reset(self, theta0: float = 0.0) -> None:
-        """Steady state at theta0: zero error, and the torque that holds theta0 (G(1) = 1/Km)."""
-        torque = self._Km_J * theta0
+    def reset(self, theta0: float = 0.0, torque0: float | None = None) -> None:
+        """Steady state at theta0 with zero error.
+
+        The stored output is ``torque0`` (the torque being applied, e.g. when torque control
+        hands over to angle control) or, by default, the torque that holds theta0 at rest
+        (G(1) = 1/Km); the integrator then starts from it.
+        """
+        torque = self._Km_J * theta0 if torque0 is None else torque0
         self._ref = [theta0, theta0]  # theta_ref(k-1), theta_ref(k-2)
         self._w = [theta0, theta0]
         self._nom = [theta0, theta0]

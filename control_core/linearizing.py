@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import NamedTuple
 
 from control_core.errors import ParameterError
 from control_core.muscle import MusclePath, muscle_pair
@@ -83,8 +84,7 @@ class LinearizerOptions:
         object.__setattr__(self, "torque_estimate", TorqueEstimate(self.torque_estimate))
 
 
-@dataclass(frozen=True, slots=True)
-class LinearizerOutput:
+class LinearizerOutput(NamedTuple):
     """What the linearizer decided at sample k, and why.
 
     Attributes:
@@ -135,12 +135,22 @@ class LinearizingController:
         self.muscle1, self.muscle2 = muscle_pair(params)
         self._Td_history = [0.0, 0.0]  # Td(k-2), Td(k-1)
 
-    def reset(self) -> None:
-        """Back to rest: no recruitment, no activation, no past demand."""
-        for muscle in (self.muscle1, self.muscle2):
-            muscle.lam = 0.0
-            muscle.sigma = 0.0
-        self._Td_history = [0.0, 0.0]
+    def reset(
+        self,
+        lam: tuple[float, float] = (0.0, 0.0),
+        sigma: tuple[float, float] = (0.0, 0.0),
+        torque: float = 0.0,
+    ) -> None:
+        """Restart the internal model from a known state (default: rest).
+
+        ``torque`` is the accelerating torque the muscles make now; it stands in for the past
+        demands Td(k-2), Td(k-1) that ``TorqueEstimate.DEMAND`` predicts with, so a closed
+        loop can start from a running muscle state without a bump.
+        """
+        for muscle, lam_i, sigma_i in zip((self.muscle1, self.muscle2), lam, sigma, strict=True):
+            muscle.lam = lam_i
+            muscle.sigma = sigma_i
+        self._Td_history = [torque, torque]
 
     def _torque_now(self, theta: float) -> float:
         """T(k) for eq. (22)."""

@@ -995,7 +995,7 @@ class ControlPipeline:
                 self._blend_n = 0
                 self._slew_limiting = True
                 if phase is PipelinePhase.ANGLE_CONTROL:
-                    self._angle.reset(theta)
+                    self._angle.reset(theta, torque0=self._last_Td)
             else:
                 self._loop_active = False
             return
@@ -1008,18 +1008,17 @@ class ControlPipeline:
     ) -> None:
         """Bumpless start of the closed loop from the measured state (module docstring)."""
         lin = self._linearizer
-        lin.reset()
-        for i, path in enumerate((lin.muscle1, lin.muscle2)):
-            x = lam[i] if lam_valid[i] else self._last_lambda[i]
-            x = max(x, 0.0)
-            path.lam = x
-            path.sigma = x
+        x1, x2 = (max(lam[i] if lam_valid[i] else self._last_lambda[i], 0.0) for i in (0, 1))
+        # The muscles have been at about this recruitment for a while: sigma = lambda.
+        lin.reset(lam=(x1, x2), sigma=(x1, x2))
+        for i in (0, 1):
             self._controllers[i].reset(self._v[i])
         T1 = lin.muscle1.torque(theta)
         T2 = lin.muscle2.torque(theta)
+        lin.reset(lam=(x1, x2), sigma=(x1, x2), torque=T1 + T2)
         self._Td_start = T1 + T2
         self._Tcc_start = max(min(T1, -T2), 0.0)
-        self._angle.reset(theta)
+        self._angle.reset(theta, torque0=T1 + T2)
         self._achieved = None
         self._blend_n = 0
         self._slew_limiting = True
