@@ -36,7 +36,7 @@ from enum import StrEnum
 from typing import NamedTuple
 
 from control_core.errors import ParameterError
-from control_core.muscle import MusclePath, muscle_pair
+from control_core.muscle import TwoStepTorque, muscle_pair
 from control_core.parameters import PlantParameters
 from control_core.prediction import predict_angle_two_steps
 from control_core.torque_transforms import muscle_torques
@@ -187,14 +187,14 @@ class LinearizingController:
         r_max: float,
         theta_pred: float,
     ) -> LinearizerOutput:
-        m1, m2 = self.muscle1, self.muscle2
+        m1 = self.muscle1.two_step(f1)
+        m2 = self.muscle2.two_step(f2)
         # Reachable torque intervals: T_1 increases with r_1 (f1 > 0), T_2 decreases (f2 < 0).
-        T1_min = m1.minimum_torque(f1)
-        T2_min = m2.minimum_torque(f2)
-        T1_max = m1.two_step_torque(r_max, f1) if math.isfinite(r_max) else math.inf
-        T2_max = m2.two_step_torque(r_max, f2) if math.isfinite(r_max) else -math.inf
-        raw1 = m1.inverse_two_step_torque(T1d, f1)
-        raw2 = m2.inverse_two_step_torque(T2d, f2)
+        T1_min, T2_min = m1.minimum, m2.minimum
+        T1_max = m1.torque(r_max) if math.isfinite(r_max) else math.inf
+        T2_max = m2.torque(r_max) if math.isfinite(r_max) else -math.inf
+        raw1 = m1.inverse(T1d)
+        raw2 = m2.inverse(T2d)
         case = _classify(raw1, raw2, Td, T1_min + T2_min)
 
         if self.options.extension:
@@ -202,14 +202,14 @@ class LinearizingController:
             d1, d2, lower_only, _ = _project_on_torque_line(
                 Td, T1d, (T1_min, math.inf), (-math.inf, T2_min)
             )
-            r1_demand = _r_from_bounds(m1, d1, f1, lower_only[0], False, math.inf)
-            r2_demand = _r_from_bounds(m2, d2, f2, lower_only[2], False, math.inf)
+            r1_demand = _r_from_bounds(m1, d1, lower_only[0], False, math.inf)
+            r2_demand = _r_from_bounds(m2, d2, lower_only[2], False, math.inf)
             # ... and the same projection within [0, r_max] what is applied.
             u1, u2, bounds, feasible = _project_on_torque_line(
                 Td, T1d, (T1_min, T1_max), (T2_max, T2_min)
             )
-            r1 = _r_from_bounds(m1, u1, f1, bounds[0], bounds[1], r_max)
-            r2 = _r_from_bounds(m2, u2, f2, bounds[2], bounds[3], r_max)
+            r1 = _r_from_bounds(m1, u1, bounds[0], bounds[1], r_max)
+            r2 = _r_from_bounds(m2, u2, bounds[2], bounds[3], r_max)
             lower1, upper1, lower2, upper2 = bounds
         else:
             r1_demand, r2_demand = raw1, raw2
@@ -217,8 +217,8 @@ class LinearizingController:
             r2 = min(max(raw2, 0.0), r_max)
             lower1, upper1 = raw1 < 0.0, raw1 > r_max
             lower2, upper2 = raw2 < 0.0, raw2 > r_max
-            u1 = m1.two_step_torque(r1, f1)
-            u2 = m2.two_step_torque(r2, f2)
+            u1 = m1.torque(r1)
+            u2 = m2.torque(r2)
             feasible = abs(u1 + u2 - Td) <= _REACHED_RTOL * max(1.0, abs(Td))
 
         return LinearizerOutput(
@@ -241,8 +241,8 @@ class LinearizingController:
 
     def _out_of_range(self, Td: float, theta_pred: float, f1: float, f2: float) -> LinearizerOutput:
         """No valid inversion: command zero recruitment and say so (the supervisor faults)."""
-        T1 = self.muscle1.minimum_torque(f1)
-        T2 = self.muscle2.minimum_torque(f2)
+        T1 = self.muscle1.two_step(f1).minimum
+        T2 = self.muscle2.two_step(f2).minimum
         return LinearizerOutput(
             r1=0.0,
             r2=0.0,
@@ -309,11 +309,11 @@ def _project_on_torque_line(
 
 
 def _r_from_bounds(
-    muscle: MusclePath, u: float, f: float, at_lower: bool, at_upper: bool, r_max: float
+    muscle: TwoStepTorque, u: float, at_lower: bool, at_upper: bool, r_max: float
 ) -> float:
     """r_i = R_i(u_i), exact at a binding bound so that rounding never leaves [0, r_max]."""
     if at_lower:
         return 0.0
     if at_upper:
         return r_max
-    return min(max(muscle.inverse_two_step_torque(u, f), 0.0), r_max)
+    return min(max(muscle.inverse(u), 0.0), r_max)

@@ -13,7 +13,30 @@ linearizer's internal model; only who feeds it differs.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 from control_core.parameters import PlantParameters
+
+
+class TwoStepTorque(NamedTuple):
+    """T_i(k+2) = minimum + slope r_i(k): eq. (10), with its inverse R_i, eq. (11).
+
+    Built with the predicted f-hat_i(k+2) (eq. 23), as the text of Sec. IV says; the printed
+    eq. (11) shows f_i(k), a typo. ``slope`` has the sign of f: positive for the adductor,
+    negative for the abductor, never zero inside ]theta_max2, theta_max1[.
+    """
+
+    minimum: float
+    """T_i,min = T_i(0): the torque the path still makes at zero recruitment (Sec. IV-A)."""
+    slope: float
+
+    def torque(self, r: float) -> float:
+        """T_i(r), eq. (10)."""
+        return self.minimum + self.slope * r
+
+    def inverse(self, u: float) -> float:
+        """R_i(u), eq. (11): the r_i(k) for which T_i(k+2) = u."""
+        return (u - self.minimum) / self.slope
 
 
 class MusclePath:
@@ -56,28 +79,14 @@ class MusclePath:
         """sigma_i(k+1) = a sigma_i(k) + (1 - a) lambda_i(k), eq. (8); known one sample ahead."""
         return self.a * self.sigma + (1.0 - self.a) * self.lam
 
-    def _free_response(self) -> float:
-        """a sigma_i(k+1) + (1 - a) b_i lambda_i(k): sigma_i(k+2) for r_i(k) = 0."""
-        return self.a * self.next_sigma() + (1.0 - self.a) * self.b * self.lam
+    def two_step(self, f_predicted: float) -> TwoStepTorque:
+        """The two-step torque function of eq. (10) at this sample, for f-hat_i(k+2).
 
-    def two_step_torque(self, r: float, f_predicted: float) -> float:
-        """The two-step torque function of eq. (10): T_i(k+2) as a function of r_i(k).
-
-        ``f_predicted`` is the estimate f-hat_i(k+2) of eq. (23).
+        T_i(k+2) = f-hat_i(k+2) [a sigma_i(k+1) + (1 - a)(b_i lambda_i(k) + (1 - b_i) r_i(k))]
+        is affine in r_i(k); its offset is T_i,min of Sec. IV-A.
         """
-        return f_predicted * (self._free_response() + self._gain * r)
-
-    def inverse_two_step_torque(self, u: float, f_predicted: float) -> float:
-        """R_i(u), eq. (11): the r_i(k) for which eq. (10) gives T_i(k+2) = u.
-
-        Uses the predicted f-hat_i(k+2), as the text of Sec. IV says (the printed eq. (11)
-        shows f_i(k), a typo). ``f_predicted`` must be non-zero.
-        """
-        return (u / f_predicted - self._free_response()) / self._gain
-
-    def minimum_torque(self, f_predicted: float) -> float:
-        """T_i,min = T_i(0) (Sec. IV-A): the torque the path still makes at zero recruitment."""
-        return f_predicted * self._free_response()
+        free = self.a * self.next_sigma() + (1.0 - self.a) * self.b * self.lam
+        return TwoStepTorque(f_predicted * free, f_predicted * self._gain)
 
     def step(self, r: float) -> None:
         """Advance one sample with the applied recruitment reference r_i(k), eqs. (7)-(8)."""

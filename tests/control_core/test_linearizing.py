@@ -154,16 +154,27 @@ def test_cases_follow_the_paper_formulas(
         + 2 * Ta * theta_dot
         + Ta**2 * (-PLANT_A.Rm_J * theta_dot - PLANT_A.Km_J * theta + torque_now)
     )
+    # Eqs. (10)-(11) written out, independently of control_core.muscle.
     f1, f2 = m1.torque_factor(theta_pred), m2.torque_factor(theta_pred)
+    a = PLANT_A.a
+
+    def inverse(u: float, f: float, lam: float, sigma: float, b: float) -> float:
+        return ((u / f - a * (a * sigma + (1 - a) * lam)) / (1 - a) - b * lam) / (1 - b)
+
+    def minimum(f: float, lam: float, sigma: float, b: float) -> float:
+        return f * (a * (a * sigma + (1 - a) * lam) + (1 - a) * b * lam)
+
     T1d, T2d = muscle_torques(Td, Tcc_d)
-    R1, R2 = m1.inverse_two_step_torque(T1d, f1), m2.inverse_two_step_torque(T2d, f2)
-    T1_min, T2_min = m1.minimum_torque(f1), m2.minimum_torque(f2)
+    R1 = inverse(T1d, f1, lam1, sigma1, PLANT_A.b1)
+    R2 = inverse(T2d, f2, lam2, sigma2, PLANT_A.b2)
+    T1_min = minimum(f1, lam1, sigma1, PLANT_A.b1)
+    T2_min = minimum(f2, lam2, sigma2, PLANT_A.b2)
     if R1 >= 0 and R2 >= 0:
         expected = (R1, R2)
     elif R1 >= 0 or (R2 < 0 and Td > T1_min + T2_min):  # case 1 and case 3.1
-        expected = (m1.inverse_two_step_torque(Td - T2_min, f1), 0.0)
+        expected = (inverse(Td - T2_min, f1, lam1, sigma1, PLANT_A.b1), 0.0)
     else:  # case 2 and case 3.2
-        expected = (0.0, m2.inverse_two_step_torque(Td - T1_min, f2))
+        expected = (0.0, inverse(Td - T1_min, f2, lam2, sigma2, PLANT_A.b2))
 
     out = linearizer.step(Td, Tcc_d, theta, theta_dot)
     assert out.theta_predicted == pytest.approx(theta_pred, abs=1e-14)
