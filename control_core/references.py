@@ -7,10 +7,13 @@ like Fig. 7.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from control_core.errors import ParameterError
 
 # A time stamp within this fraction of Ta of k*Ta counts as sample k ("up to rounding").
 ON_GRID_TOLERANCE = 1e-6
@@ -100,3 +103,105 @@ def to_sample_grid(t: np.ndarray, signals: dict[str, np.ndarray], Ta: float) -> 
     grid = t[0] + np.arange(n) * Ta
     index = np.searchsorted(t, grid + ON_GRID_TOLERANCE * Ta, side="right") - 1
     return Reference(t=grid, signals={k: v[index] for k, v in signals.items()})
+
+
+_SHAPE_FIELDS: dict[str, tuple[set[str], set[str]]] = {
+    # shape: (required fields, optional fields)
+    "constant": ({"value"}, set()),
+    "steps": ({"levels", "step_s"}, set()),
+    "sine": ({"amplitude", "frequency_hz"}, {"offset", "phase_rad", "start_s"}),
+    "ramp": ({"start", "end", "duration_s"}, {"start_s"}),
+    "trapezoid": ({"level", "rise_s", "hold_s", "fall_s"}, {"base", "start_s", "period_s"}),
+    "samples": ({"t", "values"}, set()),
+}
+
+
+def profile(where: str, spec: object, t: np.ndarray) -> np.ndarray:
+    """A reference profile sampled at the times ``t`` (seconds from the phase's start).
+
+    Shapes and fields: ``constant`` (value); ``steps`` (levels, step_s: each level held for
+    step_s, the last one to the end); ``sine`` (amplitude, frequency_hz, offset, phase_rad,
+    start_s: offset before start_s); ``ramp`` (start, end, duration_s, start_s); ``trapezoid``
+    (level, rise_s, hold_s, fall_s, base, start_s, period_s to repeat); ``samples`` (t, values:
+    zero-order hold, t strictly increasing from 0). Errors name ``where.field``.
+    """
+    if not isinstance(spec, dict) or "shape" not in spec:
+        raise ParameterError(where, "a profile is a number or an object with a 'shape'")
+    shape = spec["shape"]
+    if shape not in _SHAPE_FIELDS:
+        raise ParameterError(
+            f"{where}.shape", f"unknown shape {shape!r}; use {', '.join(_SHAPE_FIELDS)}"
+        )
+    required, optional = _SHAPE_FIELDS[shape]
+    for key in spec:
+        if key != "shape" and key not in required | optional:
+            allowed = ", ".join(sorted(required | optional))
+            raise ParameterError(f"{where}.{key}", f"unknown field for {shape}; allowed: {allowed}")
+    for key in sorted(required):
+        if key not in spec:
+            raise ParameterError(f"{where}.{key}", "missing field")
+
+    def number(key: str, default: float | None = None, minimum: float = -math.inf) -> float:
+        value = spec.get(key, default)
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not math.isfinite(value)
+        ):
+            raise ParameterError(f"{where}.{key}", f"must be a finite number, got {value!r}")
+        if value < minimum:
+            raise ParameterError(f"{where}.{key}", f"must be >= {minimum:g}, got {value!r}")
+        return float(value)
+
+    def numbers(key: str) -> np.ndarray:
+        values = spec[key]
+        if not isinstance(values, list) or not values:
+            raise ParameterError(f"{where}.{key}", "must be a non-empty list of numbers")
+        for i, value in enumerate(values):
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int | float)
+                or not math.isfinite(value)
+            ):
+                raise ParameterError(
+                    f"{where}.{key}[{i}]", f"must be a finite number, got {value!r}"
+                )
+        return np.asarray(values, dtype=float)
+
+    if shape == "constant":
+        return np.full(len(t), number("value"))
+    if shape == "steps":
+        levels = numbers("levels")
+        step_s = number("step_s", minimum=1e-9)
+        index = np.minimum((t / step_s + ON_GRID_TOLERANCE).astype(int), len(levels) - 1)
+        return levels[index]
+    if shape == "sine":
+        start_s = number("start_s", 0.0, minimum=0.0)
+        offset = number("offset", 0.0)
+        wave = number("amplitude") * np.sin(
+            2.0 * math.pi * number("frequency_hz", minimum=0.0) * (t - start_s)
+            + number("phase_rad", 0.0)
+        )
+        return np.where(t >= start_s, offset + wave, offset)
+    if shape == "ramp":
+        start_s = number("start_s", 0.0, minimum=0.0)
+        duration = number("duration_s", minimum=1e-9)
+        return _piecewise(t, [(start_s, number("start")), (start_s + duration, number("end"))])
+    if shape == "trapezoid":
+        rise, hold, fall = (number(k, minimum=0.0) for k in ("rise_s", "hold_s", "fall_s"))
+        base, level = number("base", 0.0), number("level")
+        start_s = number("start_s", 0.0, minimum=0.0)
+        width = rise + hold + fall
+        period = number("period_s", math.inf, minimum=width) if "period_s" in spec else math.inf
+        local = t - start_s
+        if math.isfinite(period):
+            local = np.where(local >= 0.0, np.mod(local, period), local)
+        knots = [(0.0, base), (rise, level), (rise + hold, level), (width, base)]
+        return _piecewise(local, knots)
+    times, values = numbers("t"), numbers("values")
+    if len(times) != len(values):
+        raise ParameterError(f"{where}.values", f"needs one value per time ({len(times)})")
+    if times[0] != 0.0 or np.any(np.diff(times) <= 0.0):
+        raise ParameterError(f"{where}.t", "must start at 0 and increase strictly")
+    index = np.searchsorted(times, t + ON_GRID_TOLERANCE, side="right") - 1
+    return values[index]

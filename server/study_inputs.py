@@ -9,14 +9,17 @@ from __future__ import annotations
 import csv
 import json
 import math
+import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from control_core.errors import ParameterError
 from control_core.parameters import PRESETS, ParameterSet, parameter_set_from_mapping
+from devices.simulated import SubjectConfig, list_presets, load_subject_config
 
 
 class InputError(Exception):
@@ -151,3 +154,31 @@ def _parse_number(path: Path, line: int, field: str, cell: str) -> float:
     if not math.isfinite(value):
         raise InputError(path, f"must be finite, got {cell.strip()}", line=line, field=field)
     return value
+
+
+def load_subject(name_or_path: str) -> SubjectConfig:
+    """A virtual-subject preset or a TOML/JSON file merged over the ``nominal`` preset."""
+    try:
+        return load_subject_config(name_or_path)
+    except ParameterError as error:
+        names = ", ".join(name for name, _ in list_presets())
+        if error.field == "preset" and not Path(name_or_path).exists():
+            raise InputError(name_or_path, f"no such preset or file (presets: {names})") from None
+        raise InputError(name_or_path, error.reason, field=error.field) from None
+
+
+def read_protocol(path: Path) -> dict[str, Any]:
+    """A protocol file (JSON or TOML); validated later against the subject's model."""
+    text = _read_text(path)
+    if path.suffix.lower() == ".toml":
+        try:
+            return tomllib.loads(text)
+        except tomllib.TOMLDecodeError as error:
+            raise InputError(path, f"not valid TOML: {error}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise InputError(path, f"not valid JSON: {error.msg}", line=error.lineno) from None
+    if not isinstance(data, dict):
+        raise InputError(path, "a protocol is an object with a 'phases' list", line=1)
+    return data

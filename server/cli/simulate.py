@@ -8,6 +8,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from control_core.errors import ParameterError
 from control_core.linearizing import LinearizerOptions
@@ -18,6 +19,7 @@ from control_core.references import (
     default_torque_reference,
     to_sample_grid,
 )
+from control_core.signals import SAMPLE_PERIOD_S
 from control_core.studies import (
     ANGLE_STUDY_COLUMNS,
     TORQUE_STUDY_COLUMNS,
@@ -27,7 +29,16 @@ from control_core.studies import (
 )
 from devices.simulated import list_presets
 from server.figures import angle_study_figure, torque_study_figure
-from server.study_inputs import ColumnRule, load_parameter_set, read_reference_csv
+from server.session_output import write_session
+from server.simulation import run_session, tracking_rms
+from server.study_inputs import (
+    ColumnRule,
+    InputError,
+    load_parameter_set,
+    load_subject,
+    read_protocol,
+    read_reference_csv,
+)
 
 PRESET_HELP = f"a preset ({', '.join(sorted(PRESETS))}) or a JSON file of named fields"
 
@@ -72,6 +83,38 @@ def register(commands: argparse._SubParsersAction) -> None:
         "--tcc", type=float, default=0.0, metavar="X", help="desired co-contraction Tcc_d (>= 0)"
     )
     angle.set_defaults(run=run_angle_command)
+
+    session = studies.add_parser(
+        "session",
+        help="a closed-loop session on a virtual subject",
+        description="Runs a session on the virtual subject with simulated devices and a "
+        "virtual clock: by default lambda-range calibration and lambda-gain tuning of both "
+        "muscles, then angle control of steps and a slow sine with a co-contraction change. "
+        "Writes DIR/result.csv (one row per tick), DIR/calibration.json and figures.",
+    )
+    session.add_argument(
+        "--subject",
+        default="nominal",
+        metavar="PRESET|FILE",
+        help="a preset (see 'presets') or a TOML/JSON file",
+    )
+    session.add_argument("--protocol", type=Path, metavar="FILE", help="a protocol (JSON or TOML)")
+    session.add_argument(
+        "--duration",
+        type=float,
+        default=90.0,
+        metavar="S",
+        help="simulated seconds at most (default 90)",
+    )
+    session.add_argument(
+        "--eemg",
+        choices=("raw", "feature"),
+        default="raw",
+        help="raw: synthesise and process every eEMG frame; feature: lambda-hat = lambda + noise",
+    )
+    session.add_argument("--seed", type=int, default=1, metavar="N", help="random seed (default 1)")
+    session.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    session.set_defaults(run=run_session_command)
 
     presets = studies.add_parser(
         "presets",
@@ -192,6 +235,41 @@ def _angle_study(
         options=options,
         arm=arm,
     )
+
+
+def run_session_command(args: argparse.Namespace) -> int:
+    subject = load_subject(args.subject)
+    protocol = read_protocol(args.protocol) if args.protocol is not None else None
+    if not (math.isfinite(args.duration) and args.duration > 0.0):
+        raise ParameterError(
+            "--duration", f"must be a positive number of seconds, got {args.duration}"
+        )
+    total = round(args.duration / SAMPLE_PERIOD_S)
+    with tqdm(total=total, unit="tick", desc=f"session on {subject.name}", leave=False) as bar:
+        try:
+            result = run_session(
+                subject,
+                seed=args.seed,
+                eemg_mode=args.eemg,
+                protocol=protocol,
+                duration_s=args.duration,
+                progress=lambda n: bar.update(n - bar.n),
+            )
+        except ParameterError as error:
+            if args.protocol is None:
+                raise
+            raise InputError(args.protocol, error.reason, field=error.field) from None
+    write_session(args.out, result)
+    rms = tracking_rms(result)
+    print(f"wrote {args.out / 'result.csv'}, calibration.json and figures in {args.out}")
+    print(
+        f"{len(result.phases)} ticks ({len(result.phases) * SAMPLE_PERIOD_S:.1f} s simulated); "
+        f"RMS(theta - theta_nom) in angle control = {rms:.4f} rad"
+    )
+    if result.failure:
+        print(f"the protocol stopped early: {result.failure}")
+        return 1
+    return 0
 
 
 def run_presets_command(_args: argparse.Namespace) -> int:

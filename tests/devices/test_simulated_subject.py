@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -352,8 +353,12 @@ def test_frozen_angle_sensor_repeats_its_last_reading() -> None:
     assert subject.step(pulses).theta_rad != last.theta_rad
 
 
-def test_fault_drill_preset_schedules_the_faults() -> None:
-    subject = VirtualSubject(load_subject_config("fault_drill"), seed=1)
+FAULT_DRILL = Path(__file__).parents[1] / "data" / "subjects" / "fault_drill.toml"
+
+
+def test_fault_drill_file_schedules_the_faults() -> None:
+    """A subject file (merged over nominal) can schedule every fault knob."""
+    subject = VirtualSubject(load_subject_config(FAULT_DRILL), seed=1)
     first: dict[str, float] = {}
     for k in range(ticks_for(42.0)):
         m = subject.step(varying_pulses(k))

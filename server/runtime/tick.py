@@ -1,0 +1,91 @@
+"""One tick of the station: measurement -> pipeline -> guard -> stimulator -> record.
+
+STYLE.md: "one tick is one path". The same :class:`StationTick` serves every executor: the
+real-time runtime (wall clock), the headless runtime and the offline simulation (virtual
+clock, as fast as possible). It touches only the device interfaces, the pure pipeline and the
+stimulation guard; the record it returns is a flat mapping of floats with the fixed schema
+:data:`TICK_FIELDS` (the pipeline's signals, then what the guard let through).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from control_core.pipeline import RECORD_FIELDS, ControlPipeline, Setpoints
+from control_core.signals import Measurement
+from devices.interfaces import AngleSource, EmgAmplifier, PulseCommand, Stimulator
+from server.safety.guard import StimulationGuard
+
+GUARD_FIELDS = (
+    "stim_current_mA1",
+    "stim_current_mA2",
+    "stim_pulse_width_us1",
+    "stim_pulse_width_us2",
+    "guard_limited1",
+    "guard_limited2",
+)
+"""What reached the stimulator per muscle, and whether a limit changed the request."""
+
+TICK_FIELDS = RECORD_FIELDS + GUARD_FIELDS
+
+DEVICE_TIMEOUT_S = 0.030
+"""How long a tick waits for a sensor: inside the 36 ms period, so a silent device faults the
+tick instead of stretching it."""
+
+
+@dataclass(frozen=True, slots=True)
+class StationDevices:
+    """The devices of one station and which stimulator channel drives which muscle."""
+
+    stimulator: Stimulator
+    emg: EmgAmplifier
+    angle: AngleSource
+    channels: tuple[int, int] = (1, 2)
+    """Stimulator channel of muscle 1 (anterior) and of muscle 2 (posterior deltoid)."""
+
+
+class StationTick:
+    """Runs ticks of a pipeline on a set of devices behind the stimulation guard."""
+
+    def __init__(
+        self, devices: StationDevices, pipeline: ControlPipeline, guard: StimulationGuard
+    ) -> None:
+        self.devices = devices
+        self.pipeline = pipeline
+        self.guard = guard
+
+    def measure(self) -> Measurement:
+        """Read the sensors of this tick into the pipeline's Measurement."""
+        frames = self.devices.emg.read_frames(DEVICE_TIMEOUT_S)
+        angle = self.devices.angle.read(DEVICE_TIMEOUT_S)
+        first, second = (*frames.frames, None, None)[:2]
+        features = frames.lambda_features
+        return Measurement(
+            t_s=angle.t_s,
+            theta_rad=angle.theta_rad,
+            theta_dot_rad_s=angle.theta_dot_rad_s,
+            emg_frames=(first, second),
+            angle_valid=angle.valid,
+            lambda_features=None if features is None else (features[0], features[1]),
+        )
+
+    def step(self, setpoints: Setpoints) -> dict[str, float]:
+        """One tick; returns its record (keys :data:`TICK_FIELDS`)."""
+        result = self.pipeline.step(self.measure(), setpoints)
+        channel1, channel2 = self.devices.channels
+        requested = {
+            channel: PulseCommand(pulse.pulse_width_us, pulse.current_mA)
+            for channel, pulse in zip((channel1, channel2), result.commands.pulses, strict=True)
+        }
+        guarded = self.guard.apply(requested)
+        self.devices.stimulator.update(guarded.pulses, DEVICE_TIMEOUT_S)
+        limited = {channel for channel, _ in guarded.limited}
+        sent1, sent2 = guarded.pulses[channel1], guarded.pulses[channel2]
+        record = result.record
+        record["stim_current_mA1"] = sent1.current_mA
+        record["stim_current_mA2"] = sent2.current_mA
+        record["stim_pulse_width_us1"] = sent1.pulse_width_us
+        record["stim_pulse_width_us2"] = sent2.pulse_width_us
+        record["guard_limited1"] = 1.0 if channel1 in limited else 0.0
+        record["guard_limited2"] = 1.0 if channel2 in limited else 0.0
+        return record
