@@ -16,7 +16,7 @@ import re
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from datetime import datetime
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
@@ -54,7 +54,8 @@ from server.security import Role, hash_password
 SYSTEM_ACTOR = "system"  # audit actor for what the station does by itself
 
 # Pseudonymous codes only: letters, digits, "-" and "_", no spaces (so no "Jane Doe").
-_SUBJECT_CODE = re.compile(rf"[A-Za-z0-9][A-Za-z0-9_-]{{0,{SUBJECT_CODE_LENGTH - 1}}}")
+SUBJECT_CODE_PATTERN = rf"[A-Za-z0-9][A-Za-z0-9_-]{{0,{SUBJECT_CODE_LENGTH - 1}}}"
+_SUBJECT_CODE = re.compile(SUBJECT_CODE_PATTERN)
 
 # Which state a session may move to from each open state. The runtime decides *when*; this table
 # only refuses transitions that make no sense (running without arming, leaving a terminal state).
@@ -141,6 +142,26 @@ def get_user(db: Session, username: str) -> User:
     return user
 
 
+def list_users(db: Session) -> list[User]:
+    """Every user, in the order they were created."""
+    return list(db.scalars(select(User).order_by(User.id)))
+
+
+def deactivate_user(db: Session, user: User, actor: User) -> None:
+    """Stop ``user`` from logging in (the row stays: audit entries and sessions refer to it)."""
+    before = {"is_active": user.is_active}
+    user.is_active = False
+    db.flush()
+    append_audit(
+        db,
+        actor=actor,
+        action="user.deactivate",
+        target=f"user:{user.username}",
+        before=before,
+        after={"is_active": False},
+    )
+
+
 def create_subject(db: Session, *, code: str, actor: User, notes: str = "") -> Subject:
     """Register a subject under a pseudonymous ``code``."""
     if _SUBJECT_CODE.fullmatch(code) is None:
@@ -164,6 +185,11 @@ def get_subject(db: Session, code: str) -> Subject:
     if subject is None:
         raise NotFoundError(f"no subject with code {code!r}")
     return subject
+
+
+def list_subjects(db: Session) -> list[Subject]:
+    """Every subject, ordered by code."""
+    return list(db.scalars(select(Subject).order_by(Subject.code)))
 
 
 # --- λ-calibrations, one version line per (subject, muscle) --------------------------------------
@@ -226,6 +252,32 @@ def list_calibration_versions(
             select(LambdaCalibration)
             .where(LambdaCalibration.subject_id == subject.id, LambdaCalibration.muscle == muscle)
             .order_by(LambdaCalibration.version)
+        )
+    )
+
+
+def get_calibration_version(
+    db: Session, subject: Subject, muscle: str, version: int
+) -> LambdaCalibration:
+    """Version ``version`` of the calibration of ``subject``'s ``muscle``."""
+    return _get_version(
+        db,
+        LambdaCalibration,
+        f"calibration v{version} of {subject.code}/{muscle}",
+        LambdaCalibration.subject_id == subject.id,
+        LambdaCalibration.muscle == muscle,
+        LambdaCalibration.version == version,
+    )
+
+
+def list_active_calibrations(db: Session, subject: Subject) -> list[LambdaCalibration]:
+    """The active calibration of each of ``subject``'s calibrated muscles, by muscle name."""
+    return list(
+        db.scalars(
+            select(LambdaCalibration)
+            .join(ActiveCalibration, ActiveCalibration.calibration_id == LambdaCalibration.id)
+            .where(ActiveCalibration.subject_id == subject.id)
+            .order_by(LambdaCalibration.muscle)
         )
     )
 
@@ -299,6 +351,28 @@ def get_active_identification(db: Session, subject: Subject) -> ModelIdentificat
             ActiveIdentification.identification_id == ModelIdentification.id,
         )
         .where(ActiveIdentification.subject_id == subject.id)
+    )
+
+
+def list_identification_versions(db: Session, subject: Subject) -> list[ModelIdentification]:
+    """Every model identification of ``subject``, oldest first."""
+    return list(
+        db.scalars(
+            select(ModelIdentification)
+            .where(ModelIdentification.subject_id == subject.id)
+            .order_by(ModelIdentification.version)
+        )
+    )
+
+
+def get_identification_version(db: Session, subject: Subject, version: int) -> ModelIdentification:
+    """Version ``version`` of ``subject``'s model identification."""
+    return _get_version(
+        db,
+        ModelIdentification,
+        f"identification v{version} of {subject.code}",
+        ModelIdentification.subject_id == subject.id,
+        ModelIdentification.version == version,
     )
 
 
@@ -410,6 +484,50 @@ def get_active_setup(db: Session, subject: Subject) -> StimulationSetup | None:
     )
 
 
+def set_active_setup(db: Session, setup: StimulationSetup, actor: User) -> None:
+    """Make an existing set-up version (and so its channel limits) the active one again."""
+    subject = db.get_one(Subject, setup.subject_id)
+    before = _move_pointer(
+        db,
+        ActiveStimulationSetup,
+        {"subject_id": subject.id},
+        "setup_id",
+        setup,
+        actor,
+        f"the active set-up of {subject.code}",
+    )
+    append_audit(
+        db,
+        actor=actor,
+        action="setup.activate",
+        target=f"subject:{subject.code}/setup",
+        before=before,
+        after=_version_ref(setup),
+    )
+
+
+def list_setup_versions(db: Session, subject: Subject) -> list[StimulationSetup]:
+    """Every stimulation set-up of ``subject``, oldest first."""
+    return list(
+        db.scalars(
+            select(StimulationSetup)
+            .where(StimulationSetup.subject_id == subject.id)
+            .order_by(StimulationSetup.version)
+        )
+    )
+
+
+def get_setup_version(db: Session, subject: Subject, version: int) -> StimulationSetup:
+    """Version ``version`` of ``subject``'s stimulation set-up."""
+    return _get_version(
+        db,
+        StimulationSetup,
+        f"set-up v{version} of {subject.code}",
+        StimulationSetup.subject_id == subject.id,
+        StimulationSetup.version == version,
+    )
+
+
 # --- reference profiles --------------------------------------------------------------------------
 
 
@@ -441,6 +559,27 @@ def create_reference_profile(
         target=f"profile:{name}",
         after={**_version_ref(profile), "kind": kind, "parameters": parameters},
     )
+    return profile
+
+
+def list_reference_profiles(db: Session) -> list[ReferenceProfile]:
+    """Every version of every reference profile, by name then version."""
+    return list(
+        db.scalars(
+            select(ReferenceProfile).order_by(ReferenceProfile.name, ReferenceProfile.version)
+        )
+    )
+
+
+def get_reference_profile(db: Session, name: str, version: int | None = None) -> ReferenceProfile:
+    """Version ``version`` of the profile ``name``; its newest version when ``version`` is None."""
+    query = select(ReferenceProfile).where(ReferenceProfile.name == name)
+    if version is not None:
+        query = query.where(ReferenceProfile.version == version)
+    profile = db.scalar(query.order_by(ReferenceProfile.version.desc()).limit(1))
+    if profile is None:
+        which = "" if version is None else f" v{version}"
+        raise NotFoundError(f"no reference profile {name!r}{which}")
     return profile
 
 
@@ -573,6 +712,17 @@ def _next_version(db: Session, version_column: Any, *where: Any) -> int:
     """One more than the newest version of the line selected by ``where`` (1 for the first)."""
     newest = db.scalar(select(func.max(version_column)).where(*where))
     return 1 if newest is None else newest + 1
+
+
+VersionedRowT = TypeVar("VersionedRowT", LambdaCalibration, ModelIdentification, StimulationSetup)
+
+
+def _get_version(db: Session, model: type[VersionedRowT], what: str, *where: Any) -> VersionedRowT:
+    """The one row of ``model`` selected by ``where``; ``what`` names it when it is missing."""
+    row = db.scalar(select(model).where(*where))
+    if row is None:
+        raise NotFoundError(f"no {what}")
+    return row
 
 
 VersionedRow = LambdaCalibration | ModelIdentification | StimulationSetup | ReferenceProfile

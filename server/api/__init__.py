@@ -1,0 +1,5 @@
+"""The REST API (DESIGN.md §1): ``create_app(settings)`` builds the FastAPI application."""
+
+from server.api.app import create_app
+
+__all__ = ["create_app"]

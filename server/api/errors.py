@@ -1,0 +1,94 @@
+"""Every error the API reports, mapped to one status code in one place.
+
+Bad input is a 4xx whose JSON names the field or the state; the transaction of the request is
+rolled back before the response is sent (``deps.get_db``), so a refused request changes
+nothing. Validation errors keep FastAPI's shape ``{"detail": [{"type", "loc", "msg"}]}`` for
+every source (pydantic, control core, repository) but never echo the input, which may be a
+password.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from fastapi import FastAPI, Request, status
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from control_core.errors import ParameterError
+from server.db.errors import (
+    AlreadyExistsError,
+    ImmutableRecordError,
+    InvalidSessionTransitionError,
+    NotFoundError,
+    VersionConflictError,
+)
+from server.security import AuthenticationError, PermissionDeniedError
+from server.services.errors import StateConflictError
+
+# Errors whose message is the whole answer: {"detail": "<message>"}.
+_STATUS_OF: dict[type[Exception], int] = {
+    NotFoundError: status.HTTP_404_NOT_FOUND,
+    AlreadyExistsError: status.HTTP_409_CONFLICT,
+    VersionConflictError: status.HTTP_409_CONFLICT,
+    ImmutableRecordError: status.HTTP_409_CONFLICT,
+    InvalidSessionTransitionError: status.HTTP_409_CONFLICT,
+    StateConflictError: status.HTTP_409_CONFLICT,
+    PermissionDeniedError: status.HTTP_403_FORBIDDEN,
+}
+
+
+def _printable(value: object) -> str | int:
+    """A location or message part that JSON can encode (a lone surrogate from the request
+    would otherwise make the error response itself fail)."""
+    if isinstance(value, int):
+        return value
+    return str(value).encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def _validation_response(errors: Sequence[dict[str, Any]]) -> JSONResponse:
+    detail = [
+        {
+            "type": _printable(error["type"]),
+            "loc": [_printable(part) for part in error["loc"]],
+            "msg": _printable(error["msg"]),
+        }
+        for error in errors
+    ]
+    return JSONResponse({"detail": detail}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
+
+
+def _request_validation_error(_request: Request, error: RequestValidationError) -> JSONResponse:
+    return _validation_response(error.errors())
+
+
+def _parameter_error(_request: Request, error: ParameterError) -> JSONResponse:
+    # The services name nested fields with dots ("parameters.Km_J", "channel_limits.0");
+    # every ParameterError they let through concerns the request body.
+    parts = [int(part) if part.isdigit() else part for part in error.field.split(".")]
+    return _validation_response(
+        [{"type": "value_error", "loc": ["body", *parts], "msg": error.reason}]
+    )
+
+
+def _authentication_error(_request: Request, error: AuthenticationError) -> JSONResponse:
+    return JSONResponse(
+        {"detail": _printable(error)},
+        status_code=status.HTTP_401_UNAUTHORIZED,
+        headers={"WWW-Authenticate": "Bearer"},  # RFC 6750 §3
+    )
+
+
+def _message_error(_request: Request, error: Exception) -> JSONResponse:
+    status_code = next(code for kind, code in _STATUS_OF.items() if isinstance(error, kind))
+    return JSONResponse({"detail": _printable(error)}, status_code=status_code)
+
+
+def register_exception_handlers(app: FastAPI) -> None:
+    """Install the handlers on ``app``."""
+    app.add_exception_handler(RequestValidationError, _request_validation_error)
+    app.add_exception_handler(ParameterError, _parameter_error)
+    app.add_exception_handler(AuthenticationError, _authentication_error)
+    for kind in _STATUS_OF:
+        app.add_exception_handler(kind, _message_error)

@@ -1,0 +1,29 @@
+"""One router per resource, gathered into ``api_router`` (mounted under ``/api/v1``)."""
+
+from fastapi import APIRouter
+
+from server.api.routes import (
+    audit,
+    auth,
+    calibrations,
+    health,
+    identifications,
+    profiles,
+    setups,
+    subjects,
+    users,
+)
+
+api_router = APIRouter()
+for module in (
+    health,
+    auth,
+    users,
+    subjects,
+    setups,
+    calibrations,
+    identifications,
+    profiles,
+    audit,
+):
+    api_router.include_router(module.router)

@@ -1,0 +1,5 @@
+"""Behaviour behind the REST API and the CLI ("thin edges, thick middle", STYLE.md).
+
+The services work inside the caller's transaction, like ``server.db.repository``: they add and
+flush rows, never commit.
+"""

@@ -1,0 +1,69 @@
+"""The station's health: database, version, and (once attached) devices and loop timing."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any, Protocol
+
+from sqlalchemy import Engine, text
+from sqlalchemy.exc import SQLAlchemyError
+
+from server.settings import Settings
+
+PACKAGE_NAME = "fes-station"
+
+
+class RuntimeStatus(Protocol):
+    """What the health check asks of the control runtime (plugged in with issue 5's runtime)."""
+
+    def device_status(self) -> dict[str, Any]:
+        """Per device: connected, last error, firmware, … (JSON-ready)."""
+        ...
+
+    def timing_statistics(self) -> dict[str, float]:
+        """Loop timing: period, lateness percentiles, overrun count, … (JSON-ready)."""
+        ...
+
+
+@dataclass(frozen=True, slots=True)
+class DatabaseHealth:
+    reachable: bool
+    backend: str
+
+
+@dataclass(frozen=True, slots=True)
+class HealthReport:
+    status: str
+    database: DatabaseHealth
+    version: str
+    station_id: str
+    # None until a control runtime is attached to the app.
+    devices: dict[str, Any] | None
+    runtime_timing: dict[str, float] | None
+
+
+def package_version() -> str:
+    """The installed version of FES Station ("unknown" when run from an uninstalled tree)."""
+    try:
+        return version(PACKAGE_NAME)
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def check_health(engine: Engine, settings: Settings, runtime: RuntimeStatus | None) -> HealthReport:
+    """Probe the database with ``SELECT 1`` and collect the runtime's report, if any."""
+    try:
+        with engine.connect() as connection:
+            connection.execute(text("SELECT 1"))
+        reachable = True
+    except SQLAlchemyError:
+        reachable = False
+    return HealthReport(
+        status="ok" if reachable else "degraded",
+        database=DatabaseHealth(reachable=reachable, backend=engine.dialect.name),
+        version=package_version(),
+        station_id=settings.station_id,
+        devices=None if runtime is None else runtime.device_status(),
+        runtime_timing=None if runtime is None else runtime.timing_statistics(),
+    )

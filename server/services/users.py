@@ -1,0 +1,103 @@
+"""User accounts: the credential policy, login and deactivation (shared by the API and CLI)."""
+
+from __future__ import annotations
+
+import functools
+import re
+import secrets
+
+from sqlalchemy.orm import Session
+
+from control_core.errors import ParameterError
+from server.db import repository
+from server.db.errors import NotFoundError
+from server.db.models import USERNAME_LENGTH, User
+from server.security import Role, hash_password, password_needs_rehash, verify_password
+from server.services.errors import StateConflictError
+from server.services.validation import is_storable_text
+
+# Login names, not display names: no spaces, so that they read unambiguously in the audit log.
+USERNAME_PATTERN = re.compile(rf"[A-Za-z0-9][A-Za-z0-9._@-]{{0,{USERNAME_LENGTH - 1}}}")
+# NIST SP 800-63B §5.1.1.2 asks for at least 8 characters; a station shared by a clinic's staff
+# asks a little more. The upper bound keeps one login from costing more than one Argon2 block.
+MIN_PASSWORD_LENGTH = 10
+MAX_PASSWORD_LENGTH = 1024
+# Rejects "aaaaaaaaaa" and "1212121212" without a dictionary.
+MIN_DISTINCT_CHARACTERS = 5
+
+
+def check_new_credentials(username: str, password: str) -> None:
+    """Raise :class:`ParameterError` naming ``username`` or ``password`` if either is unfit."""
+    if USERNAME_PATTERN.fullmatch(username) is None:
+        raise ParameterError(
+            "username",
+            f"1-{USERNAME_LENGTH} letters, digits, '.', '_', '@' or '-', starting with a letter "
+            "or digit",
+        )
+    if not password:
+        raise ParameterError("password", "must not be empty")
+    if not is_storable_text(password):
+        raise ParameterError("password", "must be valid text without NUL characters")
+    if not MIN_PASSWORD_LENGTH <= len(password) <= MAX_PASSWORD_LENGTH:
+        raise ParameterError(
+            "password",
+            f"too weak: use {MIN_PASSWORD_LENGTH}-{MAX_PASSWORD_LENGTH} characters "
+            "(a few unrelated words make a good one)",
+        )
+    if len(set(password)) < MIN_DISTINCT_CHARACTERS:
+        raise ParameterError(
+            "password", f"too weak: use at least {MIN_DISTINCT_CHARACTERS} different characters"
+        )
+    if username.casefold() in password.casefold():
+        raise ParameterError("password", "too weak: must not contain the username")
+
+
+def create_user(
+    db: Session, *, username: str, password: str, role: Role | str, actor: User | None
+) -> User:
+    """Create a user after checking the credential policy (``actor=None``: from the shell)."""
+    check_new_credentials(username, password)
+    return repository.create_user(db, username=username, password=password, role=role, actor=actor)
+
+
+@functools.cache
+def _dummy_hash() -> str:
+    """A hash no password matches, verified for unknown users so that a login takes as long
+    whether or not the username exists (computed once, on the first unknown-user login)."""
+    return hash_password(secrets.token_urlsafe(32))
+
+
+def authenticate(db: Session, username: str, password: str) -> User | None:
+    """The active user whose credentials these are, or None (never says which part was wrong).
+
+    A hash made with older Argon2 parameters is replaced while the password is at hand.
+    """
+    user = None
+    # A name that cannot be stored cannot exist; it must not reach the database either.
+    if len(username) <= USERNAME_LENGTH and is_storable_text(username):
+        try:
+            user = repository.get_user(db, username)
+        except NotFoundError:
+            user = None
+    if not is_storable_text(password):
+        password = ""  # verified all the same, so that the time taken gives nothing away
+    if user is None:
+        verify_password(password, _dummy_hash())
+        return None
+    if not verify_password(password, user.hashed_password) or not user.is_active:
+        return None
+    if password_needs_rehash(user.hashed_password):
+        user.hashed_password = hash_password(password)
+    return user
+
+
+def deactivate_user(db: Session, username: str, actor: User) -> User:
+    """Stop ``username`` from logging in; an administrator cannot lock themself out."""
+    user = repository.get_user(db, username)
+    if user.id == actor.id:
+        raise StateConflictError(
+            "you cannot deactivate your own account; ask another administrator"
+        )
+    if user.is_active:
+        repository.deactivate_user(db, user, actor)
+    return user

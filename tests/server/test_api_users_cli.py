@@ -1,0 +1,92 @@
+"""``fes-station users create`` end to end: the account it makes can log in to the API."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy.engine import URL
+
+from server.api import create_app
+from server.cli import EXIT_BAD_INPUT, main
+from server.db import make_engine, make_session_factory
+from server.db.repository import list_users
+from tests.server.test_api_endpoints import PASSWORD, settings_for
+
+
+def _usernames(url: URL | str) -> list[str]:
+    engine = make_engine(url)
+    try:
+        with make_session_factory(engine)() as db:
+            return [user.username for user in list_users(db)]
+    finally:
+        engine.dispose()
+
+
+def _create(url: URL, *options: str) -> list[str]:
+    return [
+        "users",
+        "create",
+        "--database-url",
+        url.render_as_string(hide_password=False),
+        *options,
+    ]
+
+
+def test_created_user_logs_in_to_the_api(database_url: URL, tmp_path: Path, capsys) -> None:
+    args = _create(database_url, "--username", "alice", "--password", PASSWORD, "--role", "admin")
+    assert main([*args, "--data-dir", str(tmp_path)]) == 0
+    assert "created user 'alice' with role admin" in capsys.readouterr().out
+    with TestClient(create_app(settings_for(tmp_path, database_url))) as client:
+        response = client.post(
+            "/api/v1/auth/token", data={"username": "alice", "password": PASSWORD}
+        )
+        assert response.status_code == 200
+        token = response.json()["access_token"]
+        me = client.get("/api/v1/auth/me", headers={"Authorization": f"Bearer {token}"})
+        assert me.json()["role"] == "admin"
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--username", "alice", "--password", "short", "--role", "viewer"], "--password"),
+        (["--username", "alice", "--password", "", "--role", "viewer"], "must not be empty"),
+        (["--username", "al ice", "--password", PASSWORD, "--role", "viewer"], "--username"),
+    ],
+)
+def test_bad_credentials_exit_2_and_create_nothing(
+    database_url: URL, tmp_path: Path, capsys, options: list[str], message: str
+) -> None:
+    assert main([*_create(database_url, *options), "--data-dir", str(tmp_path)]) == EXIT_BAD_INPUT
+    error = capsys.readouterr().err.strip()
+    assert error.startswith("fes-station: error: ")
+    assert message in error
+    assert _usernames(database_url) == []
+
+
+def test_existing_user_and_unknown_role_exit_2(database_url: URL, tmp_path: Path, capsys) -> None:
+    args = [*_create(database_url, "--username", "bob", "--password", PASSWORD), "--data-dir"]
+    assert main([*args, str(tmp_path), "--role", "viewer"]) == 0
+    capsys.readouterr()
+    assert main([*args, str(tmp_path), "--role", "clinician"]) == EXIT_BAD_INPUT
+    assert "a user named 'bob' already exists" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main([*args, str(tmp_path), "--role", "boss"])
+    assert exit_info.value.code == EXIT_BAD_INPUT
+    assert "invalid choice: 'boss'" in capsys.readouterr().err
+    assert _usernames(database_url) == ["bob"]
+
+
+def test_console_script_reads_the_password_from_stdin(tmp_path: Path) -> None:
+    script = Path(sys.executable).with_name("fes-station")
+    result = subprocess.run(
+        [str(script), "users", "create", "--username", "carol", "--password-stdin",
+         "--role", "researcher", "--data-dir", str(tmp_path)],
+        input=PASSWORD + "\n", capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert _usernames(f"sqlite:///{tmp_path / 'fes-station.sqlite3'}") == ["carol"]
