@@ -24,7 +24,7 @@ from control_core.pipeline import (
     PipelinePhase,
     PipelineResults,
 )
-from control_core.protocol import ProtocolPlayer, protocol_from_mapping
+from control_core.protocol import Protocol, ProtocolPlayer, protocol_from_mapping
 from control_core.signals import SAMPLE_PERIOD_S
 from devices.simulated import SubjectConfig, VirtualSubject
 from devices.simulated.rig import SimulatedRig
@@ -143,12 +143,24 @@ class SessionResult:
     pipeline_config: PipelineConfig
 
 
+def session_protocol(
+    subject: SubjectConfig, mapping: Mapping[str, Any] | None, duration_s: float
+) -> Protocol:
+    """The validated protocol for ``subject``: ``mapping``, or :func:`default_protocol`."""
+    plant = identified_parameters(subject).plant
+    if mapping is None:
+        mapping = default_protocol(plant, duration_s)
+    return protocol_from_mapping(
+        mapping, plant.Ta, angle_range_rad=(plant.theta_max2, plant.theta_max1)
+    )
+
+
 def run_session(
     subject: SubjectConfig,
     *,
     seed: int,
     eemg_mode: str = "raw",
-    protocol: Mapping[str, Any] | None = None,
+    protocol: Protocol | None = None,
     duration_s: float = 90.0,
     progress: Callable[[int], None] | None = None,
 ) -> SessionResult:
@@ -159,12 +171,7 @@ def run_session(
     """
     parameters = identified_parameters(subject)
     plant = parameters.plant
-    mapping = protocol if protocol is not None else default_protocol(plant, duration_s)
-    player = ProtocolPlayer(
-        protocol_from_mapping(
-            mapping, plant.Ta, angle_range_rad=(plant.theta_max2, plant.theta_max1)
-        )
-    )
+    player = ProtocolPlayer(protocol or session_protocol(subject, None, duration_s))
     config = PipelineConfig(parameters=parameters)
     pipeline = ControlPipeline(config)
     rig = SimulatedRig(VirtualSubject(subject, seed, eemg_mode))

@@ -30,7 +30,7 @@ from control_core.studies import (
 from devices.simulated import list_presets
 from server.figures import angle_study_figure, torque_study_figure
 from server.session_output import write_session
-from server.simulation import run_session, tracking_rms
+from server.simulation import run_session, session_protocol, tracking_rms
 from server.study_inputs import (
     ColumnRule,
     InputError,
@@ -239,26 +239,27 @@ def _angle_study(
 
 def run_session_command(args: argparse.Namespace) -> int:
     subject = load_subject(args.subject)
-    protocol = read_protocol(args.protocol) if args.protocol is not None else None
     if not (math.isfinite(args.duration) and args.duration > 0.0):
         raise ParameterError(
             "--duration", f"must be a positive number of seconds, got {args.duration}"
         )
-    total = round(args.duration / SAMPLE_PERIOD_S)
+    mapping = read_protocol(args.protocol) if args.protocol is not None else None
+    try:
+        protocol = session_protocol(subject, mapping, args.duration)
+    except ParameterError as error:
+        if args.protocol is None:
+            raise
+        raise InputError(args.protocol, error.reason, field=error.field) from None
+    total = min(protocol.ticks, round(args.duration / SAMPLE_PERIOD_S))
     with tqdm(total=total, unit="tick", desc=f"session on {subject.name}", leave=False) as bar:
-        try:
-            result = run_session(
-                subject,
-                seed=args.seed,
-                eemg_mode=args.eemg,
-                protocol=protocol,
-                duration_s=args.duration,
-                progress=lambda n: bar.update(n - bar.n),
-            )
-        except ParameterError as error:
-            if args.protocol is None:
-                raise
-            raise InputError(args.protocol, error.reason, field=error.field) from None
+        result = run_session(
+            subject,
+            seed=args.seed,
+            eemg_mode=args.eemg,
+            protocol=protocol,
+            duration_s=args.duration,
+            progress=lambda n: bar.update(n - bar.n),
+        )
     write_session(args.out, result)
     rms = tracking_rms(result)
     print(f"wrote {args.out / 'result.csv'}, calibration.json and figures in {args.out}")

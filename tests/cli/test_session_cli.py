@@ -1,0 +1,102 @@
+"""``fes-station simulate session`` end to end, and its bad inputs."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from server.cli import main
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+REQUIRED_COLUMNS = [
+    "t", "phase", "theta", "theta_ref", "theta_nom", "Td", "T_est", "Tcc_d",
+    "lambda_hat1", "lambda_hat2", "r_lambda1", "r_lambda2", "v1", "v2",
+    "current_mA1", "current_mA2", "pulse_width_us1", "pulse_width_us2",
+]  # fmt: skip
+
+
+def test_default_session_writes_results_and_figures(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "session"
+    args = ["simulate", "session", "--subject", "strong_fatigue", "--duration", "40"]
+    assert main([*args, "--eemg", "feature", "--seed", "4", "--out", str(out)]) == 0
+    assert "RMS(theta - theta_nom)" in capsys.readouterr().out
+    with (out / "result.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert list(rows[0])[: len(REQUIRED_COLUMNS)] == REQUIRED_COLUMNS
+    phases = [row["phase"] for row in rows]
+    assert phases[0] == "lambda_range_calibration"
+    assert "lambda_gain_tuning" in phases
+    assert phases.count("angle_control") > 500
+    assert float(rows[-1]["t"]) == pytest.approx(len(rows) * 0.036, abs=1e-6)
+    report = json.loads((out / "calibration.json").read_text())
+    assert report["subject"] == "strong_fatigue"
+    for muscle in ("muscle1", "muscle2"):
+        assert 0.1 < report[muscle]["lambda_range"]["curve"]["threshold"] < 0.35
+        assert report[muscle]["lambda_gain"] > 0.0
+        assert len(report[muscle]["lambda_range"]["v"]) > 100  # the data it came from
+    for name in ("angle", "lambda", "stimulation", "recruitment"):
+        assert (out / f"{name}.png").read_bytes()[:8] == PNG_SIGNATURE
+
+
+def test_protocol_file_drives_the_session(tmp_path: Path) -> None:
+    protocol = tmp_path / "protocol.toml"
+    protocol.write_text(
+        """
+[[phases]]
+kind = "lambda_range_calibration"
+[[phases]]
+kind = "lambda_gain_tuning"
+[[phases]]
+kind = "torque_control"
+duration_s = 4
+Td = { shape = "sine", amplitude = 0.2, frequency_hz = 0.5 }
+Tcc_d = 0.05
+"""
+    )
+    out = tmp_path / "out"
+    code = main(
+        ["simulate", "session", "--protocol", str(protocol), "--eemg", "feature", "--out", str(out)]
+    )
+    assert code == 0
+    with (out / "result.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    torque = [row for row in rows if row["phase"] == "torque_control"]
+    assert len(torque) == round(4 / 0.036)
+    assert max(float(row["Td"]) for row in torque) > 0.15
+
+
+BAD = {
+    "unknown preset": (["--subject", "martian"], "martian", ""),
+    "bad subject field": (["--subject", "{subject}"], "{subject}", "mechanics.Km_J_s2"),
+    "unknown phase kind": (["--protocol", "{protocol}"], "{protocol}", "phases[0].kind"),
+    "bad protocol json": (["--protocol", "{broken}"], "{broken}:2", ""),
+    "missing protocol": (["--protocol", "{missing}"], "{missing}", ""),
+    "bad duration": (["--duration", "-5"], "--duration", ""),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_session_input(case: str, tmp_path: Path, capsys) -> None:
+    files = {
+        "subject": tmp_path / "subject.toml",
+        "protocol": tmp_path / "protocol.json",
+        "broken": tmp_path / "broken.json",
+        "missing": tmp_path / "missing.json",
+    }
+    files["subject"].write_text("[mechanics]\nKm_J_s2 = -1.0\n")
+    files["protocol"].write_text(json.dumps({"phases": [{"kind": "nap", "duration_s": 1}]}))
+    files["broken"].write_text('{"phases":\n  [,]}\n')
+    names = {key: str(path) for key, path in files.items()}
+    flags, where, field = BAD[case]
+    out = tmp_path / "never"
+    argv = ["simulate", "session", *(flag.format(**names) for flag in flags), "--out", str(out)]
+    assert main(argv) == 2
+    message = capsys.readouterr().err.strip()
+    assert message.startswith("fes-station: error: ")
+    assert where.format(**names) in message
+    if field:
+        assert field in message
+    assert not out.exists()
