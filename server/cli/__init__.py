@@ -11,7 +11,7 @@ import sys
 from collections.abc import Sequence
 
 from control_core.errors import ParameterError
-from server.cli import simulate
+from server.cli import devices, simulate, users
 from server.study_inputs import InputError
 
 EXIT_BAD_INPUT = 2
@@ -25,6 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     simulate.register(commands)
+    users.register(commands)
+    devices.register(commands)
     return parser
 
 

@@ -1,0 +1,198 @@
+"""``fes-station devices``: run the byte-level emulators, and check a station's devices.
+
+``devices emulate`` starts emulators on pty pairs and prints one line per emulator
+(``role name port``) so that a station configuration, a GUI or a third-party tool can be
+pointed at them; it runs until SIGINT/SIGTERM or ``--duration``. ``devices check CONFIG``
+connects to each configured device with a timeout, prints its state, and exits 1 with one
+line per failing device on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from types import FrameType
+
+from devices.emulators.registry import (
+    EMULATORS,
+    missing_emulators,
+    start_emulators,
+    stop_emulators,
+)
+from devices.interfaces import DeviceError, EmgAmplifier
+from devices.sensors.serial_sensor import SerialSensor
+from devices.station import (
+    ANGLE_ENCODER,
+    DEVICE_ROLES,
+    EMG,
+    IMU,
+    NONE,
+    SIMULATED,
+    STIMULATOR,
+    StationConfigError,
+    StationDevices,
+    build_station,
+    load_station_config,
+)
+
+EXIT_OK = 0
+EXIT_DEVICE_FAILED = 1
+EXIT_BAD_INPUT = 2
+#: Per-device connection timeout of ``devices check``: a Razor answers its synch within one
+#: 200 ms retry, a RehaStim 2 repeats Init every 500 ms; 2 s covers both with margin.
+DEFAULT_CHECK_TIMEOUT_S = 2.0
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    group = commands.add_parser(
+        "devices",
+        help="emulate devices, check a station's devices",
+        description="Byte-level device emulators and station device checks.",
+    )
+    actions = group.add_subparsers(dest="action", required=True, metavar="ACTION")
+
+    emulate = actions.add_parser(
+        "emulate",
+        help="run device emulators on pseudo-terminals and print their ports",
+        description="Starts the named emulators (or --all) on pty pairs, prints one line "
+        "'role name port' per emulator and runs until SIGINT/SIGTERM or --duration. "
+        f"Emulators: {', '.join(sorted(EMULATORS))}.",
+    )
+    emulate.add_argument("names", nargs="*", metavar="NAME", help="emulators to start")
+    emulate.add_argument("--all", action="store_true", help="start every available emulator")
+    emulate.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="stop after S seconds (default: until a signal)",
+    )
+    emulate.add_argument("--seed", type=int, default=0, help="seed of the emulators' noise")
+    emulate.set_defaults(run=run_emulate_command)
+
+    check = actions.add_parser(
+        "check",
+        help="connect to each device of a station configuration and report its state",
+        description="Connects to each configured device with a timeout, prints its state, "
+        "and exits 1 with one line per failing device.",
+    )
+    check.add_argument("config", type=Path, metavar="CONFIG", help="station TOML file")
+    check.add_argument(
+        "--timeout",
+        type=float,
+        default=DEFAULT_CHECK_TIMEOUT_S,
+        metavar="S",
+        help=f"per-device connection timeout (default {DEFAULT_CHECK_TIMEOUT_S} s)",
+    )
+    check.set_defaults(run=run_check_command)
+
+
+def _error(message: str) -> int:
+    print(f"fes-station: error: {message}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+@contextmanager
+def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """SIGINT/SIGTERM set ``stop`` (main thread only; elsewhere only --duration ends a run)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: FrameType | None) -> None:  # noqa: ARG001
+        stop.set()
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def run_emulate_command(args: argparse.Namespace) -> int:
+    if args.duration is not None and not args.duration > 0:
+        return _error(f"--duration must be > 0 s, got {args.duration}")
+    if args.all == bool(args.names):
+        return _error("name the emulators to start, or give --all (not both)")
+    missing = missing_emulators()
+    if args.all:
+        names = list(EMULATORS)
+        for name, reason in missing.items():
+            print(f"note: {name} skipped: {reason}", file=sys.stderr)
+    else:
+        names = args.names
+        for name in names:
+            if name in missing:
+                return _error(f"emulator {name!r} is not available: {missing[name]}")
+            if name not in EMULATORS:
+                return _error(
+                    f"unknown emulator {name!r}; available: {', '.join(sorted(EMULATORS))}"
+                )
+    stop = threading.Event()
+    with _stop_on_signals(stop):
+        running = start_emulators(names, seed=args.seed)
+        try:
+            for item in running:
+                print(f"{item.role} {item.name} {item.port}", flush=True)
+            stop.wait(args.duration)
+        finally:
+            stop_emulators(running)
+    return EXIT_OK
+
+
+def run_check_command(args: argparse.Namespace) -> int:
+    if not args.timeout > 0:
+        return _error(f"--timeout must be > 0 s, got {args.timeout}")
+    try:
+        config = load_station_config(args.config)
+    except StationConfigError as error:
+        return _error(str(error))
+    failures = 0
+    with build_station(config) as devices:
+        for role in DEVICE_ROLES:
+            ok, line = _check_role(devices, role, args.timeout)
+            print(line, file=sys.stdout if ok else sys.stderr, flush=True)
+            failures += not ok
+    return EXIT_OK if failures == 0 else EXIT_DEVICE_FAILED
+
+
+def _check_role(devices: StationDevices, role: str, timeout_s: float) -> tuple[bool, str]:
+    """(ok, the line to print) for one role."""
+    config = devices.config.role(role)
+    if role in devices.unavailable:
+        return False, f"{role}: unavailable: {devices.unavailable[role]}"
+    if config.kind == SIMULATED:
+        subject = devices.config.subject
+        return True, f"{role}: simulated (subject {subject!r}, nothing to connect)"
+    if role == IMU and config.kind == NONE:
+        return True, f"{role}: none (the angle comes from the encoder alone)"
+    where = f"{config.driver} on {devices.port_of(role)}"
+    if role == STIMULATOR:
+        stimulator = devices.stimulator
+        assert stimulator is not None
+        try:
+            stimulator.connect(timeout_s)
+        except DeviceError as error:
+            return False, f"{role}: {stimulator.state}: {error}"
+        state = stimulator.state
+        stimulator.close()
+        return True, f"{role}: {state} ({where})"
+    sensors: dict[str, EmgAmplifier | SerialSensor | None] = {
+        EMG: devices.emg,
+        IMU: devices.imu,
+        ANGLE_ENCODER: devices.encoder,
+    }
+    sensor = sensors[role]
+    assert sensor is not None
+    try:
+        sensor.start(timeout_s)
+    except DeviceError as error:
+        return False, f"{role}: {sensor.state}: {error}"
+    state = sensor.state
+    sensor.stop()
+    return True, f"{role}: {state} ({where})"

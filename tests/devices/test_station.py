@@ -1,0 +1,127 @@
+"""Station configuration: validation with errors naming the key, the default, the factory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from devices.framing import EMG_INT24_2CH_4KHZ
+from devices.interfaces import DeviceState
+from devices.sensors import FramedAngleEncoder, FramedEmgAmplifier, FusedAngleSource, RazorImu
+from devices.sensors.razor import RazorMode
+from devices.simulated.rig import SimulatedRig
+from devices.station import (
+    DEFAULT_CONFIG,
+    StationConfigError,
+    build_station,
+    load_station_config,
+    station_config_from_mapping,
+)
+from devices.stimulators import RehaStim2Session
+
+STATIONS = Path(__file__).parent.parent / "data" / "stations"
+
+
+def test_default_and_empty_file_are_all_simulated(tmp_path: Path) -> None:
+    assert all(role.driver == "simulated" for role in DEFAULT_CONFIG.roles)
+    empty = tmp_path / "empty.toml"
+    empty.write_text("")
+    config = load_station_config(empty)
+    assert config.roles == DEFAULT_CONFIG.roles
+    assert config.subject == "nominal"
+
+
+def test_lab_example_is_valid() -> None:
+    config = load_station_config(STATIONS / "lab.toml")
+    assert config.stimulator.driver == "sciencemode2"
+    assert config.emg.spec is EMG_INT24_2CH_4KHZ
+    assert config.emg.baud_rate == 460800
+    assert config.imu.mode is RazorMode.BINARY
+    assert config.angle_encoder.port == "/dev/ttyUSB3"
+
+
+@pytest.mark.parametrize(
+    ("data", "key", "message"),
+    [
+        ({"stimulatr": {}}, "stimulatr", "unknown table"),
+        (
+            {"imu": {"driver": "razor", "port": "/dev/x", "baudrate": 1}},
+            "imu.baudrate",
+            "unknown key",
+        ),
+        ({"emg": {"driver": "cyton"}}, "emg.driver", "unknown driver 'cyton'"),
+        ({"emg": {"driver": "framed-emg:nope"}}, "emg.driver", "unknown frame spec 'nope'"),
+        ({"emg": {"driver": "razor", "port": "/dev/x"}}, "emg.driver", "unknown driver"),
+        ({"stimulator": {"driver": "sciencemode1"}}, "stimulator.port", "needs the serial port"),
+        ({"emg": {"driver": "simulated", "port": "/dev/x"}}, "emg.port", "takes no port"),
+        ({"stimulator": {"driver": "emulated", "emulator": "p24"}}, "stimulator.emulator", "p24"),
+        ({"imu": {"driver": "razor", "port": "/x", "mode": "hex"}}, "imu.mode", "binary, text"),
+        ({"imu": {"driver": "none", "gyro_axis": "q"}}, "imu.gyro_axis", "x, y or z"),
+        ({"emg": {"driver": "emulated", "baud_rate": -1}}, "emg.baud_rate", "positive"),
+        ({"simulated": {"seed": "1"}}, "simulated.seed", "integer"),
+        ({"imu": {"driver": "razor", "port": "/x"}}, "imu.driver", 'must be "simulated"'),
+        ({"angle_encoder": {"driver": "emulated"}}, "imu.driver", "cannot be fused"),
+    ],
+)
+def test_invalid_configs_name_the_key(data: dict, key: str, message: str) -> None:
+    with pytest.raises(StationConfigError, match=message) as caught:
+        station_config_from_mapping(data)
+    assert caught.value.key == key
+    assert str(caught.value).startswith(f"{key}: ")
+
+
+def test_unreadable_and_malformed_files(tmp_path: Path) -> None:
+    with pytest.raises(StationConfigError, match="cannot read"):
+        load_station_config(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[emg\n")
+    with pytest.raises(StationConfigError, match="not valid TOML"):
+        load_station_config(bad)
+
+
+def test_factory_builds_the_simulated_rig() -> None:
+    with build_station(load_station_config(STATIONS / "simulated.toml")) as devices:
+        assert isinstance(devices.rig, SimulatedRig)
+        assert devices.stimulator is devices.rig.stimulator
+        assert devices.emg is devices.rig.emg
+        assert devices.angle is devices.rig.angle
+        assert devices.emulators == []
+
+
+def test_factory_builds_real_drivers_without_touching_the_ports() -> None:
+    with build_station(load_station_config(STATIONS / "lab.toml")) as devices:
+        assert isinstance(devices.stimulator, RehaStim2Session)
+        assert isinstance(devices.emg, FramedEmgAmplifier)
+        assert isinstance(devices.imu, RazorImu)
+        assert isinstance(devices.encoder, FramedAngleEncoder)
+        assert isinstance(devices.angle, FusedAngleSource)
+        assert devices.rig is None
+        assert devices.emg.state is DeviceState.ABSENT  # constructed, not started
+
+
+def test_factory_starts_emulators_for_emulated_roles() -> None:
+    with build_station(load_station_config(STATIONS / "emulated.toml")) as devices:
+        assert sorted(r.role for r in devices.emulators) == [
+            "angle_encoder",
+            "emg",
+            "imu",
+            "stimulator",
+        ]
+        assert devices.port_of("emg").startswith("/dev/")
+        devices.angle.start(2.0)
+        sample = devices.angle.read(0.5)
+        assert abs(sample.theta_rad) <= 0.55  # the emulators' built-in ±0.5 rad sine
+        devices.emg.start(2.0)
+        frames = devices.emg.read_frames(0.3)
+        assert all(frame is not None for frame in frames.frames)
+    assert devices.emulators == []
+
+
+def test_encoder_alone_when_the_imu_is_none() -> None:
+    config = station_config_from_mapping(
+        {"imu": {"driver": "none"}, "angle_encoder": {"driver": "emulated"}}
+    )
+    with build_station(config) as devices:
+        assert devices.imu is None
+        assert isinstance(devices.angle, FramedAngleEncoder)

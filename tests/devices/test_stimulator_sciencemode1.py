@@ -1,0 +1,296 @@
+"""RehaStim1Session against the emulated RehaStim 1 on a pty, end to end, with injected faults.
+
+ScienceMode 1 has no link watchdog, so besides the typed states these tests check that Stop
+reaches the device on every exit path the session can reach (DESIGN.md §6.5).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+import pytest
+
+from devices.emulators.pty import PtyEmulator
+from devices.emulators.rehastim1 import AppliedPulse, RehaStim1Emulator
+from devices.emulators.rehastim2 import RehaStim2Emulator
+from devices.errors import ArgumentRangeError
+from devices.interfaces import (
+    DeviceAbsent,
+    DeviceFault,
+    DeviceState,
+    DeviceTimeout,
+    PulseCommand,
+    Stimulator,
+    WrongDevice,
+)
+from devices.stimulators import CommandCancelled, CommandRejected, RehaStim1Session
+from devices.stimulators._session import MAX_ATTEMPTS
+from devices.stimulators.sciencemode1 import ACK_DEADLINE_S
+
+TIMEOUT_S = 2.0
+PERIOD_S = 0.036
+PULSES = {1: PulseCommand(200, 20), 2: PulseCommand(250, 16)}
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float = TIMEOUT_S) -> bool:
+    """Poll ``predicate`` until true or the deadline; returns its last value."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.002)
+    return predicate()
+
+
+@pytest.fixture
+def rig() -> Iterator[tuple[RehaStim1Emulator, RehaStim1Session]]:
+    """A started emulator and a connected, initialised session (not yet stimulating)."""
+    emu = RehaStim1Emulator(seed=1)
+    session = RehaStim1Session(emu.start())
+    try:
+        session.connect(TIMEOUT_S)
+        session.init([1, 2], PERIOD_S, TIMEOUT_S)
+        emu.stop_received.clear()  # the connection probe was a Stop
+        yield emu, session
+    finally:
+        session.close()
+        emu.stop()
+
+
+def test_session_implements_the_stimulator_protocol() -> None:
+    session: Stimulator = RehaStim1Session("/dev/null")
+    assert session.state is DeviceState.ABSENT
+
+
+def test_end_to_end_connect_init_update_stop() -> None:
+    applied: list[AppliedPulse] = []
+    emu = RehaStim1Emulator(on_pulse=applied.append)
+    try:
+        with RehaStim1Session(emu.start()) as session:
+            session.connect(TIMEOUT_S)
+            assert session.state is DeviceState.READY
+            assert [c.name for c in emu.commands] == ["stop"]  # the probe: ends old stimulation
+            assert session.init([1, 2], 1 / 28, TIMEOUT_S) == pytest.approx(0.0355)
+            init = emu.received("init")[-1].detail
+            assert (init.channels, init.main_time_ms, init.group_time_ms) == ((1, 2), 35.5, 3.0)
+            session.update(PULSES, TIMEOUT_S)
+            assert session.state is DeviceState.STIMULATING
+            assert wait_until(lambda: set(emu.last_pulse) == {1, 2})
+            assert (emu.last_pulse[2].pulse_width_us, emu.last_pulse[2].current_mA) == (250, 16)
+            assert applied
+            session.stop(TIMEOUT_S)
+            assert session.state is DeviceState.READY
+            assert not emu.stimulating
+        assert session.counters.unmatched_acks == session.counters.decode_errors == 0
+    finally:
+        emu.stop()
+
+
+def test_single_pulse(rig: tuple[RehaStim1Emulator, RehaStim1Session]) -> None:
+    emu, session = rig
+    session.single_pulse(3, 200, 120, TIMEOUT_S)  # SM1-PDF §5.8 example: E2 21 48 78
+    assert emu.last_pulse[3].current_mA == 120
+
+
+def test_silence_is_absent_within_the_timeout() -> None:
+    with PtyEmulator() as silent:
+        session = RehaStim1Session(silent.path)
+        start = time.monotonic()
+        with pytest.raises(DeviceAbsent, match="ScienceMode is active"):
+            session.connect(0.3)
+        assert time.monotonic() - start < 0.5
+        assert session.state is DeviceState.ABSENT
+
+
+def test_a_rehastim2_on_the_port_is_wrong_device() -> None:
+    with RehaStim2Emulator() as other:
+        session = RehaStim1Session(other.path)
+        with pytest.raises(WrongDevice, match="RehaStim 2"):
+            session.connect(TIMEOUT_S)
+        assert session.state is DeviceState.WRONG_DEVICE
+
+
+# --- acks -------------------------------------------------------------------------------------
+
+
+def test_one_dropped_ack_is_retried(rig: tuple[RehaStim1Emulator, RehaStim1Session]) -> None:
+    emu, session = rig
+    emu.drop_next_acks(1, "update")
+    session.update(PULSES, TIMEOUT_S)
+    assert session.counters.retries == 1
+    assert len(emu.received("update")) == 2
+    assert session.state is DeviceState.STIMULATING
+
+
+@pytest.mark.parametrize(
+    ("bit", "counter"),
+    [(3, "decode_errors"), (6, "unmatched_acks"), (7, "unmatched_acks")],
+)
+def test_a_corrupted_ack_is_never_accepted(
+    rig: tuple[RehaStim1Emulator, RehaStim1Session], bit: int, counter: str
+) -> None:
+    """0x41 with bit 3 set has reserved bits; bit 6/7 turn it into another command's ack."""
+    emu, session = rig
+    emu.corrupt_next(1, bit=bit)
+    session.update(PULSES, TIMEOUT_S)
+    assert getattr(session.counters, counter) == 1
+    assert session.counters.retries == 1
+    assert session.counters.acks_matched >= 2
+
+
+def test_rejected_updates_are_retried_then_typed_and_stopped(
+    rig: tuple[RehaStim1Emulator, RehaStim1Session],
+) -> None:
+    emu, session = rig
+    emu.nak_next(1, "update")
+    session.update(PULSES, TIMEOUT_S)  # a NAK (e.g. a checksum error on the way) is resent
+    emu.nak_next(MAX_ATTEMPTS, "update")
+    with pytest.raises(CommandRejected, match="rejected"):
+        session.update(PULSES, TIMEOUT_S)
+    assert emu.stop_received.wait(TIMEOUT_S)
+    assert not emu.stimulating
+
+
+def test_out_of_range_update_is_refused_and_stops(
+    rig: tuple[RehaStim1Emulator, RehaStim1Session],
+) -> None:
+    emu, session = rig
+    session.update(PULSES, TIMEOUT_S)
+    with pytest.raises(ArgumentRangeError, match="0…126 mA"):
+        session.update({1: PulseCommand(200, 127), 2: PulseCommand(200, 10)}, TIMEOUT_S)
+    assert emu.stop_received.wait(TIMEOUT_S)
+    assert not emu.stimulating
+    with pytest.raises(CommandCancelled):
+        session.update(PULSES, TIMEOUT_S)
+
+
+# --- stall, disconnect ------------------------------------------------------------------------
+
+
+def test_persistently_dropped_acks_time_out_and_stop(
+    rig: tuple[RehaStim1Emulator, RehaStim1Session],
+) -> None:
+    emu, session = rig
+    session.update(PULSES, TIMEOUT_S)
+    emu.drop_next_acks(MAX_ATTEMPTS, "update")
+    start = time.monotonic()
+    with pytest.raises(DeviceTimeout):
+        session.update(PULSES, TIMEOUT_S)
+    assert time.monotonic() - start < MAX_ATTEMPTS * ACK_DEADLINE_S + 0.2
+    assert emu.stop_received.wait(TIMEOUT_S)
+    assert not emu.stimulating
+    assert wait_until(lambda: session.state is DeviceState.READY)
+
+
+def test_stall_is_stalled_and_the_device_got_stop(
+    rig: tuple[RehaStim1Emulator, RehaStim1Session],
+) -> None:
+    emu, session = rig
+    session.update(PULSES, TIMEOUT_S)
+    emu.stall()
+    with pytest.raises(DeviceTimeout):
+        session.update(PULSES, TIMEOUT_S)
+    assert session.state is DeviceState.STALLED
+    assert emu.stop_received.wait(TIMEOUT_S)
+    assert not emu.stimulating
+
+
+def test_disconnect_faults_and_says_the_device_may_still_stimulate(
+    rig: tuple[RehaStim1Emulator, RehaStim1Session],
+) -> None:
+    emu, session = rig
+    session.update(PULSES, TIMEOUT_S)
+    start = time.monotonic()
+    emu.disconnect()
+    assert wait_until(lambda: session.state is DeviceState.FAULTED)
+    assert time.monotonic() - start < 0.1
+    (event,) = session.events()
+    assert "may still be stimulating" in event.message
+    with pytest.raises(DeviceFault):
+        session.update(PULSES, TIMEOUT_S)
+    # The known SM1 hazard (notes §1.1): no watchdog, so the unplugged device keeps going.
+    assert emu.stimulating
+    assert not emu.stop_received.is_set()
+
+
+# --- emergency stop and exit paths --------------------------------------------------------------
+
+
+def test_emergency_stop_jumps_a_backlog_of_queued_updates(
+    rig: tuple[RehaStim1Emulator, RehaStim1Session],
+) -> None:
+    emu, session = rig
+    session.update(PULSES, TIMEOUT_S)
+    emu.drop_next_acks(100, "update")
+    outcomes: list[BaseException | None] = []
+
+    def update(current: int) -> None:
+        try:
+            session.update({1: PulseCommand(200, current), 2: PulseCommand(200, current)}, 1.0)
+            outcomes.append(None)
+        except Exception as error:
+            outcomes.append(error)
+
+    workers = [threading.Thread(target=update, args=(40 + 2 * i,)) for i in range(10)]
+    for worker in workers:
+        worker.start()
+    assert wait_until(lambda: len(session._queue) >= 8)  # the backlog
+    start = time.monotonic()
+    session.emergency_stop()
+    emergency = next(c for c in emu.received("stop") if c.t_s >= start)  # not the probe
+    latency_s = emergency.t_s - start
+    for worker in workers:
+        worker.join(TIMEOUT_S)
+    assert latency_s < 0.05
+    stop_index = emu.commands.index(emergency)
+    assert [c for c in emu.commands[stop_index + 1 :] if c.name == "update"] == []
+    assert not emu.stimulating
+    assert sum(isinstance(e, CommandCancelled) for e in outcomes) >= 8
+
+
+def _stimulate_then_fail(emu: RehaStim1Emulator) -> None:
+    with RehaStim1Session(emu.path) as session:
+        session.connect(TIMEOUT_S)
+        session.init([1, 2], PERIOD_S, TIMEOUT_S)
+        session.update(PULSES, TIMEOUT_S)
+        emu.stop_received.clear()
+        raise RuntimeError("controller bug")
+
+
+def test_context_exit_on_an_exception_stops() -> None:
+    with RehaStim1Emulator() as emu:
+        with pytest.raises(RuntimeError, match="controller bug"):
+            _stimulate_then_fail(emu)
+        assert emu.stop_received.wait(TIMEOUT_S)
+        assert not emu.stimulating
+
+
+_CRASHING_HOST = """
+import sys
+from devices.interfaces import PulseCommand
+from devices.stimulators import RehaStim1Session
+session = RehaStim1Session(sys.argv[1])
+session.connect(2.0)
+session.init([1, 2], 0.036, 2.0)
+session.update({1: PulseCommand(200, 20), 2: PulseCommand(250, 16)}, 2.0)
+sys.exit(3)  # exits without close(): only the interpreter-exit finalizer can stop the device
+"""
+
+
+def test_interpreter_exit_without_close_still_sends_stop() -> None:
+    with RehaStim1Emulator() as emu:
+        result = subprocess.run(
+            [sys.executable, "-c", _CRASHING_HOST, emu.path],
+            timeout=30,
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        assert result.returncode == 3, result.stderr
+        assert wait_until(lambda: len(emu.received("stop")) == 2)  # probe, then the finalizer
+        assert emu.received("update")
+        assert not emu.stimulating
