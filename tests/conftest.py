@@ -12,7 +12,11 @@ import pytest
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
-    "fes", deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
+    "fes",
+    deadline=None,
+    derandomize=True,
+    database=None,  # every run, here and in CI, tests the same examples
+    suppress_health_check=[HealthCheck.too_slow],
 )
 settings.load_profile("fes")
 

@@ -72,12 +72,17 @@ def test_exact_wherever_feasible_on_the_euler_plant(
 def test_without_upper_bound_every_demand_is_met(
     profile: tuple[np.ndarray, np.ndarray, np.ndarray], scale: float
 ) -> None:
-    """With r_max = inf the extension always finds r_i >= 0 with T(k+2) = Td(k)."""
+    """With r_max = inf the extension always finds r_i >= 0 with T(k+2) = Td(k), as long as
+    the arm stays in its workspace (outside it, f_i changes sign and nothing is inverted)."""
     t, Td, Tcc_d = profile
     options = LinearizerOptions(r_max=math.inf)
     result = run_torque_study(PLANT_A, t, scale * Td, Tcc_d, options=options)
-    assert result.feasible.all()
-    assert np.max(np.abs(_tracking_error(result.columns))) <= EXACT * scale
+    inside = np.asarray(result.cases) != LinearizerCase.OUT_OF_RANGE.value
+    assert np.all(result.feasible[inside])
+    # Exact until the first sample whose prediction left the workspace.
+    first_outside = int(np.argmin(inside)) if not inside.all() else len(inside)
+    error = _tracking_error(result.columns)[: max(first_outside - 2, 0)]
+    assert np.max(np.abs(error), initial=0.0) <= EXACT * scale
     assert result.columns["r_lambda1"].min() >= 0.0
     assert result.columns["r_lambda2"].min() >= 0.0
 
