@@ -28,6 +28,7 @@ lint: install
 
 bench: install
 	$(BIN)/python bench/control_step.py
+	$(BIN)/python bench/simulate.py
 
 # The README's figures: the paper's Figs. 5-7 regenerated.
 figures: install
