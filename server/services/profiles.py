@@ -23,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sqlalchemy.orm import Session
 
 from control_core.errors import ParameterError
-from control_core.references import ON_GRID_TOLERANCE, to_sample_grid
+from control_core.references import profile, to_sample_grid
 from control_core.signals import SAMPLE_PERIOD_S
 from server.db import repository
 from server.db.models import ReferenceProfile, User
@@ -49,6 +49,14 @@ Angle = Annotated[float, Field(ge=-math.tau, le=math.tau)]
 class _Definition(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
+    def spec(self) -> dict[str, object]:
+        """The same profile in control_core.references.profile's terms (one implementation)."""
+        raise NotImplementedError
+
+    def theta_ref(self, t: np.ndarray) -> np.ndarray:
+        """θ_ref sampled at ``t`` (seconds from the profile's start)."""
+        return profile("reference", self.spec(), t)
+
 
 class StepsProfile(_Definition):
     """θ_ref holds each level for ``step_duration_s`` in turn (paper, Fig. 7)."""
@@ -61,10 +69,8 @@ class StepsProfile(_Definition):
     def duration_s(self) -> float:
         return len(self.levels_rad) * self.step_duration_s
 
-    def theta_ref(self, t: np.ndarray) -> np.ndarray:
-        # The tolerance keeps a sample that falls on a step edge (up to rounding) in the new step.
-        index = np.floor(t / self.step_duration_s + ON_GRID_TOLERANCE).astype(np.int64)
-        return np.asarray(self.levels_rad)[np.minimum(index, len(self.levels_rad) - 1)]
+    def spec(self) -> dict[str, object]:
+        return {"shape": "steps", "levels": self.levels_rad, "step_s": self.step_duration_s}
 
 
 class RampProfile(_Definition):
@@ -81,9 +87,14 @@ class RampProfile(_Definition):
     def duration_s(self) -> float:
         return self.hold_before_s + self.ramp_duration_s + self.hold_after_s
 
-    def theta_ref(self, t: np.ndarray) -> np.ndarray:
-        ramp_end_s = self.hold_before_s + self.ramp_duration_s
-        return np.interp(t, [self.hold_before_s, ramp_end_s], [self.start_rad, self.end_rad])
+    def spec(self) -> dict[str, object]:
+        return {
+            "shape": "ramp",
+            "start": self.start_rad,
+            "end": self.end_rad,
+            "duration_s": self.ramp_duration_s,
+            "start_s": self.hold_before_s,
+        }
 
 
 class SineProfile(_Definition):
@@ -96,10 +107,14 @@ class SineProfile(_Definition):
     phase_rad: Angle = 0.0
     duration_s: Duration
 
-    def theta_ref(self, t: np.ndarray) -> np.ndarray:
-        return self.offset_rad + self.amplitude_rad * np.sin(
-            2.0 * np.pi * self.frequency_hz * t + self.phase_rad
-        )
+    def spec(self) -> dict[str, object]:
+        return {
+            "shape": "sine",
+            "amplitude": self.amplitude_rad,
+            "frequency_hz": self.frequency_hz,
+            "offset": self.offset_rad,
+            "phase_rad": self.phase_rad,
+        }
 
 
 class TrapezoidProfile(_Definition):
@@ -128,10 +143,16 @@ class TrapezoidProfile(_Definition):
     def duration_s(self) -> float:
         return self.repetitions * self.period_s
 
-    def theta_ref(self, t: np.ndarray) -> np.ndarray:
-        corners = np.cumsum([0.0, self.rise_s, self.hold_s, self.fall_s, self.rest_s])
-        levels = [self.low_rad, self.high_rad, self.high_rad, self.low_rad, self.low_rad]
-        return np.interp(np.mod(t, self.period_s), corners, levels)
+    def spec(self) -> dict[str, object]:
+        return {
+            "shape": "trapezoid",
+            "base": self.low_rad,
+            "level": self.high_rad,
+            "rise_s": self.rise_s,
+            "hold_s": self.hold_s,
+            "fall_s": self.fall_s,
+            "period_s": self.period_s,
+        }
 
 
 class CsvProfile(_Definition):
