@@ -36,11 +36,11 @@ pulse on channel 1 with the same width and current. The codec cannot fix that; t
 
 from __future__ import annotations
 
-import math
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 
+from devices.codec_arguments import channel_mask, check_int, check_pulse, time_code
 from devices.errors import ArgumentRangeError, ChecksumError, FrameError
 
 # --- Device limits (SM1-PDF Table 1 and §4) -------------------------------------------------
@@ -186,52 +186,29 @@ def _unpack(frame: bytes, widths: Sequence[int]) -> list[int]:
 # --- Argument validation ------------------------------------------------------------------------
 
 
-def _check_int(argument: str, value: object, low: int, high: int, unit: str = "") -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise ArgumentRangeError(argument, value, f"an integer {low}…{high}{unit}")
-    return value
-
-
 def _check_channel(argument: str, value: object) -> int:
-    return _check_int(argument, value, CHANNEL_MIN, CHANNEL_MAX, " (channel number)")
+    return check_int(argument, value, CHANNEL_MIN, CHANNEL_MAX, " (channel number)")
 
 
 def _check_pulse(argument: str, pulse_width_us: object, current_mA: object) -> tuple[int, int]:
-    width = _check_int(f"{argument}.pulse_width_us", pulse_width_us, 0, PULSE_WIDTH_MAX_US, " µs")
-    if 0 < width < PULSE_WIDTH_MIN_US:
-        raise ArgumentRangeError(
-            f"{argument}.pulse_width_us",
-            pulse_width_us,
-            f"0 or {PULSE_WIDTH_MIN_US}…{PULSE_WIDTH_MAX_US} µs",
-            "Send 0 µs for no pulse",
-        )
-    current = _check_int(f"{argument}.current_mA", current_mA, 0, CURRENT_MAX_MA, " mA")
-    return width, current
+    return check_pulse(
+        argument,
+        pulse_width_us,
+        current_mA,
+        width_min_us=PULSE_WIDTH_MIN_US,
+        width_max_us=PULSE_WIDTH_MAX_US,
+        current_max_mA=CURRENT_MAX_MA,
+        hint="Send 0 µs for no pulse",
+    )
 
 
 def _time_code(argument: str, time_ms: object, offset_ms: float, low: float, high: float) -> int:
-    allowed = f"{low}…{high} ms in {TIME_STEP_MS} ms steps"
-    if isinstance(time_ms, bool) or not isinstance(time_ms, int | float):
-        raise ArgumentRangeError(argument, time_ms, allowed)
-    if not math.isfinite(time_ms) or not low <= time_ms <= high:
-        raise ArgumentRangeError(argument, time_ms, allowed)
-    code = round((time_ms - offset_ms) / TIME_STEP_MS)
-    # The grid is exact in binary floating point (multiples of 0.5), so any residue is user input.
-    if not math.isclose(code * TIME_STEP_MS + offset_ms, time_ms, abs_tol=1e-9):
-        nearest = code * TIME_STEP_MS + offset_ms
-        raise ArgumentRangeError(
-            argument, time_ms, allowed, f"The nearest valid value is {nearest}"
-        )
-    return code
+    return time_code(argument, time_ms, offset_ms, low, high, TIME_STEP_MS)
 
 
 def min_main_time_ms(group_time_ms: float, mode: PulseMode) -> float:
     """Shortest main time t1 the device allows for ``mode`` pulses: npg·t2 + 1.5 ms (SM1-PDF §4)."""
     return (int(mode) + 1) * group_time_ms + CHANNEL_SLOT_MS
-
-
-def _mask(channels: Collection[int]) -> int:
-    return sum(1 << (channel - 1) for channel in channels)
 
 
 def _channels_of(mask: int) -> tuple[int, ...]:
@@ -271,7 +248,7 @@ def encode_init(
             tuple(low_frequency_channels),
             f"distinct channels that are also in channels={sorted(active)}",
         )
-    n = _check_int("n_factor", n_factor, 0, N_FACTOR_MAX)
+    n = check_int("n_factor", n_factor, 0, N_FACTOR_MAX)
     group_code = _time_code(
         "group_time_ms", group_time_ms, GROUP_TIME_OFFSET_MS, GROUP_TIME_MIN_MS, GROUP_TIME_MAX_MS
     )
@@ -290,7 +267,7 @@ def encode_init(
         raise ArgumentRangeError(
             "main_time_ms", main_time_ms, f"≥ group_time_ms + 1.5 ms = {shortest} ms"
         )
-    stim_mask, lf_mask = _mask(active), _mask(low_frequency)
+    stim_mask, lf_mask = channel_mask(active), channel_mask(low_frequency)
     check = (n + stim_mask + lf_mask + group_code + main_code) % _INIT_CHECK_MODULUS
     return _pack(
         [
@@ -330,7 +307,7 @@ def encode_update(pulses: Sequence[tuple[int, int, int, int]]) -> bytes:
                 f"{name}.channel", channel, f"a channel above {previous} (increasing order)"
             )
         previous = channel
-        mode_value = _check_int(f"{name}.mode", mode, 0, PulseMode.TRIPLET, " (0/1/2)")
+        mode_value = check_int(f"{name}.mode", mode, 0, PulseMode.TRIPLET, " (0/1/2)")
         width, current = _check_pulse(name, pulse_width_us, current_mA)
         total += mode_value + width + current
         fields += [(mode_value, 2), (0, 3), (width, 9), (current, 7)]

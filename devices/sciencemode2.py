@@ -22,11 +22,11 @@ The decoder reads the 4 header bytes by position — a stuffed CRC or length byt
 
 from __future__ import annotations
 
-import math
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 
+from devices.codec_arguments import channel_mask, check_int, check_pulse, time_code
 from devices.errors import ArgumentRangeError, FrameError
 from devices.framing import crc8_07
 
@@ -134,8 +134,8 @@ class Packet:
     data: bytes = b""
 
     def __post_init__(self) -> None:
-        _check_int("packet_number", self.packet_number, 0, PACKET_NUMBER_MAX)
-        _check_int("command", self.command, 0, 0xFF)
+        check_int("packet_number", self.packet_number, 0, PACKET_NUMBER_MAX)
+        check_int("command", self.command, 0, 0xFF)
         if not isinstance(self.data, bytes) or len(self.data) > MAX_DATA_BYTES:
             raise ArgumentRangeError("data", self.data, f"bytes of length ≤ {MAX_DATA_BYTES}")
 
@@ -236,46 +236,24 @@ def encode_packet(packet_number: int, command: int, data: bytes = b"") -> bytes:
 # --- Argument validation ------------------------------------------------------------------------
 
 
-def _check_int(argument: str, value: object, low: int, high: int, unit: str = "") -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise ArgumentRangeError(argument, value, f"an integer {low}…{high}{unit}")
-    return value
-
-
 def _check_channel(argument: str, value: object) -> int:
-    return _check_int(argument, value, CHANNEL_MIN, CHANNEL_MAX, " (channel number)")
+    return check_int(argument, value, CHANNEL_MIN, CHANNEL_MAX, " (channel number)")
 
 
 def _check_pulse(argument: str, pulse_width_us: object, current_mA: object) -> tuple[int, int]:
-    width = _check_int(f"{argument}.pulse_width_us", pulse_width_us, 0, PULSE_WIDTH_MAX_US, " µs")
-    if 0 < width < PULSE_WIDTH_MIN_US:
-        raise ArgumentRangeError(
-            f"{argument}.pulse_width_us",
-            pulse_width_us,
-            f"0 or {PULSE_WIDTH_MIN_US}…{PULSE_WIDTH_MAX_US} µs",
-            "The firmware would deliver 20 µs; send 0 µs and 0 mA for no pulse",
-        )
-    current = _check_int(f"{argument}.current_mA", current_mA, 0, CURRENT_MAX_MA, " mA")
-    return width, current
+    return check_pulse(
+        argument,
+        pulse_width_us,
+        current_mA,
+        width_min_us=PULSE_WIDTH_MIN_US,
+        width_max_us=PULSE_WIDTH_MAX_US,
+        current_max_mA=CURRENT_MAX_MA,
+        hint="The firmware would deliver 20 µs; send 0 µs and 0 mA for no pulse",
+    )
 
 
 def _time_code(argument: str, time_ms: object, offset_ms: float, low: float, high: float) -> int:
-    allowed = f"{low}…{high} ms in {TIME_STEP_MS} ms steps"
-    if isinstance(time_ms, bool) or not isinstance(time_ms, int | float):
-        raise ArgumentRangeError(argument, time_ms, allowed)
-    if not math.isfinite(time_ms) or not low <= time_ms <= high:
-        raise ArgumentRangeError(argument, time_ms, allowed)
-    code = round((time_ms - offset_ms) / TIME_STEP_MS)
-    nearest = code * TIME_STEP_MS + offset_ms
-    if not math.isclose(nearest, time_ms, abs_tol=1e-9):
-        raise ArgumentRangeError(
-            argument, time_ms, allowed, f"The nearest valid value is {nearest}"
-        )
-    return code
-
-
-def _mask(channels: Collection[int]) -> int:
-    return sum(1 << (channel - 1) for channel in channels)
+    return time_code(argument, time_ms, offset_ms, low, high, TIME_STEP_MS)
 
 
 def _channels_of(mask: int) -> tuple[int, ...]:
@@ -335,7 +313,7 @@ def encode_init_channel_list_mode(
             tuple(low_frequency_channels),
             f"distinct channels that are also in channels={sorted(active)}",
         )
-    factor = _check_int("low_frequency_factor", low_frequency_factor, 0, LOW_FREQUENCY_FACTOR_MAX)
+    factor = check_int("low_frequency_factor", low_frequency_factor, 0, LOW_FREQUENCY_FACTOR_MAX)
     group_code = _time_code(
         "group_time_ms", group_time_ms, GROUP_TIME_OFFSET_MS, GROUP_TIME_MIN_MS, GROUP_TIME_MAX_MS
     )
@@ -345,8 +323,8 @@ def encode_init_channel_list_mode(
     data = bytes(
         (
             factor,
-            _mask(active),
-            _mask(low_frequency),
+            channel_mask(active),
+            channel_mask(low_frequency),
             group_code,
             main_code >> 8,
             main_code & 0xFF,
@@ -380,7 +358,7 @@ def encode_start_channel_list_mode(
                 f"{name}.channel", channel, f"a channel above {previous} (increasing order)"
             )
         previous = channel
-        mode_value = _check_int(f"{name}.mode", mode, 0, PulseMode.TRIPLET, " (0/1/2)")
+        mode_value = check_int(f"{name}.mode", mode, 0, PulseMode.TRIPLET, " (0/1/2)")
         width, current = _check_pulse(name, pulse_width_us, current_mA)
         data += bytes((mode_value, width >> 8, width & 0xFF, current))
     return encode_packet(packet_number, Command.START_CHANNEL_LIST_MODE, bytes(data))
@@ -407,14 +385,14 @@ def encode_single_pulse(
 def encode_init(packet_number: int, version: int = PROTOCOL_VERSION) -> bytes:
     """The device's Init, repeated every 500 ms until answered (SM2-PDF §3.1, §2.3)."""
     return encode_packet(
-        packet_number, Command.INIT, bytes((_check_int("version", version, 0, 255),))
+        packet_number, Command.INIT, bytes((check_int("version", version, 0, 255),))
     )
 
 
 def encode_unknown_command(packet_number: int, command: int) -> bytes:
     """The device's answer to a command byte it does not know (SM2-PDF §3.2)."""
     return encode_packet(
-        packet_number, Command.UNKNOWN_COMMAND, bytes((_check_int("command", command, 0, 255),))
+        packet_number, Command.UNKNOWN_COMMAND, bytes((check_int("command", command, 0, 255),))
     )
 
 
