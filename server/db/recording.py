@@ -43,6 +43,16 @@ def decode_payload(payload: bytes, tick_count: int, column_count: int) -> NDArra
     return values.reshape(tick_count, column_count).astype(np.float64)
 
 
+def last_recording_chunk(db: Session, session_id: int) -> RecordingChunk | None:
+    """The newest chunk of ``session_id``'s recording (where the next one must continue)."""
+    return db.scalar(
+        select(RecordingChunk)
+        .where(RecordingChunk.session_id == session_id)
+        .order_by(RecordingChunk.sequence.desc())
+        .limit(1)
+    )
+
+
 def append_recording_chunk(
     db: Session,
     *,
@@ -66,12 +76,7 @@ def append_recording_chunk(
         )
     if len(set(names)) != len(names):
         raise RecordingError(f"duplicate column names in {names}")
-    previous = db.scalar(
-        select(RecordingChunk)
-        .where(RecordingChunk.session_id == session_id)
-        .order_by(RecordingChunk.sequence.desc())
-        .limit(1)
-    )
+    previous = last_recording_chunk(db, session_id)
     if previous is None:
         if db.get(StimulationSession, session_id) is None:
             raise NotFoundError(f"no session {session_id}")

@@ -1,0 +1,59 @@
+"""HDF5 export (h5py): one dataset per column, the metadata as attributes, an events table.
+
+Layout (``format`` attribute ``fes-station-hdf5/1``)::
+
+    /                  attrs: format, session_id, subject_code, station_id, state,
+                              first_tick, session, protocol, parameter_snapshot (JSON text)
+    /ticks/<field>     float64 (n,), one per tick-record field; /ticks attrs: columns (order)
+    /events            compound (t_s f8, kind str, message str, data str = JSON)
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from server.export.data import Columns, ExportEvent, SessionMetadata, check_columns
+
+HDF5_FORMAT = "fes-station-hdf5/1"
+GZIP_LEVEL = 4
+"""Moderate compression: per-tick signals compress well; level 4 keeps exports quick."""
+
+_TEXT = h5py.string_dtype("utf-8")
+EVENT_DTYPE = np.dtype([("t_s", "<f8"), ("kind", _TEXT), ("message", _TEXT), ("data", _TEXT)])
+
+
+def write_hdf5(
+    path: Path, metadata: SessionMetadata, columns: Columns, events: Sequence[ExportEvent]
+) -> Path:
+    """Write the session to ``path`` (overwritten); returns it."""
+    length = check_columns(columns)
+    with h5py.File(path, "w") as handle:
+        handle.attrs["format"] = HDF5_FORMAT
+        handle.attrs["session_id"] = metadata.session_id
+        handle.attrs["subject_code"] = metadata.subject_code
+        handle.attrs["station_id"] = metadata.station_id
+        handle.attrs["state"] = metadata.state
+        handle.attrs["first_tick"] = metadata.first_tick
+        handle.attrs["session"] = json.dumps(metadata.to_json())
+        handle.attrs["protocol"] = json.dumps(metadata.protocol)
+        handle.attrs["parameter_snapshot"] = json.dumps(metadata.parameter_snapshot)
+        ticks = handle.create_group("ticks")
+        ticks.attrs["columns"] = list(columns)
+        for name, values in columns.items():
+            ticks.create_dataset(
+                name,
+                data=np.asarray(values, dtype=np.float64),
+                compression="gzip" if length else None,
+                compression_opts=GZIP_LEVEL if length else None,
+            )
+        table = np.array(
+            [(event.t_s, event.kind, event.message, json.dumps(event.data)) for event in events],
+            dtype=EVENT_DTYPE,
+        )
+        handle.create_dataset("events", data=table)
+    return path

@@ -1,0 +1,23 @@
+"""Recording (DESIGN.md §3, §7): the recorder thread from the ring buffer to the database."""
+
+from server.recording.recorder import (
+    RECORDING_DROPPED,
+    RECORDING_EVENT_KINDS,
+    RECORDING_FAULT,
+    RECORDING_OUTAGE,
+    Recorder,
+    RecorderConfig,
+    RecorderStats,
+    SessionEvent,
+)
+
+__all__ = [
+    "RECORDING_DROPPED",
+    "RECORDING_EVENT_KINDS",
+    "RECORDING_FAULT",
+    "RECORDING_OUTAGE",
+    "Recorder",
+    "RecorderConfig",
+    "RecorderStats",
+    "SessionEvent",
+]

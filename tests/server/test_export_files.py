@@ -1,0 +1,264 @@
+"""Exports read back: CSV (+ JSON sidecar) and HDF5 exactly; EDF+/BDF+ parsed here, field by
+field, against the specifications (edfplus.info: EDF header, EDF+ §2.1.3, §2.2.1-2.2.4, BDF+),
+independently of the writer; and the DB-reading wrapper on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import pytest
+from sqlalchemy.orm import Session, sessionmaker
+
+from control_core.pipeline import PHASE_CODES
+from devices.simulated import load_subject_config
+from server.db.models import SessionState, StimulationSession, User
+from server.db.recording import append_recording_chunk
+from server.db.repository import add_event, transition_session
+from server.export import (
+    ExportEvent,
+    ExportFormat,
+    SessionMetadata,
+    export_session,
+    write_csv,
+    write_edf,
+    write_hdf5,
+)
+from server.export.edf import DEFAULT_SIGNALS
+from server.simulation import run_session
+from tests.server.test_recording_recorder import open_session
+
+TA_S = 0.036
+LOST_TICK = 5
+SNAPSHOT = {"Ta_s": TA_S, "controller": {"d": 0.5, "Tr_s": 0.3}}
+METADATA = SessionMetadata(
+    session_id=7,
+    subject_code="S-001",
+    station_id="station-a",
+    state="finished",
+    protocol={"kind": "default"},
+    parameter_snapshot=SNAPSHOT,
+    created_at=datetime(2026, 3, 2, 9, 0, tzinfo=UTC),
+    started_at=datetime(2026, 3, 2, 9, 1, 30, tzinfo=UTC),
+)
+EVENTS = [
+    ExportEvent(0.5, "armed", "armed by therapist", {"tick": 13}),
+    ExportEvent(3.0, "fault", "λ̂ invalid\tfor 3 pulses", {"muscle": 1}),
+    ExportEvent(4.25, "recording_dropped", "", None),
+]
+
+
+@pytest.fixture(scope="module")
+def columns() -> dict[str, np.ndarray]:
+    """20 s of a simulated session, with one lost tick (a NaN row, as the recorder saves it)."""
+    result = run_session(load_subject_config("nominal"), seed=5, eemg_mode="feature", duration_s=20)
+    table = {name: values.copy() for name, values in result.columns.items()}
+    for values in table.values():
+        values[LOST_TICK] = np.nan
+    return table
+
+
+def test_csv_reads_back_exactly_with_its_metadata(
+    tmp_path: Path, columns: dict[str, np.ndarray]
+) -> None:
+    ticks, sidecar = write_csv(tmp_path / "session.csv", METADATA, columns, EVENTS)
+    with ticks.open(newline="") as handle:
+        rows = list(csv.reader(handle))
+    assert rows[0] == list(columns)
+    values = np.array([[float(value) for value in row] for row in rows[1:]])
+    np.testing.assert_array_equal(values, np.column_stack(list(columns.values())))
+    document = json.loads(sidecar.read_text())
+    assert document["ticks_file"] == "session.csv"
+    assert document["columns"] == list(columns)
+    assert document["session"]["parameter_snapshot"] == SNAPSHOT
+    assert document["session"]["started_at"] == "2026-03-02T09:01:30+00:00"
+    assert document["events"] == [event.to_json() for event in EVENTS]
+
+
+def test_hdf5_reads_back_exactly_with_its_metadata(
+    tmp_path: Path, columns: dict[str, np.ndarray]
+) -> None:
+    path = write_hdf5(tmp_path / "session.h5", METADATA, columns, EVENTS)
+    with h5py.File(path, "r") as handle:
+        assert list(handle["ticks"].attrs["columns"]) == list(columns)
+        for name, values in columns.items():
+            np.testing.assert_array_equal(handle["ticks"][name][()], values)
+        assert handle.attrs["subject_code"] == "S-001"
+        assert json.loads(handle.attrs["parameter_snapshot"]) == SNAPSHOT
+        assert json.loads(handle.attrs["session"]) == METADATA.to_json()
+        events = handle["events"][()]
+    assert [
+        (row["t_s"], row["kind"].decode(), row["message"].decode(), json.loads(row["data"]))
+        for row in events
+    ] == [(event.t_s, event.kind, event.message, event.data) for event in EVENTS]
+
+
+# --- an EDF+/BDF+ reader written from the specifications, not from the writer ----------------
+
+FIXED = [("version", 8), ("patient", 80), ("recording", 80), ("startdate", 8)]
+FIXED += [("starttime", 8), ("header_bytes", 8), ("reserved", 44), ("records", 8)]
+FIXED += [("duration", 8), ("ns", 4)]
+PER_SIGNAL = [("label", 16), ("transducer", 80), ("dimension", 8), ("pmin", 8), ("pmax", 8)]
+PER_SIGNAL += [("dmin", 8), ("dmax", 8), ("prefiltering", 80), ("samples", 8), ("reserved", 32)]
+TAL = re.compile(rb"([+-]\d+(?:\.\d+)?)(?:\x15(\d+(?:\.\d+)?))?\x14(.*?)\x14", re.DOTALL)
+
+
+def parse_edf(raw: bytes, sample_bytes: int) -> dict[str, Any]:
+    """Header fields, each signal's digital samples (all records), and the TALs per record."""
+    header: dict[str, Any] = {}
+    pos = 0
+    for name, width in FIXED:
+        header[name] = raw[pos : pos + width]
+        pos += width
+    ns = int(header["ns"])
+    signals: list[dict[str, bytes]] = [{} for _ in range(ns)]
+    for name, width in PER_SIGNAL:
+        for signal in signals:
+            signal[name] = raw[pos : pos + width]
+            pos += width
+    assert pos == int(header["header_bytes"]) == 256 * (ns + 1)
+    # Every header byte is printable US-ASCII, but BDF's leading 255.
+    start = 1 if raw[0] == 0xFF else 0
+    assert all(32 <= byte <= 126 for byte in raw[start:pos])
+    counts = [int(signal["samples"]) for signal in signals]
+    records = int(header["records"])
+    record_size = sum(counts) * sample_bytes
+    assert len(raw) == pos + records * record_size
+    data = np.frombuffer(raw[pos:], dtype=np.uint8).reshape(records, record_size)
+    samples, tals = [], []
+    offset = 0
+    for signal, count in zip(signals, counts, strict=True):
+        block = data[:, offset : offset + count * sample_bytes]
+        offset += count * sample_bytes
+        if signal["label"].strip().endswith(b"Annotations"):
+            tals = [bytes(row) for row in block]
+            continue
+        as_bytes = block.reshape(-1, sample_bytes)
+        unsigned = sum(as_bytes[:, i].astype(np.int64) << (8 * i) for i in range(sample_bytes))
+        sign = 1 << (8 * sample_bytes - 1)
+        samples.append((unsigned ^ sign) - sign)  # two's complement
+    return {"header": header, "signals": signals, "samples": samples, "tals": tals}
+
+
+def _text(field: bytes) -> str:
+    return field.decode("ascii").rstrip(" ")
+
+
+@pytest.mark.parametrize("bdf", [False, True], ids=["edf+", "bdf+"])
+def test_edf_and_bdf_files_follow_the_specification(
+    tmp_path: Path, columns: dict[str, np.ndarray], bdf: bool
+) -> None:
+    sample_bytes, dmin, dmax = (3, -8388608, 8388607) if bdf else (2, -32768, 32767)
+    path = write_edf(tmp_path / "session.edf", METADATA, columns, EVENTS, bdf=bdf)
+    parsed = parse_edf(path.read_bytes(), sample_bytes)
+    header, signals = parsed["header"], parsed["signals"]
+
+    assert header["version"] == (b"\xffBIOSEMI" if bdf else b"0       ")
+    assert _text(header["reserved"]).startswith("BDF+C" if bdf else "EDF+C")
+    assert _text(header["patient"]) == "S-001 X X X"  # code, sex, birthdate, name
+    assert _text(header["recording"]).startswith("Startdate 02-MAR-2026 session-7 X ")
+    assert (_text(header["startdate"]), _text(header["starttime"])) == ("02.03.26", "09.01.30")
+    duration = float(header["duration"])
+    per_record = round(duration / TA_S)
+    assert (duration, per_record) == (1.008, 28)  # whole ticks per record, about 1 s
+    ticks = len(columns["t"])
+    assert int(header["records"]) == -(-ticks // per_record)
+
+    labels = [_text(signal["label"]) for signal in signals]
+    assert labels == [*DEFAULT_SIGNALS, "BDF Annotations" if bdf else "EDF Annotations"]
+    units = {
+        label: _text(signal["dimension"]) for label, signal in zip(labels, signals, strict=True)
+    }
+    assert (units["theta"], units["charge_nC1"], units["lambda_hat1"]) == ("rad", "nC", "")
+    for name, signal, digital in zip(DEFAULT_SIGNALS, signals, parsed["samples"], strict=False):
+        assert (int(signal["dmin"]), int(signal["dmax"])) == (dmin, dmax)
+        assert int(signal["samples"]) == per_record
+        pmin, pmax = float(signal["pmin"]), float(signal["pmax"])
+        assert pmin < pmax
+        step = (pmax - pmin) / (dmax - dmin)
+        physical = pmin + (digital - dmin) * step
+        original = columns[name]
+        finite = np.isfinite(original)
+        assert np.abs(physical[:ticks][finite] - original[finite]).max() <= step
+        assert (digital[:ticks][~finite] == dmin).all()  # the lost tick: no data
+        assert (digital[ticks:] == dmin).all()  # the last record's padding
+
+    annotation = signals[-1]
+    assert (int(annotation["dmin"]), int(annotation["dmax"])) == (dmin, dmax)
+    found: list[tuple[float, str]] = []
+    for record, tal_bytes in enumerate(parsed["tals"]):
+        # EDF+ §2.2.4: the first TAL of every record keeps its start time and has no text.
+        keeping, rest = tal_bytes.split(b"\x14\x14\x00", 1)
+        assert float(keeping) == pytest.approx(record * duration)
+        assert keeping[:1] == b"+"
+        # EDF+ §2.2.2: TALs follow one another, each ending in \x00; the rest is \x00 padding.
+        tals = rest.rstrip(b"\x00").split(b"\x00") if rest.strip(b"\x00") else []
+        for tal in tals:
+            match = TAL.fullmatch(tal)
+            assert match is not None, tal
+            found.append((round(float(match.group(1)), 6), match.group(3).decode("utf-8")))
+
+    phase_names = {code: phase.value for phase, code in PHASE_CODES.items()}
+    phase = columns["phase"]
+    changes = np.flatnonzero(np.r_[True, phase[1:] != phase[:-1]])  # NaN differs from all
+    expected = [(tick * TA_S, f"phase {phase_names.get(phase[tick], '?')}") for tick in changes]
+    start_s = columns["t"][0]
+    (armed_row,) = np.flatnonzero(columns["tick"] == 13)  # placed by its tick, not its t_s
+    expected += [
+        (armed_row * TA_S, "armed: armed by therapist"),
+        (3.0 - start_s, "fault: λ̂ invalid for 3 pulses"),
+        (4.25 - start_s, "recording_dropped"),
+        (ticks * TA_S, "end of recorded data"),
+    ]
+    assert sorted(found) == sorted((round(onset, 6), text) for onset, text in expected)
+
+
+def test_a_saved_session_exports_in_every_format(
+    tmp_path: Path,
+    session_factory: sessionmaker[Session],
+    clinician: User,
+    subject_code: str,
+    columns: dict[str, np.ndarray],
+) -> None:
+    session_id = open_session(session_factory, clinician, subject_code)
+    names = list(columns)
+    table = np.column_stack(list(columns.values()))
+    with session_factory.begin() as db:
+        stim_session = db.get_one(StimulationSession, session_id)
+        for state in (SessionState.ARMED, SessionState.RUNNING, SessionState.FINISHED):
+            transition_session(db, stim_session, state, actor=clinician)
+        for sequence, first in enumerate(range(0, len(table), 27)):
+            append_recording_chunk(
+                db,
+                session_id=session_id,
+                sequence=sequence,
+                first_tick=first,
+                column_names=names,
+                values=table[first : first + 27],
+            )
+        add_event(db, session_id=session_id, t_s=1.0, kind="armed", data={"tick": 27})
+    with session_factory() as db:
+        written = {
+            fmt: export_session(db, session_id, tmp_path / f"s.{fmt}", fmt) for fmt in ExportFormat
+        }
+
+    assert [path.name for path in written[ExportFormat.CSV]] == ["s.csv", "s.json"]
+    document = json.loads((tmp_path / "s.json").read_text())
+    assert document["session"]["state"] == "finished"
+    assert document["session"]["parameter_snapshot"] == {"Ta_s": 0.036}
+    assert document["events"] == [
+        {"t_s": 1.0, "kind": "armed", "message": "", "data": {"tick": 27}}
+    ]
+    with h5py.File(tmp_path / "s.h5", "r") as handle:
+        assert handle.attrs["session_id"] == session_id
+        np.testing.assert_array_equal(handle["ticks"]["theta"][()], columns["theta"])
+    for fmt, sample_bytes in ((ExportFormat.EDF, 2), (ExportFormat.BDF, 3)):
+        parsed = parse_edf((tmp_path / f"s.{fmt}").read_bytes(), sample_bytes)
+        assert _text(parsed["header"]["patient"]).startswith(subject_code)
+        assert any(b"armed" in tal for tal in parsed["tals"])
