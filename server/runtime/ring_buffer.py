@@ -49,6 +49,7 @@ class RingBuffer:
         self._rows = np.zeros((capacity, len(self.fields)))
         self.written = 0
         """Rows published so far (the next row's sequence number)."""
+        self._claimed = 0
 
     def column(self, name: str) -> int:
         """The column index of ``name``."""
@@ -57,6 +58,7 @@ class RingBuffer:
     def append(self, record: Mapping[str, float]) -> int:
         """Write one record (every field must be present); returns its sequence number."""
         seq = self.written
+        self._claimed = seq + 1  # announce the slot before touching it (seqlock)
         row = self._rows[seq % self.capacity]
         for i, name in enumerate(self.fields):
             row[i] = record[name]
@@ -71,7 +73,9 @@ class RingBuffer:
         start = max(since, end - self.capacity)
         rows = self._copy(start, end)
         # Rows the writer reached while we copied may be torn: drop them, never return them.
-        overwritten = self.written - self.capacity
+        # ``_claimed``, not ``written``: the row being filled (not yet published) already
+        # overwrites the slot of the row ``capacity`` before it.
+        overwritten = self._claimed - self.capacity
         if overwritten > start:
             cut = min(overwritten - start, len(rows))
             rows = rows[cut:]

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from control_core.pipeline import RECORD_FIELDS, ControlPipeline, Setpoints
+from control_core.pipeline import RECORD_FIELDS, ControlPipeline, Setpoints, StepResult
 from control_core.signals import Measurement
 from devices.interfaces import AngleSource, EmgAmplifier, PulseCommand, Stimulator
 from server.safety.guard import StimulationGuard
@@ -71,14 +71,22 @@ class StationTick:
 
     def step(self, setpoints: Setpoints) -> dict[str, float]:
         """One tick; returns its record (keys :data:`TICK_FIELDS`)."""
-        result = self.pipeline.step(self.measure(), setpoints)
+        return self.actuate(self.pipeline.step(self.measure(), setpoints))
+
+    def actuate(self, result: StepResult, *, send: bool = True) -> dict[str, float]:
+        """Guard the pipeline's commands, complete its record, then send them (if ``send``).
+
+        The record (``result.record``, completed in place to :data:`TICK_FIELDS`) is filled
+        before the stimulator is called, so a tick whose update raises still has its record.
+        ``send=False`` is the supervisor's latched state (DESIGN.md §6.3): the guard still runs
+        (disarmed, it lets nothing through) but a stopped stimulator is not addressed.
+        """
         channel1, channel2 = self.devices.channels
         requested = {
             channel: PulseCommand(pulse.pulse_width_us, pulse.current_mA)
             for channel, pulse in zip((channel1, channel2), result.commands.pulses, strict=True)
         }
         guarded = self.guard.apply(requested)
-        self.devices.stimulator.update(guarded.pulses, DEVICE_TIMEOUT_S)
         limited = {channel for channel, _ in guarded.limited}
         sent1, sent2 = guarded.pulses[channel1], guarded.pulses[channel2]
         record = result.record
@@ -88,4 +96,6 @@ class StationTick:
         record["stim_pulse_width_us2"] = sent2.pulse_width_us
         record["guard_limited1"] = 1.0 if channel1 in limited else 0.0
         record["guard_limited2"] = 1.0 if channel2 in limited else 0.0
+        if send:
+            self.devices.stimulator.update(guarded.pulses, DEVICE_TIMEOUT_S)
         return record

@@ -1,0 +1,75 @@
+"""Commands to the runtime: applied by the control thread at the next tick boundary (DESIGN.md §3).
+
+Every command is a small frozen value put on a thread-safe queue by any thread
+(:meth:`ControlRuntime.submit`); the control thread drains the queue at the start of each tick,
+in order, so nothing changes in the middle of a tick. The emergency stop is *not* a command:
+it jumps every queue (DESIGN.md §6.4, :meth:`ControlRuntime.emergency_stop`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from control_core.pipeline import PipelineConfig, Setpoints
+from control_core.protocol import Protocol
+from server.safety.guard import ChannelLimits
+
+
+@dataclass(frozen=True, slots=True)
+class SetSetpoints:
+    """Manual setpoints from now on (latest wins); replaces a loaded protocol."""
+
+    setpoints: Setpoints
+
+
+@dataclass(frozen=True, slots=True)
+class LoadProtocol:
+    """Play ``protocol`` from its start (replaces manual setpoints or another protocol)."""
+
+    protocol: Protocol
+
+
+@dataclass(frozen=True, slots=True)
+class Pause:
+    """Hold the protocol where it is; the pipeline rests (stimulation ramps down)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Resume:
+    """Continue the protocol (or the manual setpoints) where :class:`Pause` held it."""
+
+
+@dataclass(frozen=True, slots=True)
+class Arm:
+    """Arm stimulation (DESIGN.md §6.1): an explicit action of the named clinician."""
+
+    clinician: str
+
+
+@dataclass(frozen=True, slots=True)
+class Disarm:
+    """A normal stop: no pulse, stimulator stopped, until the next :class:`Arm`."""
+
+    reason: str
+    by: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Reconfigure:
+    """Use ``config`` from this tick on (``ControlPipeline.reconfigure``: bumpless)."""
+
+    config: PipelineConfig
+
+
+@dataclass(frozen=True, slots=True)
+class SetLimits:
+    """New clinician limits per channel; raising one while armed needs ``confirm_raise``."""
+
+    channels: Mapping[int, ChannelLimits]
+    clinician: str
+    confirm_raise: bool = False
+
+
+Command = SetSetpoints | LoadProtocol | Pause | Resume | Arm | Disarm | Reconfigure | SetLimits
+"""Everything :meth:`ControlRuntime.submit` accepts."""

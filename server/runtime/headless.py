@@ -1,0 +1,94 @@
+"""A station on the virtual subject under the runtime: headless sessions, CI and benches.
+
+The same assembly as :func:`server.simulation.run_session` (its identified model, RehaStim 2
+device limits and simulation clinician limits, its default protocol), but the ticks run in a
+:class:`~server.runtime.runtime.ControlRuntime` with the safety supervisor, so a headless run
+exercises exactly what the clinic runs (DESIGN.md §3: one pipeline, three executors). With a
+:class:`~server.runtime.clock.VirtualClock` (the default) it runs as fast as possible and is
+deterministic for a seed; with :class:`~server.runtime.clock.MonotonicClock` it runs in real
+time on its own thread (``runtime.start()``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from control_core.pipeline import ControlPipeline, PipelineConfig
+from control_core.protocol import Protocol
+from devices.simulated import SubjectConfig, VirtualSubject
+from devices.simulated.rig import SimulatedRig
+from server.runtime.clock import Clock, VirtualClock
+from server.runtime.runtime import ControlRuntime, RuntimeOptions
+from server.runtime.tick import StationDevices, StationTick
+from server.safety.guard import StimulationGuard
+from server.safety.supervisor import SafetySupervisor, SupervisorConfig
+from server.simulation import (
+    REHASTIM2_LIMITS,
+    SIMULATION_CHANNEL_LIMITS,
+    identified_parameters,
+    session_protocol,
+)
+
+DEVICE_START_TIMEOUT_S = 1.0
+"""Start-up timeout of the simulated devices (they answer at once)."""
+
+
+@dataclass(frozen=True, slots=True)
+class SimulatedStation:
+    """The parts of a simulated station, for tests and tools that need to reach inside."""
+
+    runtime: ControlRuntime
+    rig: SimulatedRig
+    devices: StationDevices
+    supervisor: SafetySupervisor
+    protocol: Protocol
+
+
+def simulated_station(
+    subject: SubjectConfig,
+    *,
+    seed: int,
+    eemg_mode: str = "raw",
+    protocol: Protocol | None = None,
+    duration_s: float = 90.0,
+    clock: Clock | None = None,
+    supervisor_config: SupervisorConfig | None = None,
+    options: RuntimeOptions | None = None,
+    wrap_devices: Callable[[StationDevices], StationDevices] | None = None,
+) -> SimulatedStation:
+    """A runtime over a new virtual subject, its protocol loaded, devices started, not armed.
+
+    ``protocol`` defaults to :func:`server.simulation.session_protocol` for ``duration_s``;
+    ``supervisor_config`` to :meth:`SupervisorConfig.for_plant` of the identified model.
+    ``wrap_devices`` may wrap the rig's devices (e.g. to inject faults in tests). Arming
+    stays the caller's explicit action (``runtime.arm(clinician)``).
+    """
+    parameters = identified_parameters(subject)
+    plant = parameters.plant
+    rig = SimulatedRig(VirtualSubject(subject, seed, eemg_mode))
+    devices = StationDevices(rig.stimulator, rig.emg, rig.angle)
+    if wrap_devices is not None:
+        devices = wrap_devices(devices)
+    guard = StimulationGuard(
+        REHASTIM2_LIMITS, dict.fromkeys(devices.channels, SIMULATION_CHANNEL_LIMITS)
+    )
+    clock = clock if clock is not None else VirtualClock()
+    supervisor = SafetySupervisor(
+        guard,
+        devices.stimulator,
+        channels=devices.channels,
+        period_s=plant.Ta,
+        config=supervisor_config or SupervisorConfig.for_plant(plant),
+        now_s=lambda: clock.now_ns() / 1e9,
+    )
+    pipeline = ControlPipeline(PipelineConfig(parameters=parameters))
+    runtime = ControlRuntime(
+        StationTick(devices, pipeline, guard), supervisor, clock=clock, options=options
+    )
+    devices.stimulator.connect(DEVICE_START_TIMEOUT_S)
+    devices.emg.start(DEVICE_START_TIMEOUT_S)
+    devices.angle.start(DEVICE_START_TIMEOUT_S)
+    protocol = protocol or session_protocol(subject, None, duration_s)
+    runtime.load_protocol(protocol)
+    return SimulatedStation(runtime, rig, devices, supervisor, protocol)

@@ -1,0 +1,502 @@
+"""The control runtime: ticks of the station on a dedicated thread, or on a virtual clock.
+
+DESIGN.md §3: a small scheduler over :class:`~server.runtime.tick.StationTick`. Each tick, at
+its absolute deadline (``t_next += period``, never ``sleep(period)``):
+
+1. apply the queued commands (:mod:`server.runtime.commands`), in order: only here;
+2. ``supervisor.begin_tick``: heartbeat and the stimulator's asynchronous events;
+3. measure (a failed read is a fault and the pipeline gets an invalid measurement);
+4. ``ControlPipeline.step`` with the setpoints of the protocol (or the manual ones);
+5. ``supervisor.check_record``: invalid/stale/frozen angle, out of range, λ̂ invalid N pulses;
+   a fault found here already zeroes *this* tick's pulses;
+6. guard and stimulator (``StationTick.actuate``; nothing is sent while not armed);
+7. timing: an overrun (the tick ended after the next deadline) is counted and the schedule
+   skips to the next free slot, keeping its phase; K in a row is a fault;
+8. the record (:data:`RUNTIME_RECORD_FIELDS`) goes into the preallocated
+   :class:`~server.runtime.ring_buffer.RingBuffer`; statistics are updated.
+
+Executors: :meth:`ControlRuntime.start` runs the ticks on a dedicated thread with the wall
+clock, with the mitigations of notes/viser-realtime.md §2.4 for a thread in a busy process:
+``sys.setswitchinterval`` (0.5 ms) while running, ``gc.collect(); gc.freeze()`` at start,
+SCHED_FIFO on the control thread where permitted (whether it was granted is reported). With
+a :class:`~server.runtime.clock.VirtualClock`, :meth:`run_ticks` / :meth:`run_until_done` run
+the same ticks synchronously, as fast as possible and deterministically.
+
+The control thread touches only the device interfaces, the pipeline, the guard, the ring
+buffer, the statistics and the event log: no database, viser or socket (DESIGN.md §3). No
+globals: everything lives in the instance, so the runtime can move into its own process.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import os
+import queue
+import sys
+import threading
+from collections.abc import Mapping
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Any
+
+from control_core.pipeline import PipelineConfig, Setpoints
+from control_core.protocol import Protocol, ProtocolPlayer
+from control_core.signals import SAMPLE_PERIOD_S, Measurement
+from devices.interfaces import DeviceError
+from server.runtime.clock import Clock, MonotonicClock
+from server.runtime.commands import (
+    Arm,
+    Command,
+    Disarm,
+    LoadProtocol,
+    Pause,
+    Reconfigure,
+    Resume,
+    SetLimits,
+    SetSetpoints,
+)
+from server.runtime.ring_buffer import RingBuffer
+from server.runtime.tick import TICK_FIELDS, StationTick
+from server.runtime.timing import TimingStatistics
+from server.safety.events import EventKind, EventLog
+from server.safety.guard import ChannelLimits
+from server.safety.supervisor import SafetySupervisor
+
+RUNTIME_FIELDS = (
+    "wake_s",
+    "lateness_s",
+    "compute_s",
+    "overrun",
+    "armed",
+    "fault",
+    "paused",
+)
+"""Per tick: the wake-up time on the runtime's clock, how late it was for its deadline, the
+work's duration, the periods skipped after it (0 = none), whether stimulation was armed when it
+sent, the supervisor's fault code (:data:`~server.safety.supervisor.FAULT_CODES`, 0 = none) and
+whether the protocol was paused."""
+
+RUNTIME_RECORD_FIELDS = TICK_FIELDS + RUNTIME_FIELDS
+"""The ring buffer's schema: one schema for recorder, live view and UI (STYLE.md)."""
+
+DEFAULT_RING_CAPACITY = 8192
+"""Ticks the ring holds: ≈ 4.9 min at 36 ms, far beyond the recorder's ≥ 1 Hz reads."""
+
+SWITCH_INTERVAL_S = 0.0005
+"""GIL switch interval while running: notes/viser-realtime.md §2.2 measured p99 9.3 ms at
+0.5 ms against 42 ms at the default 5 ms in a busy process."""
+
+FIFO_PRIORITY = 50
+"""SCHED_FIFO priority of the control thread (notes §2.4: 50-80)."""
+
+JOIN_TIMEOUT_S = 1.0
+"""Bound on joining the control thread in :meth:`ControlRuntime.stop` (it wakes every period;
+a device call may hold it for its own timeout)."""
+
+REST = Setpoints()
+"""Setpoints while paused or without a protocol: the pipeline ramps stimulation down."""
+
+
+@dataclass(frozen=True, slots=True)
+class RuntimeOptions:
+    """How the runtime runs (not what it controls).
+
+    Attributes:
+        period_s: Ta; the paper's 36 ms.
+        ring_capacity: rows of the ring buffer.
+        fifo_priority: SCHED_FIFO priority of the control thread; None = do not ask.
+        switch_interval_s: ``sys.setswitchinterval`` while running; None = leave it.
+        freeze_gc: ``gc.collect(); gc.freeze()`` at :meth:`ControlRuntime.start`.
+    """
+
+    period_s: float = SAMPLE_PERIOD_S
+    ring_capacity: int = DEFAULT_RING_CAPACITY
+    fifo_priority: int | None = FIFO_PRIORITY
+    switch_interval_s: float | None = SWITCH_INTERVAL_S
+    freeze_gc: bool = True
+
+
+class ControlRuntime:
+    """Runs :class:`StationTick` ticks under the :class:`SafetySupervisor` (module docstring)."""
+
+    def __init__(
+        self,
+        tick: StationTick,
+        supervisor: SafetySupervisor,
+        *,
+        clock: Clock | None = None,
+        options: RuntimeOptions | None = None,
+    ) -> None:
+        self.tick = tick
+        self.supervisor = supervisor
+        self.clock: Clock = clock if clock is not None else MonotonicClock()
+        self.options = options or RuntimeOptions()
+        self.period_ns = round(self.options.period_s * 1e9)
+        self.ring = RingBuffer(RUNTIME_RECORD_FIELDS, self.options.ring_capacity)
+        self.statistics = TimingStatistics(self.options.period_s)
+        self.sched_fifo: bool | None = None
+        """Whether SCHED_FIFO was granted to the control thread (None: not started)."""
+        self.error: BaseException | None = None
+        """What ended the control thread, if a failure did."""
+        self._commands: queue.SimpleQueue[tuple[Command, Future[None]]] = queue.SimpleQueue()
+        self._player: ProtocolPlayer | None = None
+        self._manual = REST
+        self._paused = False
+        self._last_record: dict[str, float] | None = None
+        self._ticks = 0
+        self._t_next_ns: int | None = None
+        self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
+        self._old_switch_interval: float | None = None
+
+    # -- events and status (any thread) ---------------------------------------------------
+
+    @property
+    def events(self) -> EventLog:
+        """The supervisor's event log (drain it, or subscribe a non-blocking callback)."""
+        return self.supervisor.events
+
+    @property
+    def running(self) -> bool:
+        """True while the control thread runs."""
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def protocol_active(self) -> bool:
+        """True while a protocol is loaded and not finished."""
+        return self._player is not None
+
+    @property
+    def ticks(self) -> int:
+        return self._ticks
+
+    def device_status(self) -> dict[str, Any]:
+        """Per device: its state and last error, plus the supervisor (health RuntimeStatus)."""
+        devices = self.tick.devices
+        errors = self.supervisor.last_errors
+        supervisor = self.supervisor
+        return {
+            "stimulator": {
+                "state": devices.stimulator.state.value,
+                "last_error": errors.get("stimulator"),
+            },
+            "emg": {"state": devices.emg.state.value, "last_error": errors.get("sensors")},
+            "angle": {"state": devices.angle.state.value, "last_error": errors.get("sensors")},
+            "supervisor": {
+                "state": supervisor.state.value,
+                "faults": [fault.kind.value for fault in supervisor.faults],
+                "conditions": sorted(supervisor.conditions),
+            },
+            "runtime": {
+                "running": self.running,
+                "error": None if self.error is None else repr(self.error),
+            },
+        }
+
+    def timing_statistics(self) -> dict[str, float]:
+        """Lateness/compute percentiles, overrun counts, and the mitigations in effect."""
+        statistics = self.statistics.snapshot()
+        statistics["sched_fifo"] = float(bool(self.sched_fifo))
+        statistics["switch_interval_s"] = sys.getswitchinterval()
+        return statistics
+
+    # -- commands (any thread) ---------------------------------------------------------------
+
+    def submit(self, command: Command) -> Future[None]:
+        """Queue ``command`` for the next tick boundary; the future completes when applied
+        (with the exception, e.g. ``ArmRefused``, when it was refused)."""
+        future: Future[None] = Future()
+        self._commands.put((command, future))
+        return future
+
+    def arm(self, clinician: str) -> Future[None]:
+        return self.submit(Arm(clinician))
+
+    def disarm(self, reason: str, by: str | None = None) -> Future[None]:
+        return self.submit(Disarm(reason, by))
+
+    def set_setpoints(self, setpoints: Setpoints) -> Future[None]:
+        return self.submit(SetSetpoints(setpoints))
+
+    def load_protocol(self, protocol: Protocol) -> Future[None]:
+        return self.submit(LoadProtocol(protocol))
+
+    def pause(self) -> Future[None]:
+        return self.submit(Pause())
+
+    def resume(self) -> Future[None]:
+        return self.submit(Resume())
+
+    def reconfigure(self, config: PipelineConfig) -> Future[None]:
+        return self.submit(Reconfigure(config))
+
+    def set_limits(
+        self, channels: Mapping[int, ChannelLimits], clinician: str, *, confirm_raise: bool = False
+    ) -> Future[None]:
+        return self.submit(SetLimits(channels, clinician, confirm_raise))
+
+    def emergency_stop(self, source: str) -> None:
+        """Stop stimulation now from this thread, ahead of every queue, and latch (§6.4)."""
+        self.supervisor.emergency_stop(source)
+
+    def heartbeat(self) -> None:
+        """A remote script is alive (supervisor heartbeat, if configured)."""
+        self.supervisor.heartbeat()
+
+    # -- executors ---------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Run the ticks on a dedicated thread with the wall clock (module docstring)."""
+        if self.clock.virtual:
+            raise RuntimeError("a virtual clock runs synchronously: use run_ticks/run_until_done")
+        if self._thread is not None:
+            raise RuntimeError("the runtime was started already (a stopped runtime stays stopped)")
+        options = self.options
+        if options.switch_interval_s is not None:
+            self._old_switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(options.switch_interval_s)
+        if options.freeze_gc:
+            # Start-up garbage into the permanent generation: later collections skip it
+            # (notes §2.2: a full collection of the server's heap stalls every thread ~25 ms).
+            gc.collect()
+            gc.freeze()
+        started = threading.Event()
+        self._thread = threading.Thread(
+            target=self._run_thread, args=(started,), name="fes-control", daemon=True
+        )
+        self._thread.start()
+        started.wait(JOIN_TIMEOUT_S)
+        self._emit(
+            EventKind.RUNTIME_STARTED,
+            "Control runtime started.",
+            {
+                "period_s": options.period_s,
+                "sched_fifo": self.sched_fifo,
+                "switch_interval_s": sys.getswitchinterval(),
+            },
+        )
+
+    def stop(self, reason: str = "the control runtime stopped") -> None:
+        """Stop stimulation (at once, from this thread), then end the control thread.
+
+        Safe to call on every exit path and more than once; the owner wires it to atexit and
+        signal handlers (DESIGN.md §6.5).
+        """
+        self.supervisor.shutdown(reason)
+        self._stopping.set()
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(JOIN_TIMEOUT_S)
+        if self._old_switch_interval is not None:
+            sys.setswitchinterval(self._old_switch_interval)
+            self._old_switch_interval = None
+        self._fail_pending("the runtime stopped")
+        self._emit(EventKind.RUNTIME_STOPPED, f"Control runtime stopped: {reason}", {})
+
+    def run_ticks(self, n: int) -> int:
+        """Run ``n`` ticks on this thread (virtual clock: as fast as possible); returns n."""
+        self._require_synchronous()
+        for _ in range(n):
+            self._guarded_cycle(stop_at_protocol_end=False)
+        return n
+
+    def run_until_done(self, max_ticks: int | None = None) -> int:
+        """Run ticks until the protocol ends (or ``max_ticks``); returns the ticks run.
+
+        Queued commands apply first, so a protocol loaded just before counts; without a
+        protocol nothing runs.
+        """
+        self._require_synchronous()
+        done = 0
+        while max_ticks is None or done < max_ticks:
+            if not self._guarded_cycle(stop_at_protocol_end=True):
+                break
+            done += 1
+        return done
+
+    # -- the tick ----------------------------------------------------------------------------
+
+    def _require_synchronous(self) -> None:
+        if self.running:
+            raise RuntimeError("the control thread is running: it owns the ticks")
+
+    def _run_thread(self, started: threading.Event) -> None:
+        priority = self.options.fifo_priority
+        self.sched_fifo = False
+        if priority is not None and hasattr(os, "sched_setscheduler"):
+            try:
+                # pid 0 = the calling thread on Linux (notes §2.1).
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+                self.sched_fifo = True
+            except (PermissionError, OSError):
+                self.sched_fifo = False  # needs CAP_SYS_NICE or RLIMIT_RTPRIO
+        started.set()
+        try:
+            while not self._stopping.is_set():
+                self._guarded_cycle(stop_at_protocol_end=False)
+        except BaseException as error:  # latched by _guarded_cycle; reported
+            self.error = error
+
+    def _guarded_cycle(self, *, stop_at_protocol_end: bool) -> bool:
+        """:meth:`_cycle`; any failure in it latches stimulation off before it propagates."""
+        try:
+            return self._cycle(stop_at_protocol_end=stop_at_protocol_end)
+        except BaseException as error:
+            self.supervisor.runtime_error(error)
+            raise
+
+    def _cycle(self, *, stop_at_protocol_end: bool) -> bool:
+        """Sleep until the deadline, run one tick; False if the protocol ended instead."""
+        clock, period = self.clock, self.period_ns
+        if self._t_next_ns is None:
+            self._t_next_ns = clock.now_ns() + period
+        deadline = self._t_next_ns
+        clock.sleep_until(deadline)
+        wake = clock.now_ns()
+        supervisor = self.supervisor
+        supervisor.begin_tick(self._ticks)
+        self._apply_commands()
+        setpoints = self._next_setpoints()
+        if stop_at_protocol_end and self._player is None:
+            self._t_next_ns = deadline + period  # the slot passes without a tick
+            return False
+        if setpoints is None:
+            setpoints = REST
+        record = self._tick_body(setpoints)
+        end = clock.now_ns()
+        next_deadline = deadline + period
+        missed = 0
+        if end > next_deadline:
+            # Overrun: skip to the next free slot, keeping the phase (notes §2.4).
+            missed = (end - next_deadline) // period + 1
+        self.statistics.add((wake - deadline) / 1e9, (end - wake) / 1e9, missed)
+        supervisor.check_overruns(self.statistics.consecutive_overruns)
+        record["wake_s"] = wake / 1e9
+        record["lateness_s"] = (wake - deadline) / 1e9
+        record["compute_s"] = (end - wake) / 1e9
+        record["overrun"] = float(missed)
+        record["fault"] = supervisor.fault_code
+        record["paused"] = 1.0 if self._paused else 0.0
+        self.ring.append(record)
+        self._last_record = record
+        self._ticks += 1
+        self._t_next_ns = next_deadline + missed * period
+        return True
+
+    def _tick_body(self, setpoints: Setpoints) -> dict[str, float]:
+        """Measure, compute, check, actuate (module docstring, steps 3-6)."""
+        tick, supervisor = self.tick, self.supervisor
+        measured = True
+        try:
+            measurement = tick.measure()
+        except DeviceError as error:
+            measured = False
+            supervisor.sensor_error(error)
+            measurement = self._invalid_measurement()
+        result = tick.pipeline.step(measurement, setpoints)
+        supervisor.check_record(result.record, measured=measured)
+        permit = supervisor.send_permit()
+        result.record["armed"] = 0.0 if permit is None else 1.0
+        try:
+            record = tick.actuate(result, send=permit is not None)
+        except DeviceError as error:
+            supervisor.stimulator_error(error)
+            return result.record
+        if permit is not None:
+            supervisor.confirm_sent(permit)
+        return record
+
+    def _invalid_measurement(self) -> Measurement:
+        """What the pipeline gets when the sensors failed: nothing valid (it holds)."""
+        last = self._last_record
+        return Measurement(
+            t_s=last["t"] if last is not None else 0.0,
+            theta_rad=math.nan,
+            theta_dot_rad_s=math.nan,
+            emg_frames=(None, None),
+            angle_valid=False,
+        )
+
+    def _next_setpoints(self) -> Setpoints | None:
+        """This tick's setpoints; None when the protocol just ended (then disarmed)."""
+        if self._paused:
+            return REST
+        player = self._player
+        if player is None:
+            return self._manual
+        setpoints = player.step(self._last_record)
+        if setpoints is None:
+            self._player = None
+            failure = player.failure
+            self._emit(
+                EventKind.PROTOCOL_ENDED,
+                "The protocol ended." if failure is None else f"The protocol failed: {failure}",
+                {"failure": failure},
+            )
+            self._manual = REST
+            self.supervisor.disarm("the protocol ended")
+        return setpoints
+
+    def _apply_commands(self) -> None:
+        while True:
+            try:
+                command, future = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                self._apply(command)
+            except Exception as error:  # handed to the caller via the future
+                future.set_exception(error)
+            else:
+                future.set_result(None)
+
+    def _apply(self, command: Command) -> None:
+        supervisor = self.supervisor
+        match command:
+            case Arm(clinician):
+                supervisor.arm(clinician)
+            case Disarm(reason, by):
+                supervisor.disarm(reason, by)
+            case SetSetpoints(setpoints):
+                if self._player is not None:
+                    self._player = None
+                    self._emit(
+                        EventKind.SETPOINTS_MANUAL, "Protocol replaced by manual setpoints.", {}
+                    )
+                self._manual = setpoints
+            case LoadProtocol(protocol):
+                self._player = ProtocolPlayer(protocol)
+                self._emit(
+                    EventKind.PROTOCOL_LOADED,
+                    f"Protocol of {len(protocol.phases)} phases loaded.",
+                    {"phases": [phase.kind.value for phase in protocol.phases]},
+                )
+            case Pause():
+                self._paused = True
+                self._emit(EventKind.PAUSED, "Paused: the pipeline rests.", {})
+            case Resume():
+                self._paused = False
+                self._emit(EventKind.RESUMED, "Resumed.", {})
+            case Reconfigure(config):
+                self.tick.pipeline.reconfigure(config)
+                self._emit(
+                    EventKind.PARAMETERS_CHANGED, "Pipeline reconfigured.", {"config": repr(config)}
+                )
+            case SetLimits(channels, clinician, confirm_raise):
+                supervisor.set_limits(channels, clinician, confirm_raise=confirm_raise)
+
+    def _fail_pending(self, reason: str) -> None:
+        """Commands nobody will apply any more fail instead of waiting forever."""
+        while True:
+            try:
+                _, future = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if future.set_running_or_notify_cancel():
+                future.set_exception(RuntimeError(reason))
+
+    def _emit(self, kind: EventKind, message: str, data: Mapping[str, Any]) -> None:
+        self.events.emit(self.clock.now_ns() / 1e9, kind, message, data, tick=self._ticks)

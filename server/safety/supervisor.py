@@ -1,0 +1,504 @@
+"""The safety supervisor: arming, the fault latch and every stop (DESIGN.md §6).
+
+The supervisor owns the :class:`~server.safety.guard.StimulationGuard`'s arming and the
+stimulator's stop path; the guard still does every clamping (DESIGN.md §6.2). States
+(:class:`SupervisorState`): DISARMED (start-up, after a normal stop), ARMED, FAULTED (latched).
+
+* **Arming** (§6.1) is an explicit clinician action (:meth:`SafetySupervisor.arm`, at a tick
+  boundary), refused while any fault condition is present; it (re)initialises the stimulator's
+  channel list and arms the guard, which starts every channel from zero and ramps (slew limit).
+* **Faults** (§6.3, :class:`FaultKind`; detection rules in :class:`SupervisorConfig` and
+  :meth:`check_record`) latch stimulation off *within the tick that detects them*: the guard is
+  disarmed (so this tick's pulses are already zero) and the stimulator is stopped
+  (``stop``, falling back to ``emergency_stop``). Only :meth:`arm` leaves FAULTED; nothing
+  re-arms by itself. Conditions that persist (an invalid angle, a silent sensor) are reported
+  once, on their rising edge, and block arming while present.
+* **Emergency stop** (§6.4, :meth:`emergency_stop`) may be called from any thread: it calls
+  ``stimulator.emergency_stop()`` at once on the caller's thread, ahead of every queue, then
+  latches. A tick that was sending pulses at that very moment notices it (the stop
+  ``generation`` changed during its update) and stops the stimulator again.
+* **Shutdown** (§6.5, :meth:`shutdown`): the runtime's ``stop`` ends here on every exit path.
+* **Events** (§6.6): every arming, disarming, limit change, fault and stop goes to the
+  :class:`~server.safety.events.EventLog`, never to a database from here.
+
+Threads: the control thread calls everything but :meth:`emergency_stop`, :meth:`heartbeat` and
+:meth:`shutdown`, which any thread may call. The latch state is guarded by a small lock; the
+guard is disarmed by whichever thread latches (a disarm racing ``guard.apply`` can only turn
+pulses off, and :meth:`StimulationGuard.arm` resets the slew state).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, fields
+from enum import StrEnum
+from typing import Any
+
+from control_core.errors import ParameterError
+from control_core.parameters import PlantParameters
+from devices.interfaces import DeviceError, DeviceTimeout, Stimulator
+from server.safety.events import EventKind, EventLog
+from server.safety.guard import ChannelLimits, StimulationGuard
+
+DEFAULT_LAMBDA_INVALID_PULSES = 3
+"""N of "λ̂ invalid for N pulses" (DESIGN.md §6.3): 3 periods ≈ 110 ms, the control-loop
+watchdog figure of notes/devices-safety.md §5.3.3."""
+
+DEFAULT_MAX_CONSECUTIVE_OVERRUNS = 3
+"""K of "repeated loop overruns": 3 missed cycles ≈ 110 ms (notes §5.3.3)."""
+
+DEFAULT_ANGLE_STALE_TICKS = 2
+"""Ticks in a row whose angle sample is not newer than the last one: 2 periods = 72 ms is the
+first tick boundary beyond the 60 ms IMU staleness limit of notes §5.3.3."""
+
+DEFAULT_FROZEN_ANGLE_TICKS = 3
+"""Ticks in a row with a bit-identical angle while the same sensor reports motion (below)."""
+
+FROZEN_MIN_RATE_RAD_S = 0.1
+"""The frozen-angle rule fires only when |θ̇| ≥ this: the arm then moves ≥ 3.6 mrad per 36 ms
+period, above any angle encoder's resolution, so an unchanged θ contradicts the sensor's own
+rate. A sensor that freezes at rest (θ̇ = 0) is not detectable this way and is not claimed."""
+
+DEFAULT_ANGLE_MARGIN_FRACTION = 0.1
+"""Default safe range: ]θmax2, θmax1[ shrunk by 10 % of its width at each end (our choice; the
+clinician sets the subject's range)."""
+
+STOP_TIMEOUT_S = 0.1
+"""Wait for the stimulator's Stop acknowledgement (SM2 MaxResponseTime, notes §5.3.4)."""
+
+INIT_TIMEOUT_S = 1.0
+"""Wait for the stimulator's channel-list initialisation when arming (not on the tick path)."""
+
+
+class FaultKind(StrEnum):
+    """Every fault of DESIGN.md §6.3 (and the stops that latch like one)."""
+
+    STIMULATOR_ERROR = "stimulator_error"
+    STIMULATOR_TIMEOUT = "stimulator_timeout"
+    DEVICE_EVENT = "device_event"
+    SENSOR_ERROR = "sensor_error"
+    SENSOR_TIMEOUT = "sensor_timeout"
+    ANGLE_INVALID = "angle_invalid"
+    ANGLE_STALE = "angle_stale"
+    ANGLE_FROZEN = "angle_frozen"
+    ANGLE_OUT_OF_RANGE = "angle_out_of_range"
+    LAMBDA_INVALID = "lambda_invalid"
+    OVERRUNS = "overruns"
+    HEARTBEAT_LOST = "heartbeat_lost"
+    EMERGENCY_STOP = "emergency_stop"
+    SHUTDOWN = "shutdown"
+    RUNTIME_ERROR = "runtime_error"
+
+
+FAULT_CODES: dict[FaultKind, float] = {kind: float(i + 1) for i, kind in enumerate(FaultKind)}
+"""The tick record's ``fault`` codes (0 = no fault latched since arming)."""
+
+
+class SupervisorState(StrEnum):
+    DISARMED = "disarmed"
+    ARMED = "armed"
+    FAULTED = "faulted"
+
+
+class ArmRefused(Exception):
+    """Arming is not possible now; the message says what to fix first."""
+
+
+class LimitsRefused(Exception):
+    """A limit change was refused; the message says why."""
+
+
+@dataclass(frozen=True, slots=True)
+class Fault:
+    """One latched fault."""
+
+    kind: FaultKind
+    message: str
+    t_s: float
+    tick: int
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisorConfig:
+    """Fault thresholds (DESIGN.md §6.3). ``None`` switches an optional check off.
+
+    Attributes:
+        angle_range_rad: (low, high): θ must stay strictly inside; use :meth:`for_plant` to
+            check it lies inside the model's ]θmax2, θmax1[.
+        lambda_invalid_pulses: N; fault when ``lambda_invalid_count_i`` ≥ N.
+        max_consecutive_overruns: K; fault after K overrunning ticks in a row.
+        heartbeat_timeout_s: H; while armed, :meth:`SafetySupervisor.heartbeat` must be called
+            at least every H seconds (remote scripts), else stimulation stops.
+        angle_stale_ticks: fault after this many ticks without a newer angle sample.
+        frozen_angle_ticks: see :data:`FROZEN_MIN_RATE_RAD_S`.
+    """
+
+    angle_range_rad: tuple[float, float]
+    lambda_invalid_pulses: int = DEFAULT_LAMBDA_INVALID_PULSES
+    max_consecutive_overruns: int = DEFAULT_MAX_CONSECUTIVE_OVERRUNS
+    heartbeat_timeout_s: float | None = None
+    angle_stale_ticks: int = DEFAULT_ANGLE_STALE_TICKS
+    frozen_angle_ticks: int | None = DEFAULT_FROZEN_ANGLE_TICKS
+
+    def __post_init__(self) -> None:
+        low, high = self.angle_range_rad
+        if not (math.isfinite(low) and math.isfinite(high) and low < high):
+            raise ParameterError("angle_range_rad", f"need finite low < high, got {low}, {high}")
+        object.__setattr__(self, "angle_range_rad", (float(low), float(high)))
+        for name in ("lambda_invalid_pulses", "max_consecutive_overruns", "angle_stale_ticks"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ParameterError(name, f"must be an integer >= 1, got {value!r}")
+        frozen = self.frozen_angle_ticks
+        if frozen is not None and (isinstance(frozen, bool) or not isinstance(frozen, int)):
+            raise ParameterError("frozen_angle_ticks", f"must be an integer or None: {frozen!r}")
+        if frozen is not None and frozen < 1:
+            raise ParameterError("frozen_angle_ticks", f"must be >= 1, got {frozen}")
+        timeout = self.heartbeat_timeout_s
+        if timeout is not None and not (math.isfinite(timeout) and timeout > 0.0):
+            raise ParameterError("heartbeat_timeout_s", f"must be > 0 or None, got {timeout!r}")
+
+    @classmethod
+    def for_plant(
+        cls,
+        plant: PlantParameters,
+        angle_range_rad: tuple[float, float] | None = None,
+        **options: Any,
+    ) -> SupervisorConfig:
+        """A config whose safe range lies strictly inside the plant's ]θmax2, θmax1[.
+
+        Without ``angle_range_rad``, the range is shrunk by :data:`DEFAULT_ANGLE_MARGIN_FRACTION`.
+        """
+        lower, upper = plant.theta_max2, plant.theta_max1
+        if angle_range_rad is None:
+            margin = DEFAULT_ANGLE_MARGIN_FRACTION * (upper - lower)
+            angle_range_rad = (lower + margin, upper - margin)
+        low, high = angle_range_rad
+        if not lower < low < high < upper:
+            raise ParameterError(
+                "angle_range_rad",
+                f"must lie strictly within the model's range {lower:g} .. {upper:g} rad, "
+                f"got {low:g} .. {high:g}",
+            )
+        return cls(angle_range_rad=angle_range_rad, **options)
+
+
+class SafetySupervisor:
+    """Arming, fault detection and latch, and the stop path (module docstring)."""
+
+    def __init__(
+        self,
+        guard: StimulationGuard,
+        stimulator: Stimulator,
+        *,
+        channels: tuple[int, ...],
+        period_s: float,
+        config: SupervisorConfig,
+        now_s: Callable[[], float],
+        events: EventLog | None = None,
+    ) -> None:
+        self.guard = guard
+        self.stimulator = stimulator
+        self.channels = channels
+        self.period_s = period_s
+        self.config = config
+        self.events = events if events is not None else EventLog()
+        self._now_s = now_s
+        self._lock = threading.Lock()
+        self._state = SupervisorState.DISARMED
+        self._faults: list[Fault] = []
+        self._generation = 0
+        self._stimulator_ready = False
+        self._shut_down = False
+        self._tick = -1
+        self._last_heartbeat_s = now_s()
+        # Conditions of the tick being checked, and those present at the last check (edges).
+        self._pending: dict[FaultKind, str] = {}
+        self._active: frozenset[FaultKind] = frozenset()
+        self._overrunning = False
+        self._last_t = -math.inf
+        self._stale_ticks = 0
+        self._last_theta = math.nan
+        self._frozen_ticks = 0
+        self.last_errors: dict[str, str] = {}
+        """The last device error per device group ("stimulator", "sensors"), for health."""
+        guard.disarm()
+
+    # -- state ------------------------------------------------------------------------------
+
+    @property
+    def state(self) -> SupervisorState:
+        return self._state
+
+    @property
+    def armed(self) -> bool:
+        return self._state is SupervisorState.ARMED
+
+    @property
+    def faults(self) -> tuple[Fault, ...]:
+        """The faults latched since the last arming (oldest first)."""
+        with self._lock:
+            return tuple(self._faults)
+
+    @property
+    def fault_code(self) -> float:
+        """:data:`FAULT_CODES` of the first fault since arming (0.0: none)."""
+        faults = self._faults
+        return FAULT_CODES[faults[0].kind] if faults else 0.0
+
+    @property
+    def conditions(self) -> frozenset[FaultKind]:
+        """Fault conditions present at the last check (they block arming)."""
+        return self._active | ({FaultKind.OVERRUNS} if self._overrunning else frozenset())
+
+    # -- any thread -------------------------------------------------------------------------
+
+    def emergency_stop(self, source: str) -> None:
+        """Stop now, from the caller's thread, ahead of every queue; then latch (§6.4)."""
+        error: DeviceError | None = None
+        try:
+            self.stimulator.emergency_stop()
+        except DeviceError as caught:
+            error = caught
+        self._latch(FaultKind.EMERGENCY_STOP, f"Emergency stop ({source}).", {"source": source})
+        if error is not None:
+            self._emit(EventKind.STOP_UNCONFIRMED, str(error), {"source": source})
+        else:
+            self._emit(EventKind.STIMULATOR_STOPPED, "Emergency stop sent.", {"source": source})
+
+    def heartbeat(self) -> None:
+        """A remote script is alive (see ``SupervisorConfig.heartbeat_timeout_s``)."""
+        self._last_heartbeat_s = self._now_s()
+
+    def shutdown(self, reason: str) -> None:
+        """Stimulation off for good on this runtime (process or runtime shutdown, §6.5)."""
+        self._shut_down = True
+        self._latch(FaultKind.SHUTDOWN, reason, {})
+        self._stop_stimulator(reason)
+
+    # -- the control thread, at tick boundaries -------------------------------------------
+
+    def begin_tick(self, tick: int) -> None:
+        """Start checking tick ``tick``: heartbeat and the stimulator's asynchronous events."""
+        self._tick = tick
+        self._pending = {}
+        timeout = self.config.heartbeat_timeout_s
+        if self.armed and timeout is not None:
+            silent_s = self._now_s() - self._last_heartbeat_s
+            if silent_s > timeout:
+                self._fault(
+                    FaultKind.HEARTBEAT_LOST,
+                    f"No supervisor heartbeat for {silent_s:.3f} s (limit {timeout:g} s): "
+                    "the remote controller is gone.",
+                )
+        for event in self.stimulator.events():
+            self.last_errors["stimulator"] = event.message
+            self._emit(
+                EventKind.DEVICE_EVENT,
+                event.message,
+                {"device_kind": event.kind, "device_t_s": event.t_s},
+            )
+            # Every asynchronous stimulator report is an error report (devices.interfaces).
+            self._fault(
+                FaultKind.DEVICE_EVENT, f"Stimulator reported {event.kind}: {event.message}"
+            )
+
+    def sensor_error(self, error: DeviceError) -> None:
+        """A sensor read failed this tick (a condition until a read succeeds again)."""
+        kind = (
+            FaultKind.SENSOR_TIMEOUT if isinstance(error, DeviceTimeout) else FaultKind.SENSOR_ERROR
+        )
+        self.last_errors["sensors"] = str(error)
+        self._pending[kind] = f"Sensor read failed: {error}"
+
+    def check_record(self, record: Mapping[str, float], *, measured: bool) -> None:
+        """Check the pipeline's record of this tick before its pulses are sent (§6.3).
+
+        ``measured`` is False when the sensor read failed (the record then holds the last
+        valid angle, and the staleness and freeze counters do not advance).
+        """
+        config, pending = self.config, self._pending
+        if record["angle_valid"] == 0.0:
+            pending[FaultKind.ANGLE_INVALID] = "The angle sensor reports an invalid angle."
+        else:
+            theta = record["theta"]
+            low, high = config.angle_range_rad
+            if not low < theta < high:
+                pending[FaultKind.ANGLE_OUT_OF_RANGE] = (
+                    f"Angle {theta:.3f} rad outside the safe range {low:.3f} .. {high:.3f} rad."
+                )
+            if measured:
+                self._check_stale_frozen(record["t"], theta, record["theta_dot"])
+        n = config.lambda_invalid_pulses
+        for muscle in (1, 2):
+            count = record[f"lambda_invalid_count{muscle}"]
+            if count >= n:
+                pending[FaultKind.LAMBDA_INVALID] = (
+                    f"No valid λ̂ (eEMG) of muscle {muscle} for {count:.0f} pulses (limit {n})."
+                )
+        present = frozenset(pending)
+        for kind in present - self._active:
+            self._fault(kind, pending[kind])
+        self._active = present
+
+    def send_permit(self) -> int | None:
+        """The stop generation if this tick may send pulses, else None (latched or disarmed)."""
+        generation = self._generation  # read before the state: see confirm_sent
+        return generation if self._state is SupervisorState.ARMED else None
+
+    def confirm_sent(self, permit: int) -> None:
+        """After an update: a stop that raced it (another thread) is sent again."""
+        if self._generation != permit:
+            self._stop_stimulator("a stop arrived while pulses were being sent")
+
+    def stimulator_error(self, error: DeviceError) -> None:
+        """The stimulator's update failed this tick."""
+        self.last_errors["stimulator"] = str(error)
+        timeout = isinstance(error, DeviceTimeout)
+        kind = FaultKind.STIMULATOR_TIMEOUT if timeout else FaultKind.STIMULATOR_ERROR
+        self._fault(kind, f"Stimulator update failed: {error}")
+
+    def check_overruns(self, consecutive: int) -> None:
+        """Fault after K overrunning ticks in a row (once per run of overruns)."""
+        k = self.config.max_consecutive_overruns
+        overrunning = consecutive >= k
+        if overrunning and not self._overrunning:
+            self._fault(FaultKind.OVERRUNS, f"{consecutive} control ticks in a row overran.")
+        self._overrunning = overrunning
+
+    def runtime_error(self, error: BaseException) -> None:
+        """The tick itself failed (a bug): latch and stop."""
+        self._fault(FaultKind.RUNTIME_ERROR, f"The control tick failed: {error!r}")
+
+    def arm(self, clinician: str) -> None:
+        """Arm stimulation for ``clinician`` (§6.1): from zero, refused while a fault persists."""
+        if not isinstance(clinician, str) or not clinician.strip():
+            self._refuse("Arming needs the name of the clinician who arms.", clinician)
+        conditions = self.conditions
+        if conditions:
+            names = ", ".join(sorted(conditions))
+            self._refuse(f"Fault conditions still present: {names}. Fix them first.", clinician)
+        if self._shut_down:
+            self._refuse("The runtime has shut down.", clinician)
+        try:
+            if not self._stimulator_ready:
+                self.stimulator.init(list(self.channels), self.period_s, INIT_TIMEOUT_S)
+        except DeviceError as error:
+            self._refuse(f"The stimulator could not be initialised: {error}", clinician)
+        with self._lock:
+            cleared = [fault.kind.value for fault in self._faults]
+            self._faults = []
+            self._stimulator_ready = True
+            self.guard.arm()
+            self._state = SupervisorState.ARMED
+        self._last_heartbeat_s = self._now_s()
+        self._emit(
+            EventKind.ARMED,
+            f"Stimulation armed by {clinician}; it starts at zero.",
+            {"clinician": clinician, "cleared_faults": cleared, "limits": self._limits_data()},
+        )
+
+    def disarm(self, reason: str, by: str | None = None) -> None:
+        """A normal stop: no pulse from now on, stimulator stopped; a latched fault stays."""
+        with self._lock:
+            self.guard.disarm()
+            if self._state is SupervisorState.ARMED:
+                self._state = SupervisorState.DISARMED
+            self._generation += 1
+        self._emit(EventKind.DISARMED, f"Stimulation disarmed: {reason}", {"by": by})
+        self._stop_stimulator(reason)
+
+    def set_limits(
+        self, channels: Mapping[int, ChannelLimits], clinician: str, *, confirm_raise: bool = False
+    ) -> None:
+        """Replace the clinician limits; raising any while armed needs ``confirm_raise``."""
+        if set(channels) != set(self.guard.channels):
+            message = f"limits must cover exactly the channels {sorted(self.guard.channels)}"
+            self._emit(EventKind.LIMITS_REFUSED, message, {"clinician": clinician})
+            raise LimitsRefused(message)
+        raised = [
+            channel
+            for channel, new in channels.items()
+            if any(
+                getattr(new, f.name) > getattr(self.guard.channels[channel], f.name)
+                for f in fields(new)
+            )
+        ]
+        if raised and self.armed and not confirm_raise:
+            message = f"raising limits of channels {raised} while armed needs a confirmation"
+            self._emit(EventKind.LIMITS_REFUSED, message, {"clinician": clinician})
+            raise LimitsRefused(message)
+        old = self._limits_data()
+        self.guard.channels = dict(channels)
+        self._emit(
+            EventKind.LIMITS_CHANGED,
+            f"Clinician limits changed by {clinician}.",
+            {"clinician": clinician, "old": old, "new": self._limits_data(), "raised": raised},
+        )
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _check_stale_frozen(self, t: float, theta: float, theta_dot: float) -> None:
+        config, pending = self.config, self._pending
+        self._stale_ticks = self._stale_ticks + 1 if t <= self._last_t else 0
+        self._last_t = max(t, self._last_t)
+        if self._stale_ticks >= config.angle_stale_ticks:
+            pending[FaultKind.ANGLE_STALE] = (
+                f"No new angle sample for {self._stale_ticks} ticks: the sensor is stale."
+            )
+        moving = abs(theta_dot) >= FROZEN_MIN_RATE_RAD_S
+        self._frozen_ticks = self._frozen_ticks + 1 if moving and theta == self._last_theta else 0
+        self._last_theta = theta
+        frozen = config.frozen_angle_ticks
+        if frozen is not None and self._frozen_ticks >= frozen:
+            pending[FaultKind.ANGLE_FROZEN] = (
+                f"The angle has not changed for {self._frozen_ticks} ticks although its "
+                f"sensor reports {theta_dot:.2f} rad/s: the sensor is frozen."
+            )
+
+    def _fault(self, kind: FaultKind, message: str) -> None:
+        """Latch ``kind`` and stop the stimulator (control thread)."""
+        self._latch(kind, message, {})
+        # Always: a stop costs nothing when idle, and "idle" is the host's belief, not the device's.
+        self._stop_stimulator(message)
+
+    def _latch(self, kind: FaultKind, message: str, data: Mapping[str, Any]) -> None:
+        """FAULTED, guard off, stop generation bumped, event."""
+        now = self._now_s()
+        with self._lock:
+            was_armed = self._state is SupervisorState.ARMED
+            self.guard.disarm()
+            self._state = SupervisorState.FAULTED
+            self._faults.append(Fault(kind, message, now, self._tick))
+            self._generation += 1
+            self._stimulator_ready = False
+        self._emit(EventKind.FAULT, message, {"fault": kind.value, "was_armed": was_armed, **data})
+
+    def _stop_stimulator(self, reason: str) -> None:
+        """Stop, falling back to the emergency stop; an unconfirmed stop is an event."""
+        self._stimulator_ready = False  # a stopped ScienceMode session needs init to resume
+        try:
+            self.stimulator.stop(STOP_TIMEOUT_S)
+        except DeviceError as stop_error:
+            try:
+                self.stimulator.emergency_stop()
+            except DeviceError as error:
+                self._emit(
+                    EventKind.STOP_UNCONFIRMED,
+                    f"Stop not confirmed ({stop_error}; {error}).",
+                    {"reason": reason},
+                )
+                return
+        self._emit(EventKind.STIMULATOR_STOPPED, f"Stimulator stopped: {reason}", {})
+
+    def _refuse(self, message: str, clinician: object) -> None:
+        self._emit(EventKind.ARM_REFUSED, message, {"clinician": str(clinician)})
+        raise ArmRefused(message)
+
+    def _limits_data(self) -> dict[str, Any]:
+        return {str(channel): asdict(limits) for channel, limits in self.guard.channels.items()}
+
+    def _emit(self, kind: EventKind, message: str, data: Mapping[str, Any]) -> None:
+        self.events.emit(self._now_s(), kind, message, data, tick=self._tick)

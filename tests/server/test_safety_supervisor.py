@@ -1,0 +1,492 @@
+"""The safety supervisor under the runtime: every fault of DESIGN.md §6.3 stops stimulation
+within one tick, is an event, and needs a clinician's re-arm; arming starts at zero (§6.1).
+
+Each fault is injected on the simulated rig through device wrappers (or a virtual clock that a
+slow device advances); the runtime runs on the virtual clock, so every tick is deterministic.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
+from types import TracebackType
+from typing import Self
+
+import pytest
+
+from devices.interfaces import (
+    AngleSample,
+    AngleSource,
+    DeviceError,
+    DeviceEvent,
+    DeviceFault,
+    DeviceState,
+    DeviceTimeout,
+    EmgAmplifier,
+    EmgFrames,
+    PulseCommand,
+    Stimulator,
+)
+from devices.simulated import load_subject_config
+from server.runtime.clock import VirtualClock
+from server.runtime.headless import simulated_station
+from server.runtime.tick import StationDevices
+from server.safety.events import EventKind
+from server.safety.supervisor import (
+    ArmRefused,
+    FaultKind,
+    LimitsRefused,
+    SupervisorConfig,
+    SupervisorState,
+)
+from server.simulation import SIMULATION_CHANNEL_LIMITS, identified_parameters, session_protocol
+
+SEED = 11
+CALIBRATION = {"phases": [{"kind": "lambda_range_calibration", "muscle": 1, "timeout_s": 30}]}
+"""Open-loop ramp of muscle 1: stimulation rises steadily, so a stop is visible at once."""
+STIMULATING_TICKS = 120
+"""Ticks into the calibration after which muscle 1 gets pulses (transition ramp + baseline)."""
+SLEW_MA = SIMULATION_CHANNEL_LIMITS.max_current_increase_mA_per_pulse
+
+
+class SpyStimulator:
+    """A stimulator wrapper that records every call (and its thread) and injects failures."""
+
+    def __init__(self, inner: Stimulator) -> None:
+        self.inner = inner
+        self.calls: list[str] = []
+        self.emergency_threads: list[int] = []
+        self.fail_update: DeviceError | None = None
+        self.pending_events: list[DeviceEvent] = []
+
+    @property
+    def state(self) -> DeviceState:
+        return self.inner.state
+
+    def connect(self, timeout_s: float) -> None:
+        self.inner.connect(timeout_s)
+
+    def init(self, channels: Sequence[int], period_s: float, timeout_s: float) -> float:
+        self.calls.append("init")
+        return self.inner.init(channels, period_s, timeout_s)
+
+    def update(self, pulses: Mapping[int, PulseCommand], timeout_s: float) -> None:
+        self.calls.append("update")
+        if self.fail_update is not None:
+            raise self.fail_update
+        self.inner.update(pulses, timeout_s)
+
+    def single_pulse(
+        self, channel: int, pulse_width_us: float, current_mA: float, timeout_s: float
+    ) -> None:
+        self.inner.single_pulse(channel, pulse_width_us, current_mA, timeout_s)
+
+    def stop(self, timeout_s: float) -> None:
+        self.calls.append("stop")
+        self.inner.stop(timeout_s)
+
+    def emergency_stop(self) -> None:
+        self.calls.append("emergency_stop")
+        self.emergency_threads.append(threading.get_ident())
+        self.inner.emergency_stop()
+
+    def events(self) -> list[DeviceEvent]:
+        events, self.pending_events = self.pending_events, []
+        return events
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def updates_since_last_stop(self) -> int:
+        stops = [i for i, call in enumerate(self.calls) if call in ("stop", "emergency_stop")]
+        return self.calls[stops[-1] + 1 :].count("update") if stops else -1
+
+
+class FaultyAngle:
+    """An angle source wrapper: ``fault`` rewrites (or replaces) the real sample."""
+
+    def __init__(self, inner: AngleSource) -> None:
+        self.inner = inner
+        self.fault: Callable[[AngleSample, AngleSample | None], AngleSample] | None = None
+        self.on_read: Callable[[], None] | None = None
+        self._last: AngleSample | None = None
+
+    @property
+    def state(self) -> DeviceState:
+        return self.inner.state
+
+    def start(self, timeout_s: float) -> None:
+        self.inner.start(timeout_s)
+
+    def read(self, timeout_s: float) -> AngleSample:
+        if self.on_read is not None:
+            self.on_read()
+        sample = self.inner.read(timeout_s)
+        if self.fault is not None:
+            sample = self.fault(sample, self._last)
+        self._last = sample
+        return sample
+
+    def stop(self) -> None:
+        self.inner.stop()
+
+
+class FaultyEmg:
+    """An EMG wrapper: ``fault`` rewrites the frames (or raises)."""
+
+    def __init__(self, inner: EmgAmplifier) -> None:
+        self.inner = inner
+        self.fault: Callable[[EmgFrames], EmgFrames] | None = None
+
+    @property
+    def state(self) -> DeviceState:
+        return self.inner.state
+
+    @property
+    def sample_rate_hz(self) -> float:
+        return self.inner.sample_rate_hz
+
+    def start(self, timeout_s: float) -> None:
+        self.inner.start(timeout_s)
+
+    def read_frames(self, timeout_s: float) -> EmgFrames:
+        frames = self.inner.read_frames(timeout_s)
+        return frames if self.fault is None else self.fault(frames)
+
+    def stop(self) -> None:
+        self.inner.stop()
+
+
+class Rig:
+    """A simulated station whose devices are wrapped for fault injection, armed and stimulating."""
+
+    def __init__(self, *, clock: VirtualClock | None = None, **config: object) -> None:
+        subject = load_subject_config("nominal")
+        plant = identified_parameters(subject).plant
+        self.clock = clock or VirtualClock()
+
+        def wrap(devices: StationDevices) -> StationDevices:
+            self.stimulator = SpyStimulator(devices.stimulator)
+            self.emg = FaultyEmg(devices.emg)
+            self.angle = FaultyAngle(devices.angle)
+            return StationDevices(self.stimulator, self.emg, self.angle)
+
+        station = simulated_station(
+            subject,
+            seed=SEED,
+            eemg_mode="feature",
+            protocol=session_protocol(subject, CALIBRATION, 30.0),
+            clock=self.clock,
+            supervisor_config=SupervisorConfig.for_plant(plant, **config),
+            wrap_devices=wrap,
+        )
+        self.station = station
+        self.runtime = station.runtime
+        self.supervisor = station.supervisor
+        self.range = self.supervisor.config.angle_range_rad
+
+    def arm(self) -> None:
+        future = self.runtime.arm("Dr. Test")
+        self.runtime.run_ticks(1)
+        future.result(timeout=0)
+
+    def stimulate(self) -> None:
+        """Arm and run until muscle 1 is stimulated."""
+        self.arm()
+        self.runtime.run_ticks(STIMULATING_TICKS)
+        assert self.latest("stim_current_mA1") > 0.0
+
+    def latest(self, field: str) -> float:
+        record = self.runtime.ring.latest()
+        assert record is not None
+        return record[field]
+
+    def fault_kinds(self) -> list[str]:
+        return [
+            event.data["fault"]
+            for event in self.runtime.events.drain()
+            if event.kind is EventKind.FAULT
+        ]
+
+    def assert_latched(self, kind: FaultKind, *, same_tick: bool) -> None:
+        """Stopped within one tick: pulses zero (this tick or the next), stop sent, event."""
+        if not same_tick:
+            self.runtime.run_ticks(1)
+        assert self.latest("stim_current_mA1") == 0.0
+        assert self.latest("stim_current_mA2") == 0.0
+        assert self.latest("armed") == 0.0
+        assert self.supervisor.state is SupervisorState.FAULTED
+        assert self.stimulator.updates_since_last_stop() == 0
+        assert kind.value in self.fault_kinds()
+        # No auto re-arm: more ticks stay at zero and send nothing.
+        self.runtime.run_ticks(5)
+        assert self.latest("stim_current_mA1") == 0.0
+        assert self.stimulator.updates_since_last_stop() == 0
+
+    def assert_rearm_starts_at_zero(self) -> None:
+        self.arm()
+        first = self.latest("stim_current_mA1")
+        assert 0.0 <= first <= SLEW_MA  # the guard ramps from zero
+        assert self.supervisor.state is SupervisorState.ARMED
+
+
+def test_sensor_device_error_and_timeout_latch_in_the_same_tick() -> None:
+    for error, kind in (
+        (DeviceFault("angle sensor unplugged"), FaultKind.SENSOR_ERROR),
+        (DeviceTimeout("no angle sample within 30 ms"), FaultKind.SENSOR_TIMEOUT),
+    ):
+        rig = Rig()
+        rig.stimulate()
+
+        def fail(
+            _sample: AngleSample, _last: AngleSample | None, e: DeviceError = error
+        ) -> AngleSample:
+            raise e
+
+        rig.angle.fault = fail
+        rig.runtime.run_ticks(1)
+        rig.assert_latched(kind, same_tick=True)
+        with pytest.raises(ArmRefused, match=kind.value):
+            rig.arm()
+        rig.angle.fault = None
+        rig.runtime.run_ticks(1)
+        rig.assert_rearm_starts_at_zero()
+        assert rig.supervisor.last_errors["sensors"] == str(error)
+
+
+@pytest.mark.parametrize(
+    ("error", "kind"),
+    [
+        (DeviceFault("electrode error on channel 1"), FaultKind.STIMULATOR_ERROR),
+        (DeviceTimeout("no acknowledgement within 30 ms"), FaultKind.STIMULATOR_TIMEOUT),
+    ],
+)
+def test_stimulator_error_and_timeout(error: DeviceError, kind: FaultKind) -> None:
+    rig = Rig()
+    rig.stimulate()
+    rig.stimulator.fail_update = error
+    rig.runtime.run_ticks(1)
+    assert rig.stimulator.calls[-1] == "stop"  # the failing tick already sent Stop
+    rig.stimulator.fail_update = None
+    rig.assert_latched(kind, same_tick=False)
+    rig.assert_rearm_starts_at_zero()
+
+
+def test_device_event_from_the_stimulator() -> None:
+    rig = Rig()
+    rig.stimulate()
+    rig.stimulator.pending_events.append(
+        DeviceEvent(1.0, "stimulation_error", "Electrode error on channel 1.")
+    )
+    rig.runtime.run_ticks(1)  # reported between ticks, handled at the next boundary
+    rig.assert_latched(FaultKind.DEVICE_EVENT, same_tick=True)
+    rig.assert_rearm_starts_at_zero()
+
+
+def test_invalid_angle() -> None:
+    rig = Rig()
+    rig.stimulate()
+    rig.angle.fault = lambda sample, _last: replace(sample, valid=False)
+    rig.runtime.run_ticks(1)
+    rig.assert_latched(FaultKind.ANGLE_INVALID, same_tick=True)
+    with pytest.raises(ArmRefused):
+        rig.arm()
+    rig.angle.fault = None
+    rig.runtime.run_ticks(1)
+    rig.assert_rearm_starts_at_zero()
+
+
+def test_stale_angle() -> None:
+    rig = Rig()
+    rig.stimulate()
+    # The sensor keeps delivering its previous sample: its time stamp stops advancing.
+    rig.angle.fault = lambda sample, last: last if last is not None else sample
+    rig.runtime.run_ticks(1)
+    assert rig.supervisor.state is SupervisorState.ARMED  # one repeat is 36 ms old: tolerated
+    rig.runtime.run_ticks(1)
+    rig.assert_latched(FaultKind.ANGLE_STALE, same_tick=True)
+
+
+def test_frozen_angle_while_the_sensor_reports_motion() -> None:
+    rig = Rig()
+    rig.stimulate()
+    frozen = {"theta": None}
+
+    def freeze(sample: AngleSample, _last: AngleSample | None) -> AngleSample:
+        if frozen["theta"] is None:
+            frozen["theta"] = sample.theta_rad
+        return replace(sample, theta_rad=frozen["theta"], theta_dot_rad_s=0.5)
+
+    rig.angle.fault = freeze
+    ticks = rig.supervisor.config.frozen_angle_ticks
+    assert ticks is not None
+    rig.runtime.run_ticks(ticks)  # the first frozen reading is a change; then `ticks` repeats
+    assert rig.supervisor.state is SupervisorState.ARMED
+    rig.runtime.run_ticks(1)
+    rig.assert_latched(FaultKind.ANGLE_FROZEN, same_tick=True)
+
+
+def test_a_still_arm_is_not_a_frozen_sensor() -> None:
+    """At rest the simulated arm sticks (static friction): θ repeats exactly with θ̇ = 0."""
+    rig = Rig()
+    rig.runtime.run_ticks(50)
+    assert rig.supervisor.conditions == frozenset()
+
+
+def test_lambda_invalid_for_n_pulses() -> None:
+    rig = Rig()
+    rig.stimulate()
+    rig.emg.fault = lambda frames: replace(frames, lambda_features=(None, None))
+    n = rig.supervisor.config.lambda_invalid_pulses
+    rig.runtime.run_ticks(n - 1)
+    assert rig.supervisor.state is SupervisorState.ARMED
+    assert rig.latest("lambda_invalid_count1") == n - 1
+    rig.runtime.run_ticks(1)
+    rig.assert_latched(FaultKind.LAMBDA_INVALID, same_tick=True)
+
+
+def test_angle_out_of_the_safe_range() -> None:
+    rig = Rig()
+    rig.stimulate()
+    high = rig.range[1]
+    rig.angle.fault = lambda sample, _last: replace(sample, theta_rad=high + 0.01)
+    rig.runtime.run_ticks(1)
+    rig.assert_latched(FaultKind.ANGLE_OUT_OF_RANGE, same_tick=True)
+    with pytest.raises(ArmRefused, match="angle_out_of_range"):
+        rig.arm()
+
+
+def test_safe_range_must_lie_inside_the_model_range() -> None:
+    plant = identified_parameters(load_subject_config("nominal")).plant
+    with pytest.raises(ValueError, match="strictly within"):
+        SupervisorConfig.for_plant(plant, angle_range_rad=(plant.theta_max2, 0.0))
+
+
+def test_k_overruns_in_a_row() -> None:
+    clock = VirtualClock()
+    rig = Rig(clock=clock)
+    rig.stimulate()
+    k = rig.supervisor.config.max_consecutive_overruns
+    slow_ns = round(1.2 * rig.runtime.period_ns)  # a device that takes 43 ms to answer
+    rig.angle.on_read = lambda: clock.advance(slow_ns)
+    rig.runtime.run_ticks(k - 1)
+    assert rig.supervisor.state is SupervisorState.ARMED
+    assert rig.runtime.statistics.consecutive_overruns == k - 1
+    rig.runtime.run_ticks(1)  # the K-th overrun latches at the end of its tick
+    rig.angle.on_read = None
+    assert rig.latest("overrun") == 1.0
+    rig.assert_latched(FaultKind.OVERRUNS, same_tick=False)
+    rig.assert_rearm_starts_at_zero()
+    assert rig.runtime.timing_statistics()["overruns"] == k
+
+
+def test_lost_heartbeat() -> None:
+    rig = Rig(heartbeat_timeout_s=0.5)
+    rig.arm()  # arming counts as a heartbeat
+    last_beat_s = 0.0
+    for _ in range(STIMULATING_TICKS):  # a script that keeps calling in keeps stimulation on
+        last_beat_s = rig.clock.now_ns() / 1e9
+        rig.runtime.heartbeat()
+        rig.runtime.run_ticks(1)
+    assert rig.supervisor.state is SupervisorState.ARMED
+    assert rig.latest("stim_current_mA1") > 0.0
+    ticks = 0
+    while rig.supervisor.state is SupervisorState.ARMED:
+        rig.runtime.run_ticks(1)
+        ticks += 1
+    # The last heartbeat came before the last armed tick above; the fault is detected at the
+    # first tick boundary more than H = 0.5 s later (14 periods = 0.504 s) and the pulses of
+    # that very tick are already zero.
+    assert ticks == 13
+    assert rig.clock.now_ns() / 1e9 - last_beat_s == pytest.approx(0.504)
+    rig.assert_latched(FaultKind.HEARTBEAT_LOST, same_tick=True)
+    rig.assert_rearm_starts_at_zero()
+
+
+def test_emergency_stop_jumps_a_queued_backlog() -> None:
+    rig = Rig()
+    rig.stimulate()
+    backlog = [rig.runtime.resume() for _ in range(1000)]
+    rig.runtime.emergency_stop("test: UI stop button")
+    # Reached the stimulator from this thread, before any queued command ran.
+    assert rig.stimulator.calls[-1] == "emergency_stop"
+    assert rig.stimulator.emergency_threads == [threading.get_ident()]
+    assert not any(future.done() for future in backlog)
+    assert rig.supervisor.state is SupervisorState.FAULTED
+    rig.assert_latched(FaultKind.EMERGENCY_STOP, same_tick=False)
+    assert all(future.done() for future in backlog)
+    rig.assert_rearm_starts_at_zero()
+
+
+def test_runtime_stop_stops_stimulation_for_good() -> None:
+    rig = Rig()
+    rig.stimulate()
+    pending = rig.runtime.arm("Dr. Late")
+    rig.runtime.stop("test: process shutdown")
+    assert rig.stimulator.calls[-1] == "stop"
+    assert rig.supervisor.state is SupervisorState.FAULTED
+    kinds = [event.kind for event in rig.runtime.events.drain()]
+    assert EventKind.FAULT in kinds
+    assert kinds[-1] is EventKind.RUNTIME_STOPPED
+    with pytest.raises(RuntimeError, match="stopped"):
+        pending.result(timeout=0)
+    with pytest.raises(ArmRefused, match="shut down"):
+        rig.arm()
+
+
+def test_arming_needs_a_clinician_and_starts_at_zero() -> None:
+    rig = Rig()
+    refused = rig.runtime.arm("  ")
+    rig.runtime.run_ticks(1)
+    with pytest.raises(ArmRefused):
+        refused.result(timeout=0)
+    rig.runtime.run_ticks(STIMULATING_TICKS)
+    assert rig.latest("stim_current_mA1") == 0.0  # never armed: nothing reached the stimulator
+    assert "update" not in rig.stimulator.calls
+    rig.arm()
+    currents = [rig.latest("stim_current_mA1")]  # the tick at whose boundary it armed
+    for _ in range(10):
+        rig.runtime.run_ticks(1)
+        currents.append(rig.latest("stim_current_mA1"))
+    assert currents[0] <= SLEW_MA
+    assert all(b - a <= SLEW_MA + 1e-9 for a, b in itertools.pairwise(currents))
+    events = rig.runtime.events.drain()
+    armed = [event for event in events if event.kind is EventKind.ARMED]
+    assert armed[0].data["clinician"] == "Dr. Test"
+    assert (
+        armed[0].data["limits"]["1"]["max_current_mA"] == SIMULATION_CHANNEL_LIMITS.max_current_mA
+    )
+
+
+def test_limit_changes_are_events_and_raising_while_armed_needs_confirmation() -> None:
+    rig = Rig()
+    rig.arm()
+    lower = replace(SIMULATION_CHANNEL_LIMITS, max_current_mA=10.0)
+    done = rig.runtime.set_limits({1: lower, 2: lower}, "Dr. Test")
+    rig.runtime.run_ticks(1)
+    done.result(timeout=0)
+    raised = rig.runtime.set_limits({1: SIMULATION_CHANNEL_LIMITS, 2: lower}, "Dr. Test")
+    rig.runtime.run_ticks(1)
+    with pytest.raises(LimitsRefused):
+        raised.result(timeout=0)
+    confirmed = rig.runtime.set_limits(
+        {1: SIMULATION_CHANNEL_LIMITS, 2: lower}, "Dr. Test", confirm_raise=True
+    )
+    rig.runtime.run_ticks(1)
+    confirmed.result(timeout=0)
+    kinds = [event.kind for event in rig.runtime.events.drain()]
+    assert kinds.count(EventKind.LIMITS_CHANGED) == 2
+    assert kinds.count(EventKind.LIMITS_REFUSED) == 1
