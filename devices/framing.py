@@ -28,15 +28,36 @@ checksum       0, 1, 1 or 2       none / XOR-8 / CRC-8 (poly 0x07, init 0) / CRC
 
 Without a checksum the sync header is the only protection: a corrupted frame is accepted. Use a
 checksum for anything that feeds the control loop.
+
+A spec can also be a TOML file (:func:`load_frame_spec`): one key per :class:`FrameSpec` field,
+enums by name, ``sync`` as an array of byte values; unknown keys are errors that name the key
+(``tests/data/devices/emg_int16_2ch_4k.toml`` is an example)::
+
+    name = "lab-emg-int16-2ch-4k"
+    sample_rate_hz = 4000.0
+    channel_names = ["emg_anterior_deltoid", "emg_posterior_deltoid"]
+    sample_format = "int16"          # int16 | int24 | int32 | float32
+    byte_order = "little"            # big | little
+    scale = 0.5                      # unit per count: one number, or one per channel
+    unit = "uV"
+    sync = [0xA5, 0x5A]
+    samples_per_frame = 8            # optional, default 1
+    counter_bytes = 1                # optional: 0, 1, 2 or 4 (default 0)
+    trigger = true                   # optional, default false
+    checksum = "crc8-07"             # optional: none | xor8 | crc8-07 | crc16-xmodem
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
-from collections.abc import Sequence
+import tomllib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
+from pathlib import Path
+from typing import Any
 
 from devices.errors import ArgumentRangeError
 
@@ -450,3 +471,78 @@ class FrameDecoder:
         if self._discarded:
             out.append(FrameDecodeError(self._reason, bytes(self._discarded)))
             self._discarded.clear()
+
+
+# --- Specs from TOML files --------------------------------------------------------------------
+
+
+class FrameSpecFileError(ValueError):
+    """A frame-spec file is invalid; ``key`` names the entry to fix."""
+
+    def __init__(self, source: str, key: str, reason: str) -> None:
+        super().__init__(f"{source}: {key}: {reason}")
+        self.source = source
+        self.key = key
+        self.reason = reason
+
+
+#: The fields a spec file may set (every init field of FrameSpec) and the required ones.
+_SPEC_KEYS = tuple(f.name for f in dataclasses.fields(FrameSpec) if f.init)
+_REQUIRED_SPEC_KEYS = tuple(
+    f.name
+    for f in dataclasses.fields(FrameSpec)
+    if f.init and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+)
+#: Enum-valued fields by the names a file uses for them.
+_SPEC_ENUMS: dict[str, dict[str, Enum]] = {
+    "sample_format": {member.value[0]: member for member in SampleFormat},
+    "byte_order": {member.value: member for member in ByteOrder},
+    "checksum": {member.value[0]: member for member in Checksum},
+}
+
+
+def load_frame_spec(path: str | Path) -> FrameSpec:
+    """Read and validate a frame-spec TOML file; errors name the file and the key."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as error:
+        raise FrameSpecFileError(str(path), "file", f"cannot read it: {error.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise FrameSpecFileError(str(path), "file", f"not valid TOML: {error}") from None
+    return frame_spec_from_mapping(data, source=str(path))
+
+
+def frame_spec_from_mapping(data: Mapping[str, Any], *, source: str = "mapping") -> FrameSpec:
+    """A :class:`FrameSpec` from parsed TOML (see the module docstring for the keys)."""
+    for key in data:
+        if key not in _SPEC_KEYS:
+            raise FrameSpecFileError(source, key, f"unknown key; allowed: {', '.join(_SPEC_KEYS)}")
+    for key in _REQUIRED_SPEC_KEYS:
+        if key not in data:
+            raise FrameSpecFileError(source, key, "missing; every spec names it")
+    values = dict(data)
+    for key, members in _SPEC_ENUMS.items():
+        if key in values:
+            if values[key] not in members:
+                raise FrameSpecFileError(
+                    source, key, f"must be one of {', '.join(members)}, got {values[key]!r}"
+                )
+            values[key] = members[values[key]]
+    sync = values["sync"]
+    if not isinstance(sync, list) or not all(
+        isinstance(b, int) and not isinstance(b, bool) and 0 <= b <= 0xFF for b in sync
+    ):
+        raise FrameSpecFileError(
+            source, "sync", f"must be an array of byte values, e.g. [0xA5, 0x5A], got {sync!r}"
+        )
+    values["sync"] = bytes(sync)
+    for key in ("channel_names", "scale"):
+        if isinstance(values.get(key), list):
+            values[key] = tuple(values[key])
+    try:
+        return FrameSpec(**values)
+    except ArgumentRangeError as error:
+        raise FrameSpecFileError(source, error.argument, str(error)) from None

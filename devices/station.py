@@ -10,7 +10,7 @@ devices chosen by configuration, never a code path in the runtime)::
 
     [emg]
     driver = "framed-emg:generic-emg-int24-2ch-4k"   # simulated | emulated | framed-emg:<spec>
-    port = "/dev/ttyUSB1"
+    port = "/dev/ttyUSB1"            # <spec>: a built-in name, or a spec TOML file (*.toml)
     baud_rate = 460800               # optional; default per driver
 
     [imu]
@@ -27,12 +27,26 @@ devices chosen by configuration, never a code path in the runtime)::
     subject = "nominal"              # a preset of devices.simulated, or a TOML/JSON file
     seed = 0
 
+    [emulated]                       # what the byte-level emulators of "emulated" roles play
+    subject = "nominal"              # optional: one virtual subject drives them all
+    seed = 0                         # seeds the emulators' noise (and that subject)
+
 A role left out is ``simulated``; an empty file (and :data:`DEFAULT_CONFIG`) is the all-simulated
 station. ``emulated`` starts the role's byte-level emulator (:mod:`devices.emulators.registry`)
 on a pty and connects the real driver to it (the stimulator picks its emulator with
-``emulator = "rehastim1" | "rehastim2"``). Real drivers need ``port``; unknown tables and keys
-are errors that name the key. The joint angle is the encoder fused with the IMU gyro
-(``imu.driver = "none"``: the encoder alone); the simulated angle needs a simulated IMU.
+``emulator = "rehastim1" | "rehastim2"``). Without ``emulated.subject`` the emulators play
+built-in signals (a ±0.5 rad sine, fixed M-waves on their own 36 ms raster); with it every role
+must be emulated (``imu`` may be ``none``) and one virtual subject closes the loop through the
+real drivers: the emulated stimulator's pulses drive it, the EMG emulator streams its eEMG
+under the triggers of the same pulses, the encoder and Razor emulators its angle and rate
+(:mod:`devices.emulators.subject`). Real drivers need ``port``; a frame-spec file path is
+relative to the station file. Unknown tables and keys are errors that name the key. The joint
+angle is the encoder fused with the IMU gyro (``imu.driver = "none"``: the encoder alone); the
+simulated angle needs a simulated IMU.
+
+:func:`build_station` returns :class:`StationDevices` for every kind of configuration;
+:meth:`StationDevices.runtime` gives the four things the control runtime needs
+(``server.runtime.tick.StationDevices(*devices.runtime())``).
 """
 
 from __future__ import annotations
@@ -44,10 +58,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Self
+from typing import Any, NamedTuple, Self
 
 from devices.emulators.registry import ROLES, RunningEmulator, start_emulators, stop_emulators
-from devices.framing import FrameSpec
+from devices.emulators.subject import SubjectDrive, make_subject_drive
+from devices.framing import FrameSpec, FrameSpecFileError, load_frame_spec
 from devices.interfaces import AngleSource, EmgAmplifier, Stimulator
 from devices.sensors.framed import (
     BUILTIN_SPECS,
@@ -72,7 +87,8 @@ STIMULATOR_SESSIONS = {
     "sciencemode2": ("devices.stimulators.sciencemode2", "RehaStim2Session"),
 }
 _STIMULATOR_EMULATORS = {"rehastim1": "sciencemode1", "rehastim2": "sciencemode2"}
-_DEFAULT_STIMULATOR_EMULATOR = "rehastim2"
+#: The emulated stimulator when none is named (also ``devices emulate --all --subject``).
+DEFAULT_STIMULATOR_EMULATOR = "rehastim2"
 #: Emulator of each sensor role (registry names).
 _EMULATOR_OF_ROLE = {role: name for name, role in ROLES.items() if role != STIMULATOR}
 
@@ -84,7 +100,10 @@ _ROLE_KEYS = {
     ANGLE_ENCODER: _COMMON_KEYS,
 }
 _SIMULATED_KEYS = ("subject", "seed")
+_EMULATED_KEYS = ("subject", "seed")
 DEFAULT_SUBJECT = "nominal"
+#: A frame spec given by file rather than by built-in name.
+SPEC_FILE_SUFFIX = ".toml"
 
 
 class StationConfigError(ValueError):
@@ -100,7 +119,7 @@ def _role_drivers(role: str) -> str:
     """The allowed drivers of ``role``, in words, for error messages."""
     if role == STIMULATOR:
         return ", ".join((SIMULATED, EMULATED, *STIMULATOR_SESSIONS))
-    specs = "|".join(sorted(BUILTIN_SPECS))
+    specs = "|".join(sorted(BUILTIN_SPECS)) + f"|<file{SPEC_FILE_SUFFIX}>"
     if role == EMG:
         return f"{SIMULATED}, {EMULATED}, {FRAMED_EMG}:<{specs}>"
     if role == ANGLE_ENCODER:
@@ -141,6 +160,9 @@ class StationConfig:
     angle_encoder: RoleConfig = field(default_factory=lambda: RoleConfig(ANGLE_ENCODER))
     subject: str = DEFAULT_SUBJECT
     seed: int = 0
+    emulated_subject: str | None = None
+    """The subject behind the emulators (``[emulated] subject``); None = built-in signals."""
+    emulated_seed: int = 0
     source: str = "built-in default"
 
     def role(self, name: str) -> RoleConfig:
@@ -166,27 +188,51 @@ def load_station_config(path: str | Path) -> StationConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise StationConfigError(str(path), f"not valid TOML: {error}") from None
-    return station_config_from_mapping(data, source=str(path))
+    return station_config_from_mapping(data, source=str(path), base_dir=path.parent)
 
 
 def station_config_from_mapping(
-    data: Mapping[str, Any], *, source: str = "mapping"
+    data: Mapping[str, Any], *, source: str = "mapping", base_dir: Path | None = None
 ) -> StationConfig:
-    """Validate a parsed configuration (unknown tables and keys are errors)."""
-    allowed = (*DEVICE_ROLES, SIMULATED)
+    """Validate a parsed configuration (unknown tables and keys are errors).
+
+    Relative frame-spec paths are taken from ``base_dir`` (default: the working directory).
+    """
+    allowed = (*DEVICE_ROLES, SIMULATED, EMULATED)
     for key in data:
         if key not in allowed:
             raise StationConfigError(key, f"unknown table; allowed: {', '.join(allowed)}")
-    roles = {role: _role(role, data.get(role, {})) for role in DEVICE_ROLES}
+    base = Path.cwd() if base_dir is None else base_dir
+    roles = {role: _role(role, data.get(role, {}), base) for role in DEVICE_ROLES}
     simulated = _table(SIMULATED, data.get(SIMULATED, {}), _SIMULATED_KEYS)
-    subject = simulated.get("subject", DEFAULT_SUBJECT)
-    if not isinstance(subject, str) or not subject:
-        raise StationConfigError("simulated.subject", "must be a preset name or a file path")
-    seed = simulated.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise StationConfigError("simulated.seed", f"must be an integer, got {seed!r}")
+    emulated = _table(EMULATED, data.get(EMULATED, {}), _EMULATED_KEYS)
+    subject = _subject(simulated, SIMULATED, DEFAULT_SUBJECT)
+    emulated_subject = _subject(emulated, EMULATED, None)
     _check_angle_roles(roles[IMU], roles[ANGLE_ENCODER])
-    return StationConfig(**roles, subject=subject, seed=seed, source=source)
+    if emulated_subject is not None:
+        _check_subject_roles(roles)
+    return StationConfig(
+        **roles,
+        subject=subject,
+        seed=_seed(simulated, SIMULATED),
+        emulated_subject=emulated_subject,
+        emulated_seed=_seed(emulated, EMULATED),
+        source=source,
+    )
+
+
+def _subject(table: dict[str, Any], name: str, default: str | None) -> str | None:
+    subject = table.get("subject", default)
+    if subject is not None and (not isinstance(subject, str) or not subject):
+        raise StationConfigError(f"{name}.subject", "must be a preset name or a file path")
+    return subject
+
+
+def _seed(table: dict[str, Any], name: str) -> int:
+    seed = table.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise StationConfigError(f"{name}.seed", f"must be an integer, got {seed!r}")
+    return seed
 
 
 def _table(name: str, value: object, keys: tuple[str, ...]) -> dict[str, Any]:
@@ -198,7 +244,7 @@ def _table(name: str, value: object, keys: tuple[str, ...]) -> dict[str, Any]:
     return dict(value)
 
 
-def _role(role: str, value: object) -> RoleConfig:
+def _role(role: str, value: object, base_dir: Path) -> RoleConfig:
     table = _table(role, value, _ROLE_KEYS[role])
     driver = table.get("driver", SIMULATED)
     if not isinstance(driver, str):
@@ -207,12 +253,7 @@ def _role(role: str, value: object) -> RoleConfig:
     spec = None
     framed = {EMG: FRAMED_EMG, ANGLE_ENCODER: FRAMED_ANGLE}.get(role)
     if kind == framed:
-        if spec_name not in BUILTIN_SPECS:
-            raise StationConfigError(
-                f"{role}.driver",
-                f"unknown frame spec {spec_name!r}; built-in: {', '.join(sorted(BUILTIN_SPECS))}",
-            )
-        spec = builtin_spec(spec_name)
+        spec = _frame_spec(role, spec_name, base_dir)
     elif spec_name or kind not in _drivers_of(role):
         raise StationConfigError(
             f"{role}.driver", f"unknown driver {driver!r}; allowed: {_role_drivers(role)}"
@@ -255,8 +296,24 @@ def _role(role: str, value: object) -> RoleConfig:
             )
         options["emulator"] = emulator
     elif role == STIMULATOR and kind == EMULATED:
-        options["emulator"] = _DEFAULT_STIMULATOR_EMULATOR
+        options["emulator"] = DEFAULT_STIMULATOR_EMULATOR
     return RoleConfig(role, driver, port, baud, spec, **options)
+
+
+def _frame_spec(role: str, name: str, base_dir: Path) -> FrameSpec:
+    """A built-in spec by name, or the spec in a TOML file (relative to ``base_dir``)."""
+    if name.endswith(SPEC_FILE_SUFFIX):
+        try:
+            return load_frame_spec(base_dir / name)
+        except FrameSpecFileError as error:
+            raise StationConfigError(f"{role}.driver", f"frame spec file {error}") from None
+    if name not in BUILTIN_SPECS:
+        raise StationConfigError(
+            f"{role}.driver",
+            f"unknown frame spec {name!r}; built-in: {', '.join(sorted(BUILTIN_SPECS))}, "
+            f"or a spec file path ending in {SPEC_FILE_SUFFIX}",
+        )
+    return builtin_spec(name)
 
 
 def _drivers_of(role: str) -> tuple[str, ...]:
@@ -282,6 +339,20 @@ def _check_angle_roles(imu: RoleConfig, encoder: RoleConfig) -> None:
         )
 
 
+def _check_subject_roles(roles: Mapping[str, RoleConfig]) -> None:
+    """With a subject behind the emulators, every role is one of its emulators."""
+    for role in DEVICE_ROLES:
+        kind = roles[role].kind
+        if kind != EMULATED and not (role == IMU and kind == NONE):
+            raise StationConfigError(
+                f"{role}.driver",
+                f'must be "emulated" when [emulated] names a subject (got {roles[role].driver!r}): '
+                "the subject is driven by the emulated stimulator and seen through the "
+                "emulated sensors; remove emulated.subject for built-in signals"
+                + (' (imu may also be "none")' if role == IMU else ""),
+            )
+
+
 # --- building the devices ---------------------------------------------------------------------
 
 
@@ -289,13 +360,25 @@ class DriverUnavailable(RuntimeError):
     """A configured driver's implementation is not installed (e.g. a stimulator session)."""
 
 
+class RuntimeDevices(NamedTuple):
+    """What the control runtime needs from a station, in the order and with the names of
+    ``server.runtime.tick.StationDevices`` (devices does not import server)."""
+
+    stimulator: Stimulator
+    emg: EmgAmplifier
+    angle: AngleSource
+    channels: tuple[int, int]
+    """Stimulator channel of muscle 1 (anterior) and of muscle 2 (posterior deltoid)."""
+
+
 @dataclass
 class StationDevices:
     """The devices of a configuration; ``close`` (or ``with``) releases all of them.
 
-    ``emg``, ``angle`` (and the stimulator) are what the runtime uses; ``imu`` and
-    ``encoder`` are the drivers behind a fused ``angle``, kept for ``devices check`` and
-    diagnostics. ``unavailable`` names each role whose driver could not be built, and why.
+    ``emg``, ``angle``, the stimulator and ``channels`` are what the runtime uses
+    (:meth:`runtime`); ``imu`` and ``encoder`` are the drivers behind a fused ``angle``, kept
+    for ``devices check`` and diagnostics; ``drive`` is the subject behind subject-driven
+    emulators. ``unavailable`` names each role whose driver could not be built, and why.
     """
 
     config: StationConfig
@@ -305,8 +388,26 @@ class StationDevices:
     imu: RazorImu | None = None
     encoder: FramedAngleEncoder | None = None
     rig: SimulatedRig | None = None
+    drive: SubjectDrive | None = None
+    channels: tuple[int, int] = (1, 2)
+    """Stimulator channel of muscle 1 and of muscle 2 (the simulated subjects' wiring)."""
     emulators: list[RunningEmulator] = field(default_factory=list)
     unavailable: dict[str, str] = field(default_factory=dict)
+
+    def runtime(self) -> RuntimeDevices:
+        """The stimulator, EMG, angle and channels; DriverUnavailable names a missing role."""
+        stimulator, emg, angle = self.stimulator, self.emg, self.angle
+        if stimulator is None or emg is None or angle is None:
+            parts = {STIMULATOR: stimulator, EMG: emg, ANGLE_ENCODER: angle}
+            reasons = "; ".join(
+                f"{role}: {self.unavailable.get(role, 'not built (no port)')}"
+                for role, device in parts.items()
+                if device is None
+            )
+            raise DriverUnavailable(
+                f"the station {self.config.source} cannot run: {reasons} — check those roles"
+            )
+        return RuntimeDevices(stimulator, emg, angle, self.channels)
 
     def port_of(self, role: str) -> str | None:
         """The port a role's driver uses (an emulator's pty for ``emulated``)."""
@@ -357,11 +458,19 @@ def build_station(config: StationConfig = DEFAULT_CONFIG) -> StationDevices:
 def _build(config: StationConfig, devices: StationDevices) -> None:
     if any(role.kind == SIMULATED for role in config.roles):
         devices.rig = make_simulated_rig(load_subject_config(config.subject), config.seed)
+        devices.channels = _channels_of(devices.rig.channels)
+    if config.emulated_subject is not None:
+        subject = load_subject_config(config.emulated_subject)
+        devices.drive = make_subject_drive(subject, config.emulated_seed)
+        devices.channels = _channels_of(devices.drive.channels)
+    options = {"razor": {"gyro_axis": config.imu.gyro_axis}}
     for role in config.roles:
         if role.kind == EMULATED:
             name = str(role.emulator) if role.role == STIMULATOR else _EMULATOR_OF_ROLE[role.role]
             try:
-                devices.emulators += start_emulators([name], seed=config.seed)
+                devices.emulators += start_emulators(
+                    [name], seed=config.emulated_seed, options=options, drive=devices.drive
+                )
             except KeyError as error:  # a stimulator emulator that is not installed
                 devices.unavailable[role.role] = str(error.args[0])
     ports = {running.role: running.port for running in devices.emulators}
@@ -408,6 +517,12 @@ def _build(config: StationConfig, devices: StationDevices) -> None:
         devices.angle = devices.encoder
     elif devices.encoder is not None and devices.imu is not None:
         devices.angle = FusedAngleSource(devices.encoder, devices.imu, gyro_axis=imu_role.gyro_axis)
+
+
+def _channels_of(wiring: Mapping[int, int]) -> tuple[int, int]:
+    """(channel of muscle 1, channel of muscle 2) from a channel → muscle map."""
+    by_muscle = {muscle: channel for channel, muscle in wiring.items()}
+    return by_muscle[1], by_muscle[2]
 
 
 def _serial_options(role: RoleConfig) -> dict[str, Any]:

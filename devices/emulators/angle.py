@@ -96,6 +96,16 @@ class SampleClock:
         assert self._t0 is not None
         return self._t0 + index / self.sample_rate_hz
 
+    def index_of(self, t_s: float) -> int:
+        """The sample nearest time ``t_s`` on the emulator clock (inverse of ``time_of``)."""
+        assert self._t0 is not None
+        return round((t_s - self._t0) * self.sample_rate_hz)
+
+    @property
+    def started(self) -> bool:
+        """Whether ``due`` was called once, which fixes sample 0's time."""
+        return self._t0 is not None
+
 
 class AngleEncoderEmulator(PtyEmulator):
     """Streams the joint angle of ``signal`` in the framing of ``spec`` (see the module doc)."""

@@ -2,21 +2,26 @@
 
 Speaks the :class:`devices.framing.FrameSpec` of the amplifier (default
 :data:`devices.framing.EMG_INT24_2CH_4KHZ`: 2 channels, int24, 8 samples and one counter per
-frame). Every ``stimulus_period_samples`` samples (default 144 = 36 ms at 4 kHz, the paper's
-Ta) the trigger byte of one sample carries :data:`devices.framing.TRIGGER_STIMULUS_BIT`, and the
-following samples are the frame a :data:`FrameSource` returns for that stimulus (volts, sample
-0 at the stimulus; ``None`` = a flat channel). Samples between frames (a period longer than the
-frame) are zeros. Values beyond the format's range saturate, as an ADC does.
+frame). At each stimulus the trigger byte of one sample carries
+:data:`devices.framing.TRIGGER_STIMULUS_BIT`, and the following ``EMG_FRAME_SAMPLES`` samples
+are that stimulus' frame (volts, sample 0 at the stimulus; ``None`` = a flat channel). Samples
+outside a frame are zeros; a stimulus that comes before the previous frame ended cuts it, as
+on the wire. Values beyond the format's range saturate, as an ADC does.
 
-Frame sources:
+Where the stimuli come from:
 
-* :class:`MWaveSource` (default): a Hermite–Rodriguez M-wave per channel
-  (:func:`devices.simulated.eemg.m_wave_template`, the simulated subject's shape) with a fixed
-  peak per channel plus seeded white noise — the amplitude a test can check;
-* :class:`SubjectDrive`: the simulated subject's own frames, one ``VirtualSubject.step`` per
-  stimulus, with the pulses a callback supplies; it also drives the angle and Razor
-  emulators (:meth:`SubjectDrive.joint`) so that all three show one arm;
-* any callback ``(stimulus index) -> per-channel frames``.
+* its own raster (default), as a free-running stand-in: every ``stimulus_period_samples``
+  samples (default 144 = 36 ms at 4 kHz, the paper's Ta) a frame from a :data:`FrameSource` —
+  :class:`MWaveSource` (a Hermite–Rodriguez M-wave per channel, the simulated subject's shape,
+  with a fixed peak plus seeded white noise: the amplitude a test can check) or any callback
+  ``(stimulus index) -> per-channel frames``;
+* a stimulator's sync output (:meth:`EmgEmulator.follow_triggers`, then
+  :meth:`EmgEmulator.trigger`): the stimulus is marked at the sample of its nominal time on
+  the shared monotonic clock. The stream is sent ``latency_s`` behind that clock (an
+  amplifier's output delay) so that a trigger reported by another thread up to ``latency_s``
+  late still lands on its own sample; a later one is marked at the first unsent sample and
+  counted in ``late_triggers``. :mod:`devices.emulators.subject` uses this to put the
+  simulated subject's eEMG under the pulses of the emulated stimulator.
 
 Samples are generated on the sample clock (:class:`devices.emulators.angle.SampleClock`), so
 the rate is exact however the thread is scheduled; after a stall the missed samples are
@@ -26,11 +31,12 @@ skipped with the counter advanced (the driver sees a counter gap).
 from __future__ import annotations
 
 import threading
+from collections import deque
 from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from control_core.signals import EMG_FRAME_SAMPLES, ChannelPulse, Measurement
+from control_core.signals import EMG_FRAME_SAMPLES
 from devices.emulators.angle import SampleClock
 from devices.emulators.pty import PtyEmulator
 from devices.framing import (
@@ -40,11 +46,12 @@ from devices.framing import (
     SampleFormat,
     encode_frame,
 )
-from devices.simulated import VirtualSubject
 from devices.simulated.eemg import m_wave_template
 
-#: Stimulus index → one frame per channel (volts, ``EMG_FRAME_SAMPLES`` long) or None (flat).
-FrameSource = Callable[[int], Sequence[np.ndarray | None]]
+#: Per-channel frames (volts, ``EMG_FRAME_SAMPLES`` long) or None (flat) of one stimulus.
+StimulusFrames = Sequence[np.ndarray | None]
+#: Stimulus index → its frames.
+FrameSource = Callable[[int], StimulusFrames]
 
 #: Default M-wave peaks per channel: the nominal subject's anterior and posterior deltoid at
 #: full recruitment (devices/simulated/presets/nominal.toml, muscle1/2.emg.m_wave_peak_V).
@@ -54,6 +61,10 @@ DEFAULT_M_WAVE_LATENCY_MS = 7.0
 DEFAULT_M_WAVE_WIDTH_MS = 2.0
 #: Amplifier noise of the nominal subject (nominal.toml, noise_rms_V).
 DEFAULT_NOISE_RMS_V = 5.0e-6
+#: Output delay when following a stimulator's triggers: covers the stimulator emulator's
+#: 5 ms raster resolution plus thread scheduling (Python's 5 ms GIL switch interval), so a
+#: trigger reported that late still lands on its nominal sample (our choice).
+DEFAULT_TRIGGER_LATENCY_S = 0.015
 #: Emulator tick: 8 samples (one frame of the default spec) are due every 2 ms.
 _TICK_PERIOD_S = 0.002
 _VOLTS_PER_UNIT = {"V": 1.0, "mV": 1e-3, "uV": 1e-6, "µV": 1e-6}
@@ -83,41 +94,8 @@ class MWaveSource:
         ]
 
 
-class SubjectDrive:
-    """One :class:`VirtualSubject` behind the EMG, angle and Razor emulators.
-
-    The EMG emulator calls :meth:`frames` once per stimulus, which steps the subject with
-    ``pulses(stimulus)``; :meth:`joint` returns the latest (θ, θ̇) for the angle and Razor
-    emulators (a :data:`JointSignal`; it holds between steps, as the subject is stepped per
-    Ta). Thread-safe: the three emulators run on their own threads.
-    """
-
-    def __init__(
-        self,
-        subject: VirtualSubject,
-        pulses: Callable[[int], tuple[ChannelPulse, ChannelPulse]],
-    ) -> None:
-        self.subject = subject
-        self.pulses = pulses
-        self._lock = threading.Lock()
-        self._latest: Measurement | None = None
-
-    def frames(self, stimulus: int) -> tuple[np.ndarray | None, np.ndarray | None]:
-        with self._lock:
-            self._latest = self.subject.step(self.pulses(stimulus))
-            return self._latest.emg_frames
-
-    def joint(self, t_s: float) -> tuple[float, float]:  # noqa: ARG002 (held between steps)
-        with self._lock:
-            latest = self._latest
-        if latest is None:
-            theta0 = self.subject.config.mechanics.theta0_rad
-            return theta0, self.subject.config.mechanics.theta_dot0_rad_s
-        return latest.theta_rad, latest.theta_dot_rad_s
-
-
 class EmgEmulator(PtyEmulator):
-    """Streams stimulus-locked frames from ``source`` in the framing of ``spec``."""
+    """Streams stimulus-locked frames in the framing of ``spec`` (see the module docstring)."""
 
     def __init__(
         self,
@@ -136,43 +114,94 @@ class EmgEmulator(PtyEmulator):
             )
         super().__init__(tick_period_s=_TICK_PERIOD_S, seed=seed, name="emg")
         self.spec = spec
-        self.source: FrameSource = source if source is not None else MWaveSource(seed=seed)
+        self.source: FrameSource | None = source if source is not None else MWaveSource(seed=seed)
+        """The own raster's frames; None once :meth:`follow_triggers` was called."""
         self.stimulus_period_samples = stimulus_period_samples
+        self.latency_s = 0.0
+        """How far the stream runs behind the emulator clock (see the module docstring)."""
         self.stimuli = 0
         """Stimuli marked so far."""
+        self.late_triggers = 0
+        """External triggers reported more than ``latency_s`` late (marked late)."""
         self._samples = SampleClock(spec.sample_rate_hz)
         self._n_channels = len(spec.channel_names)
+        self._zeros = (0.0,) * self._n_channels
         self._counter_modulo = 1 << (8 * spec.counter_bytes)
         self._units_per_volt = 1.0 / _VOLTS_PER_UNIT[spec.unit]
         self._limits = self._format_limits()
-        self._block = np.zeros((self._n_channels, stimulus_period_samples))
-        self._block_stimulus = -1
+        self._raster_stimulus = 0
+        self._raster_index = 0
+        self._triggers: deque[tuple[float, StimulusFrames]] = deque()
+        self._triggers_lock = threading.Lock()  # trigger() runs on the stimulator's thread
+        self._scheduled: deque[tuple[int, np.ndarray]] = deque()
+        self._block = np.zeros((self._n_channels, 0))
+        self._block_start = 0
+        self._last_scheduled = -1
+
+    def follow_triggers(self, latency_s: float = DEFAULT_TRIGGER_LATENCY_S) -> None:
+        """Mark stimuli only when :meth:`trigger` reports them (call before ``start``)."""
+        if not latency_s >= 0:
+            raise ValueError(f"latency_s must be ≥ 0 s, got {latency_s!r}")
+        self.source = None
+        self.latency_s = latency_s
+
+    def trigger(self, t_s: float, frames: StimulusFrames) -> None:
+        """A stimulus at ``t_s`` (emulator clock) with its frames; safe from any thread."""
+        with self._triggers_lock:
+            self._triggers.append((t_s, frames))
 
     def tick(self) -> None:
         spf = self.spec.samples_per_frame
-        indices = self._samples.due(self.now(), spf)
+        indices = self._samples.due(self.now() - self.latency_s, spf)
+        self._schedule(indices)
         for first in range(indices.start, indices.stop, spf):
             samples = []
             triggers = []
             for index in range(first, first + spf):
-                stimulus, offset = divmod(index, self.stimulus_period_samples)
-                if stimulus != self._block_stimulus:
-                    self._load(stimulus)
-                samples.append(tuple(self._block[:, offset].tolist()))
-                triggers.append(TRIGGER_STIMULUS_BIT if offset == 0 else 0)
+                trigger = 0
+                if self._scheduled and self._scheduled[0][0] <= index:
+                    self._block_start, self._block = self._scheduled.popleft()
+                    trigger = TRIGGER_STIMULUS_BIT
+                    self.stimuli += 1
+                offset = index - self._block_start
+                if offset < self._block.shape[1]:
+                    samples.append(tuple(self._block[:, offset].tolist()))
+                else:
+                    samples.append(self._zeros)
+                triggers.append(trigger)
             counter = (first // spf) % self._counter_modulo if self.spec.counter_bytes else 0
             self.send(encode_frame(self.spec, samples, counter=counter, triggers=triggers))
 
-    def _load(self, stimulus: int) -> None:
-        """Fill the block of ``stimulus`` (spec units, saturated) from the frame source."""
-        self._block_stimulus = stimulus
-        self._block[:] = 0.0
-        for channel, frame in enumerate(self.source(stimulus)):
+    def _schedule(self, indices: range) -> None:
+        """Queue the stimuli that start among ``indices`` (own raster or reported triggers)."""
+        if self.source is not None:
+            period = self.stimulus_period_samples
+            while self._raster_index < indices.stop:
+                # After a stall the skipped stimuli are lost with their samples.
+                if self._raster_index >= indices.start:
+                    self._queue(self._raster_index, self.source(self._raster_stimulus))
+                self._raster_stimulus += 1
+                self._raster_index += period
+            return
+        with self._triggers_lock:
+            reported, self._triggers = list(self._triggers), deque()
+        for t_s, frames in reported:
+            nominal = self._samples.index_of(t_s)
+            start = max(nominal, indices.start, self._last_scheduled + 1)
+            if start != nominal:
+                self.late_triggers += 1
+            self._queue(start, frames)
+
+    def _queue(self, start: int, frames: StimulusFrames) -> None:
+        """Schedule one stimulus' block (spec units, saturated) to start at sample ``start``."""
+        block = np.zeros((self._n_channels, EMG_FRAME_SAMPLES))
+        for channel, frame in enumerate(frames):
             if frame is not None:
-                self._block[channel, :EMG_FRAME_SAMPLES] = frame
-        self._block *= self._units_per_volt
-        np.clip(self._block, *self._limits, out=self._block)
-        self.stimuli += 1
+                block[channel] = frame
+        block *= self._units_per_volt
+        np.clip(block, *self._limits, out=block)
+        self._scheduled.append((start, block))
+        self._last_scheduled = start
 
     def _format_limits(self) -> tuple[float, float]:
         if self.spec.sample_format is SampleFormat.FLOAT32:

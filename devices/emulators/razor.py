@@ -9,9 +9,11 @@ accepted: the emulated sensors never fail), ``#f`` (one frame on the next 20 ms 
 Commands may be concatenated and split across writes.
 
 The motion is a :data:`devices.emulators.angle.JointSignal` (θ, θ̇): the IMU is taken as strapped
-with its Z axis on the joint axis, so yaw = θ and the Z gyro = θ̇ (+ a configurable bias and
-seeded noise); pitch and roll stay 0, the accelerometer reads −1 g on Z (Z points down, the
-firmware's axes), the magnetometer a fixed field. Each output frame is one ``send`` (one
+with ``gyro_axis`` (default "z", as in the station configuration's ``imu.gyro_axis``) on the
+joint axis, so that gyro reads ±θ̇ (+ a configurable bias and seeded noise) and the Euler angle
+about that axis (yaw for z, pitch for y, roll for x) reads ±θ; the other gyro axes and angles
+stay 0, the accelerometer reads −1 g on Z (Z points down, the firmware's axes), the
+magnetometer a fixed field. Each output frame is one ``send`` (one
 message for the fault knobs of :class:`devices.emulators.pty.PtyEmulator`).
 """
 
@@ -35,6 +37,7 @@ from devices.razor import (
     STREAM_ON,
     RazorOutput,
 )
+from devices.sensors.fused import parse_gyro_axis
 
 #: Accelerometer at rest, firmware axes (Z down): −1 g on Z.
 ACCEL_AT_REST_G = (0.0, 0.0, -1.0)
@@ -45,6 +48,8 @@ _SYNCH_REQUEST = b"#s"
 _SYNCH_REQUEST_BYTES = 4
 _OUTPUT_BY_COMMAND = {output.command: output for output in RazorOutput}
 _COMMANDS = (STREAM_OFF, STREAM_ON, ERRORS_OFF, ERRORS_ON, REQUEST_FRAME, *_OUTPUT_BY_COMMAND)
+#: Gyro axis index (x, y, z) → index of the Euler angle about it in the YPR output.
+_EULER_OF_AXIS = (2, 1, 0)
 #: Longest plausible unfinished command kept between writes.
 _MAX_COMMAND_BYTES = 16
 
@@ -58,10 +63,13 @@ class RazorEmulator(PtyEmulator):
         signal: JointSignal | None = None,
         gyro_bias_rad_s: float = 0.0,
         gyro_noise_rad_s: float = 0.0,
+        gyro_axis: str = "z",
         seed: int = 0,
     ) -> None:
         super().__init__(tick_period_s=OUTPUT_INTERVAL_S, seed=seed, name="razor")
         self.signal: JointSignal = signal if signal is not None else SineSignal()
+        self.gyro_axis = gyro_axis
+        self._axis, self._sign = parse_gyro_axis(gyro_axis)
         self.gyro_bias_rad_s = gyro_bias_rad_s
         self.gyro_noise_rad_s = gyro_noise_rad_s
         # Firmware start-up defaults (Razor_AHRS.ino: OUTPUT__STARTUP_STREAM_ON, text angles).
@@ -124,11 +132,14 @@ class RazorEmulator(PtyEmulator):
     def frame(self, t_s: float) -> bytes:
         """The output frame of the current output mode at time ``t_s``."""
         theta, theta_dot = self.signal(t_s)
-        gyro_z = theta_dot + self.gyro_bias_rad_s
+        rate = theta_dot + self.gyro_bias_rad_s
         if self.gyro_noise_rad_s:
-            gyro_z += self.gyro_noise_rad_s * float(self._noise.standard_normal())
-        ypr_deg = (math.degrees(wrap_angle_rad(theta)), 0.0, 0.0)
-        gyro_rad_s = (0.0, 0.0, gyro_z)
+            rate += self.gyro_noise_rad_s * float(self._noise.standard_normal())
+        gyro = [0.0, 0.0, 0.0]
+        gyro[self._axis] = self._sign * rate
+        euler = [0.0, 0.0, 0.0]  # firmware YPR order: yaw about Z, pitch about Y, roll about X
+        euler[_EULER_OF_AXIS[self._axis]] = self._sign * math.degrees(wrap_angle_rad(theta))
+        gyro_rad_s, ypr_deg = tuple(gyro), tuple(euler)
         accel_counts = tuple(g * ACCEL_COUNTS_PER_G for g in ACCEL_AT_REST_G)
         gyro_counts = tuple(math.degrees(w) / GYRO_GAIN_DEG_S_PER_COUNT for w in gyro_rad_s)
         sensors = (*accel_counts, *MAG_FIELD, *gyro_counts)

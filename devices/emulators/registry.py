@@ -12,21 +12,21 @@ razor         imu           Razor IMU, AHRS firmware (:mod:`devices.emulators.ra
 emg           emg           framed EMG amplifier with trigger (:mod:`devices.emulators.emg`)
 angle         angle_encoder framed angle encoder (:mod:`devices.emulators.angle`)
 ============= ============= =============================================================
-
-The stimulator emulators are written separately; a name whose module is not installed is
-listed by :func:`missing_emulators` with the reason instead of failing at import.
 """
 
 from __future__ import annotations
 
-import importlib
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from devices.emulators.angle import AngleEncoderEmulator
 from devices.emulators.emg import EmgEmulator
 from devices.emulators.pty import PtyEmulator
 from devices.emulators.razor import RazorEmulator
+from devices.emulators.rehastim1 import RehaStim1Emulator
+from devices.emulators.rehastim2 import RehaStim2Emulator
+from devices.emulators.subject import SubjectDrive
 
 #: Emulator name → the station role it stands in for.
 ROLES = {
@@ -37,41 +37,20 @@ ROLES = {
     "angle": "angle_encoder",
 }
 
-#: Stimulator emulators written elsewhere: name → (module, class).
-_OPTIONAL = {
-    "rehastim1": ("devices.emulators.rehastim1", "RehaStim1Emulator"),
-    "rehastim2": ("devices.emulators.rehastim2", "RehaStim2Emulator"),
-}
-
 EmulatorFactory = Callable[..., PtyEmulator]
 
-
-def _load() -> tuple[dict[str, EmulatorFactory], dict[str, str]]:
-    found: dict[str, EmulatorFactory] = {}
-    missing: dict[str, str] = {}
-    for name, (module_name, class_name) in _OPTIONAL.items():
-        try:
-            module = importlib.import_module(module_name)
-            found[name] = getattr(module, class_name)
-        except (ImportError, AttributeError) as error:
-            missing[name] = f"{module_name}.{class_name} is not available ({error})"
-    found.update(razor=RazorEmulator, emg=EmgEmulator, angle=AngleEncoderEmulator)
-    return found, missing
-
-
-EMULATORS, _MISSING = _load()
+EMULATORS: dict[str, EmulatorFactory] = {
+    "rehastim1": RehaStim1Emulator,
+    "rehastim2": RehaStim2Emulator,
+    "razor": RazorEmulator,
+    "emg": EmgEmulator,
+    "angle": AngleEncoderEmulator,
+}
 """Emulator name → class (called with keyword arguments only, e.g. ``seed``)."""
-
-
-def missing_emulators() -> dict[str, str]:
-    """Known names whose emulator is not installed, with the reason."""
-    return dict(_MISSING)
 
 
 def create_emulator(name: str, **options: object) -> PtyEmulator:
     """A new (not started) emulator; the error lists the available names."""
-    if name in _MISSING:
-        raise KeyError(f"emulator {name!r} is not available: {_MISSING[name]}")
     if name not in EMULATORS:
         raise KeyError(f"unknown emulator {name!r}; available: {', '.join(sorted(EMULATORS))}")
     return EMULATORS[name](**options)
@@ -87,16 +66,28 @@ class RunningEmulator:
     emulator: PtyEmulator
 
 
-def start_emulators(names: Iterable[str] | None = None, *, seed: int = 0) -> list[RunningEmulator]:
+def start_emulators(
+    names: Iterable[str] | None = None,
+    *,
+    seed: int = 0,
+    options: Mapping[str, Mapping[str, Any]] | None = None,
+    drive: SubjectDrive | None = None,
+) -> list[RunningEmulator]:
     """Start the named emulators (default: every available one), each seeded with ``seed``.
 
-    All or nothing: if one fails to start, those already started are stopped again.
+    ``options`` adds constructor keywords per name (e.g. ``{"razor": {"gyro_axis": "-y"}}``);
+    with ``drive`` every emulator is attached to that simulated subject before it starts
+    (:mod:`devices.emulators.subject`). All or nothing: if one fails to start, those already
+    started are stopped again.
     """
     chosen = list(EMULATORS) if names is None else list(names)
+    options = options or {}
     running: list[RunningEmulator] = []
     try:
         for name in chosen:
-            emulator = create_emulator(name, seed=seed)
+            emulator = create_emulator(name, seed=seed, **options.get(name, {}))
+            if drive is not None:
+                drive.attach(emulator)
             port = emulator.start()
             running.append(RunningEmulator(name, ROLES[name], port, emulator))
     except BaseException:

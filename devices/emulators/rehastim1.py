@@ -1,9 +1,10 @@
 """Byte-level emulated Hasomed RehaStim 1 (ScienceMode 1) on a pty, and the shared stimulator core.
 
 :class:`StimulatorEmulator` holds what both RehaStim emulators share: the channel list, the
-pulse raster (every main time t1 each active channel delivers its pulse, reported to the
-optional ``on_pulse`` callback so a simulated subject can be attached), and the record tests
-assert on (every command received, the last pulse per channel, "Stop was received").
+pulse raster (every main time t1 each active channel delivers its pulse, reported pulse by
+pulse to the optional ``on_pulse`` callback and period by period to ``on_period``, which is how
+a simulated subject is attached: :mod:`devices.emulators.subject`), and the record tests assert
+on (every command received, the last pulse per channel, "Stop was received").
 
 :class:`RehaStim1Emulator` speaks SM1-PDF's bytes (notes/devices-safety.md §1.1), parsed with
 :func:`devices.sciencemode1.decode_command`, and answers each command with its 1-byte ack
@@ -63,25 +64,43 @@ class ReceivedCommand:
     accepted: bool
 
 
+@dataclass(frozen=True, slots=True)
+class StimulusPeriod:
+    """The pulses one stimulus delivered: a channel-list period, or one single pulse.
+
+    ``t_s`` is the period's *nominal* start on the emulator's clock (the raster
+    t_first + n·t1), free of the emulator thread's tick jitter; for a single pulse it is the
+    time it was delivered.
+    """
+
+    t_s: float
+    pulses: tuple[AppliedPulse, ...]
+
+
 PulseCallback = Callable[[AppliedPulse], None]
+PeriodCallback = Callable[[StimulusPeriod], None]
 
 
 class StimulatorEmulator(PtyEmulator):
     """Channel-list state, pulse raster and record shared by the RehaStim emulators.
 
     Device state is guarded by one re-entrant lock, so tests may call the injection methods
-    and read the record from their own thread while the emulator thread serves the pty.
+    and read the record from their own thread while the emulator thread serves the pty. The
+    callbacks run on the emulator thread with that lock held: they must not wait on anything
+    that waits on this emulator.
     """
 
     def __init__(
         self,
         *,
         on_pulse: PulseCallback | None = None,
+        on_period: PeriodCallback | None = None,
         seed: int | None = 0,
         name: str = "stimulator",
     ) -> None:
         super().__init__(tick_period_s=TICK_PERIOD_S, seed=seed, name=name)
         self.on_pulse = on_pulse
+        self.on_period = on_period
         self.commands: list[ReceivedCommand] = []
         self.last_pulse: dict[int, AppliedPulse] = {}
         self.pulse_count = 0
@@ -129,17 +148,23 @@ class StimulatorEmulator(PtyEmulator):
             now = self.now()
             if not self._stimulating or now < self._next_period_s:
                 return
+            nominal_s = self._next_period_s
             self._next_period_s = max(self._next_period_s + self._main_time_s, now)
-            for channel in self._channels:
-                mode, width, current = self._levels[channel]
-                self._deliver(channel, mode, width, current)
+            self._deliver(
+                nominal_s, [(channel, *self._levels[channel]) for channel in self._channels]
+            )
 
-    def _deliver(self, channel: int, mode: PulseMode, width: int, current: int) -> None:
-        pulse = AppliedPulse(self.now(), channel, mode, width, current)
-        self.last_pulse[channel] = pulse
-        self.pulse_count += 1
-        if self.on_pulse is not None:
-            self.on_pulse(pulse)
+    def _deliver(self, t_s: float, pulses: list[tuple[int, PulseMode, int, int]]) -> None:
+        """Deliver one stimulus: (channel, mode, width µs, current mA) per pulse."""
+        now = self.now()
+        applied = tuple(AppliedPulse(now, *pulse) for pulse in pulses)
+        for pulse in applied:
+            self.last_pulse[pulse.channel] = pulse
+            self.pulse_count += 1
+            if self.on_pulse is not None:
+                self.on_pulse(pulse)
+        if self.on_period is not None:
+            self.on_period(StimulusPeriod(t_s, applied))
 
     def _record(self, name: str, detail: object, accepted: bool = True) -> None:
         self.commands.append(ReceivedCommand(self.now(), name, detail, accepted))
@@ -176,8 +201,14 @@ class StimulatorEmulator(PtyEmulator):
 class RehaStim1Emulator(StimulatorEmulator):
     """An emulated RehaStim 1 in ScienceMode 1 (no handshake, no watchdog, 1-byte acks)."""
 
-    def __init__(self, *, on_pulse: PulseCallback | None = None, seed: int | None = 0) -> None:
-        super().__init__(on_pulse=on_pulse, seed=seed, name="rehastim1")
+    def __init__(
+        self,
+        *,
+        on_pulse: PulseCallback | None = None,
+        on_period: PeriodCallback | None = None,
+        seed: int | None = 0,
+    ) -> None:
+        super().__init__(on_pulse=on_pulse, on_period=on_period, seed=seed, name="rehastim1")
         self._frame = bytearray()
         self._nak_next: list[str | None] = []
 
@@ -257,5 +288,6 @@ class RehaStim1Emulator(StimulatorEmulator):
         if isinstance(command, sm1.StopCommand):
             self._stop_list()
             return True
-        self._deliver(command.channel, PulseMode.SINGLE, command.pulse_width_us, command.current_mA)
+        pulse = (command.channel, PulseMode.SINGLE, command.pulse_width_us, command.current_mA)
+        self._deliver(self.now(), [pulse])
         return True

@@ -21,7 +21,7 @@ from __future__ import annotations
 import threading
 
 from devices import sciencemode2 as sm2
-from devices.emulators.rehastim1 import PulseCallback, StimulatorEmulator
+from devices.emulators.rehastim1 import PeriodCallback, PulseCallback, StimulatorEmulator
 from devices.errors import FrameError
 from devices.interfaces import PulseMode
 
@@ -47,11 +47,12 @@ class RehaStim2Emulator(StimulatorEmulator):
         self,
         *,
         on_pulse: PulseCallback | None = None,
+        on_period: PeriodCallback | None = None,
         seed: int | None = 0,
         protocol_version: int = sm2.PROTOCOL_VERSION,
         watchdog_timeout_s: float = WATCHDOG_TIMEOUT_S,
     ) -> None:
-        super().__init__(on_pulse=on_pulse, seed=seed, name="rehastim2")
+        super().__init__(on_pulse=on_pulse, on_period=on_period, seed=seed, name="rehastim2")
         self.protocol_version = protocol_version
         self.watchdog_timeout_s = watchdog_timeout_s
         self.watchdog_fired = 0
@@ -231,7 +232,8 @@ class RehaStim2Emulator(StimulatorEmulator):
             self._record(name, pulse, accepted=False)
             return sm2.Result.WRONG_MODE
         self._record(name, pulse)
-        self._deliver(pulse.channel, PulseMode.SINGLE, pulse.pulse_width_us, pulse.current_mA)
+        single = (pulse.channel, PulseMode.SINGLE, pulse.pulse_width_us, pulse.current_mA)
+        self._deliver(self.now(), [single])
         return sm2.Result.OK
 
     def _next_device_number(self) -> int:

@@ -143,7 +143,7 @@ class SimulatedEmgAmplifier:
         return 4000.0
 
     def start(self, timeout_s: float) -> None:  # noqa: ARG002
-        self._state = DeviceState.STIMULATING
+        self._state = DeviceState.READY  # a streaming sensor is READY (devices.interfaces)
 
     def read_frames(self, timeout_s: float) -> EmgFrames:  # noqa: ARG002
         measurement = self._rig.measurement_for("emg")
@@ -154,7 +154,7 @@ class SimulatedEmgAmplifier:
         )
 
     def stop(self) -> None:
-        self._state = DeviceState.READY
+        self._state = DeviceState.ABSENT
 
 
 class SimulatedAngleSource:
@@ -169,14 +169,14 @@ class SimulatedAngleSource:
         return self._state
 
     def start(self, timeout_s: float) -> None:  # noqa: ARG002
-        self._state = DeviceState.STIMULATING
+        self._state = DeviceState.READY
 
     def read(self, timeout_s: float) -> AngleSample:  # noqa: ARG002
         m = self._rig.measurement_for("angle")
         return AngleSample(m.t_s, m.theta_rad, m.theta_dot_rad_s, valid=m.angle_valid)
 
     def stop(self) -> None:
-        self._state = DeviceState.READY
+        self._state = DeviceState.ABSENT
 
 
 def make_simulated_rig(

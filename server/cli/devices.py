@@ -2,9 +2,13 @@
 
 ``devices emulate`` starts emulators on pty pairs and prints one line per emulator
 (``role name port``) so that a station configuration, a GUI or a third-party tool can be
-pointed at them; it runs until SIGINT/SIGTERM or ``--duration``. ``devices check CONFIG``
-connects to each configured device with a timeout, prints its state, and exits 1 with one
-line per failing device on stderr.
+pointed at them; it runs until SIGINT/SIGTERM or ``--duration``. With ``--subject`` one virtual
+subject drives them all (:mod:`devices.emulators.subject`): the stimulator's pulses move it,
+the EMG, encoder and Razor show it; ``--all`` then starts one emulator per role (the RehaStim 2
+for the stimulator; name ``rehastim1`` instead to drive it with a RehaStim 1).
+
+``devices check CONFIG`` connects to each configured device with a timeout, prints its state,
+and exits 1 with one line per failing device on stderr.
 """
 
 from __future__ import annotations
@@ -18,16 +22,20 @@ from contextlib import contextmanager
 from pathlib import Path
 from types import FrameType
 
+from control_core.errors import ParameterError
 from devices.emulators.registry import (
     EMULATORS,
-    missing_emulators,
+    ROLES,
     start_emulators,
     stop_emulators,
 )
+from devices.emulators.subject import SubjectDrive, make_subject_drive
 from devices.interfaces import DeviceError, EmgAmplifier
 from devices.sensors.serial_sensor import SerialSensor
+from devices.simulated import load_subject_config
 from devices.station import (
     ANGLE_ENCODER,
+    DEFAULT_STIMULATOR_EMULATOR,
     DEVICE_ROLES,
     EMG,
     IMU,
@@ -71,7 +79,15 @@ def register(commands: argparse._SubParsersAction) -> None:
         metavar="S",
         help="stop after S seconds (default: until a signal)",
     )
-    emulate.add_argument("--seed", type=int, default=0, help="seed of the emulators' noise")
+    emulate.add_argument(
+        "--seed", type=int, default=0, help="seed of the emulators' noise (and of the subject)"
+    )
+    emulate.add_argument(
+        "--subject",
+        metavar="PRESET",
+        help="drive every emulator from one virtual subject: a preset name (e.g. nominal) or "
+        "a subject TOML/JSON file (default: built-in signals)",
+    )
     emulate.set_defaults(run=run_emulate_command)
 
     check = actions.add_parser(
@@ -119,23 +135,36 @@ def run_emulate_command(args: argparse.Namespace) -> int:
         return _error(f"--duration must be > 0 s, got {args.duration}")
     if args.all == bool(args.names):
         return _error("name the emulators to start, or give --all (not both)")
-    missing = missing_emulators()
     if args.all:
         names = list(EMULATORS)
-        for name, reason in missing.items():
-            print(f"note: {name} skipped: {reason}", file=sys.stderr)
     else:
         names = args.names
         for name in names:
-            if name in missing:
-                return _error(f"emulator {name!r} is not available: {missing[name]}")
             if name not in EMULATORS:
                 return _error(
                     f"unknown emulator {name!r}; available: {', '.join(sorted(EMULATORS))}"
                 )
+    drive: SubjectDrive | None = None
+    if args.subject is not None:
+        try:
+            drive = make_subject_drive(load_subject_config(args.subject), args.seed)
+        except ParameterError as error:
+            return _error(f"--subject: {error}")
+        stimulators = [name for name in names if ROLES[name] == STIMULATOR]
+        if len(stimulators) > 1 and not args.all:
+            return _error(f"--subject follows one stimulator; name one of {', '.join(stimulators)}")
+        if args.all:
+            for name in stimulators:
+                if name != DEFAULT_STIMULATOR_EMULATOR:
+                    names.remove(name)
+                    print(
+                        f"note: {name} skipped: the subject follows {DEFAULT_STIMULATOR_EMULATOR} "
+                        f"(name {name} instead of --all to use it)",
+                        file=sys.stderr,
+                    )
     stop = threading.Event()
     with _stop_on_signals(stop):
-        running = start_emulators(names, seed=args.seed)
+        running = start_emulators(names, seed=args.seed, drive=drive)
         try:
             for item in running:
                 print(f"{item.role} {item.name} {item.port}", flush=True)

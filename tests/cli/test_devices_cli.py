@@ -47,9 +47,24 @@ def test_emulate_stops_on_sigterm() -> None:
         process.wait()
 
 
+def test_emulate_all_with_a_subject_starts_one_emulator_per_role(capsys) -> None:
+    argv = ["devices", "emulate", "--all", "--subject", "nominal", "--seed", "2"]
+    assert main([*argv, "--duration", "0.5"]) == 0
+    captured = capsys.readouterr()
+    lines = [line.split(" ") for line in captured.out.splitlines()]
+    assert sorted(role for role, _, _ in lines) == ["angle_encoder", "emg", "imu", "stimulator"]
+    assert ["stimulator", "rehastim2"] in [line[:2] for line in lines]
+    assert "note: rehastim1 skipped: the subject follows rehastim2" in captured.err
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
+        (["devices", "emulate", "--all", "--subject", "nobody"], "unknown preset 'nobody'"),
+        (
+            ["devices", "emulate", "rehastim1", "rehastim2", "--subject", "nominal"],
+            "--subject follows one stimulator",
+        ),
         (["devices", "emulate"], "or give --all"),
         (["devices", "emulate", "--all", "razor"], "or give --all"),
         (["devices", "emulate", "foo"], "unknown emulator 'foo'"),

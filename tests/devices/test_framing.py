@@ -5,12 +5,15 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from devices import framing
+from devices.emulators.emg import DEFAULT_M_WAVE_PEAK_V, EmgEmulator, MWaveSource
 from devices.errors import ArgumentRangeError
 from devices.framing import (
     ANGLE_ENCODER_INT16_200HZ,
@@ -24,6 +27,7 @@ from devices.framing import (
     SampleFormat,
     encode_frame,
 )
+from devices.sensors import FramedEmgAmplifier
 
 
 def _decode_all(spec: FrameSpec, stream: bytes) -> list[Frame | FrameDecodeError]:
@@ -219,3 +223,93 @@ def test_single_bit_flips_never_yield_a_wrong_frame(spec: FrameSpec, data: st.Da
             frames = _frames(records)
             assert [f.samples for f in frames] == [expected_next.samples]
             assert any(isinstance(r, FrameDecodeError) for r in records)
+
+
+SPEC_FILES = Path(__file__).parent.parent / "data" / "devices"
+
+
+def test_spec_files_load_into_validated_specs() -> None:
+    emg = framing.load_frame_spec(SPEC_FILES / "emg_int16_2ch_4k.toml")
+    assert emg == FrameSpec(
+        name="example-emg-int16-2ch-4k",
+        sample_rate_hz=4000.0,
+        channel_names=("emg_anterior_deltoid", "emg_posterior_deltoid"),
+        sample_format=SampleFormat.INT16,
+        byte_order=ByteOrder.LITTLE,
+        scale=0.5,
+        unit="uV",
+        sync=b"\xa5\x5a",
+        samples_per_frame=8,
+        counter_bytes=1,
+        trigger=True,
+        checksum=Checksum.CRC8,
+    )
+    assert emg.frame_bytes == 2 + 1 + 8 * 5 + 1
+    angle = framing.load_frame_spec(SPEC_FILES / "angle_deg_float32.toml")
+    assert (angle.sample_format, angle.checksum, angle.samples_per_frame) == (
+        SampleFormat.FLOAT32,
+        Checksum.XOR8,
+        1,
+    )
+
+
+_VALID = {
+    "name": "x",
+    "sample_rate_hz": 100.0,
+    "channel_names": ["a", "b"],
+    "sample_format": "int16",
+    "byte_order": "big",
+    "scale": [1.0, 2.0],
+    "unit": "rad",
+    "sync": [0x7E],
+}
+
+
+@pytest.mark.parametrize(
+    ("change", "key", "message"),
+    [
+        ({"samples": 8}, "samples", "unknown key; allowed: name, sample_rate_hz"),
+        ({"unit": None}, "unit", "missing"),
+        ({"sample_format": "int12"}, "sample_format", "int16, int24, int32, float32"),
+        ({"checksum": "crc32"}, "checksum", "none, xor8, crc8-07, crc16-xmodem"),
+        ({"byte_order": "middle"}, "byte_order", "big, little"),
+        ({"sync": "A55A"}, "sync", "array of byte values"),
+        ({"sync": [256]}, "sync", "array of byte values"),
+        ({"scale": [1.0]}, "scale", "2 of them"),
+        ({"counter_bytes": 3}, "counter_bytes", "0, 1, 2 or 4"),
+        ({"sample_rate_hz": -1}, "sample_rate_hz", "> 0 Hz"),
+    ],
+)
+def test_spec_mappings_reject_bad_entries_naming_the_key(
+    change: dict, key: str, message: str
+) -> None:
+    data = {k: v for k, v in {**_VALID, **change}.items() if v is not None}
+    with pytest.raises(framing.FrameSpecFileError, match=message) as caught:
+        framing.frame_spec_from_mapping(data, source="spec.toml")
+    assert caught.value.key == key
+    assert str(caught.value).startswith(f"spec.toml: {key}: ")
+
+
+def test_unreadable_and_malformed_spec_files(tmp_path: Path) -> None:
+    with pytest.raises(framing.FrameSpecFileError, match="cannot read"):
+        framing.load_frame_spec(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = \n")
+    with pytest.raises(framing.FrameSpecFileError, match="not valid TOML"):
+        framing.load_frame_spec(bad)
+
+
+def test_a_spec_file_stream_round_trips_through_the_emulator_and_driver() -> None:
+    spec = framing.load_frame_spec(SPEC_FILES / "emg_int16_2ch_4k.toml")
+    emulator = EmgEmulator(spec=spec, source=MWaveSource(noise_rms_V=0.0))
+    amplifier = FramedEmgAmplifier(emulator.start(), spec=spec)
+    try:
+        amplifier.start(2.0)
+        frames = amplifier.read_frames(0.3).frames
+    finally:
+        amplifier.stop()
+        emulator.stop()
+    first = frames[0]
+    assert first is not None
+    # The default M-wave peak (2 mV) survives 0.5 µV quantisation.
+    assert np.max(np.abs(first)) == pytest.approx(DEFAULT_M_WAVE_PEAK_V[0], abs=1e-6)

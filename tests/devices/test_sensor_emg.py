@@ -9,11 +9,10 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
-from control_core.signals import EMG_FRAME_SAMPLES, ChannelPulse
-from devices.emulators.emg import DEFAULT_M_WAVE_PEAK_V, EmgEmulator, MWaveSource, SubjectDrive
+from control_core.signals import EMG_FRAME_SAMPLES
+from devices.emulators.emg import DEFAULT_M_WAVE_PEAK_V, EmgEmulator, MWaveSource
 from devices.interfaces import DeviceFault, DeviceState, DeviceTimeout, EmgAmplifier, EmgFrames
 from devices.sensors import FramedEmgAmplifier
-from devices.simulated import VirtualSubject, load_subject_config
 
 START_TIMEOUT_S = 2.0
 DETECT_BOUND_S = 1.0
@@ -117,26 +116,3 @@ def test_disconnect_latches_faulted(emg) -> None:
     wait_until(lambda: amplifier.state is DeviceState.FAULTED, DETECT_BOUND_S)
     with pytest.raises(DeviceFault, match="check the cable"):
         amplifier.read_frames(0.1)
-
-
-def test_subject_drive_feeds_the_subjects_frames_and_joint() -> None:
-    config = load_subject_config("nominal")
-    # Only the adductor (muscle 1) is stimulated, so the arm moves towards theta > 0.
-    pulses = (ChannelPulse(20.0, 400.0), ChannelPulse(0.0, 0.0))
-    drive = SubjectDrive(VirtualSubject(config, seed=1), lambda k: pulses)
-    assert drive.joint(0.0) == (config.mechanics.theta0_rad, 0.0)
-    emulator = EmgEmulator(source=drive.frames)
-    amplifier = FramedEmgAmplifier(emulator.start())
-    try:
-        amplifier.start(START_TIMEOUT_S)
-        for _ in range(5):
-            frames = amplifier.read_frames(FRAME_TIMEOUT_S).frames
-        # The subject's stimulation artefact at sample 0: 2 mV/mA x 20 mA (nominal.toml).
-        assert frames[0] is not None
-        assert frames[1] is not None
-        assert frames[0][0] == pytest.approx(0.040, abs=0.002)
-        assert abs(frames[1][0]) < 1e-4
-        assert drive.joint(0.0)[0] > config.mechanics.theta0_rad  # the arm moved
-    finally:
-        amplifier.stop()
-        emulator.stop()

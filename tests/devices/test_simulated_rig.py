@@ -26,6 +26,15 @@ def test_devices_implement_the_interfaces() -> None:
     assert rig.stimulator.state is DeviceState.READY
 
 
+def test_sensors_are_ready_while_streaming_and_absent_when_stopped() -> None:
+    rig = _rig()
+    # The rule of the serial drivers (devices.sensors): STIMULATING is for stimulators only.
+    assert rig.emg.state is rig.angle.state is DeviceState.READY
+    rig.emg.stop()
+    rig.angle.stop()
+    assert rig.emg.state is rig.angle.state is DeviceState.ABSENT
+
+
 def test_update_advances_one_period_and_sensors_read_that_tick() -> None:
     rig = _rig()
     rig.stimulator.update({1: PulseCommand(300.0, 20.0), 2: PulseCommand(0.0, 0.0)}, 0.1)

@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pytest
 
-from devices.framing import EMG_INT24_2CH_4KHZ
+from devices.emulators.razor import RazorEmulator
+from devices.framing import EMG_INT24_2CH_4KHZ, load_frame_spec
 from devices.interfaces import DeviceState
 from devices.sensors import FramedAngleEncoder, FramedEmgAmplifier, FusedAngleSource, RazorImu
 from devices.sensors.razor import RazorMode
 from devices.simulated.rig import SimulatedRig
 from devices.station import (
     DEFAULT_CONFIG,
+    DriverUnavailable,
     StationConfigError,
     build_station,
     load_station_config,
@@ -21,6 +24,7 @@ from devices.station import (
 from devices.stimulators import RehaStim2Session
 
 STATIONS = Path(__file__).parent.parent / "data" / "stations"
+DEVICE_DATA = Path(__file__).parent.parent / "data" / "devices"
 
 
 def test_default_and_empty_file_are_all_simulated(tmp_path: Path) -> None:
@@ -125,3 +129,93 @@ def test_encoder_alone_when_the_imu_is_none() -> None:
     with build_station(config) as devices:
         assert devices.imu is None
         assert isinstance(devices.angle, FramedAngleEncoder)
+
+
+def test_subject_driven_example_is_valid() -> None:
+    config = load_station_config(STATIONS / "emulated_subject.toml")
+    assert config.emulated_subject == "nominal"
+    assert config.emulated_seed == 3
+    assert config.imu.gyro_axis == "-y"
+    assert all(role.kind == "emulated" for role in config.roles)
+
+
+@pytest.mark.parametrize(
+    ("data", "key", "message"),
+    [
+        ({"emulated": {"subjct": "nominal"}}, "emulated.subjct", "unknown key"),
+        ({"emulated": {"seed": 1.5}}, "emulated.seed", "integer"),
+        ({"emulated": {"subject": ""}}, "emulated.subject", "preset name or a file path"),
+        ({"emulated": {"subject": "nominal"}}, "stimulator.driver", 'must be "emulated"'),
+        (
+            {
+                "emulated": {"subject": "nominal"},
+                "stimulator": {"driver": "emulated"},
+                "emg": {"driver": "emulated"},
+                "imu": {"driver": "razor", "port": "/dev/x"},
+                "angle_encoder": {"driver": "emulated"},
+            },
+            "imu.driver",
+            'may also be "none"',
+        ),
+    ],
+)
+def test_invalid_emulated_tables_name_the_key(data: dict, key: str, message: str) -> None:
+    with pytest.raises(StationConfigError, match=message) as caught:
+        station_config_from_mapping(data)
+    assert caught.value.key == key
+
+
+def test_runtime_devices_for_every_kind_of_station() -> None:
+    for name in ("simulated.toml", "lab.toml"):
+        with build_station(load_station_config(STATIONS / name)) as devices:
+            runtime = devices.runtime()
+            assert runtime == (devices.stimulator, devices.emg, devices.angle, (1, 2))
+            assert runtime.channels == devices.channels == (1, 2)
+    config = station_config_from_mapping({"stimulator": {"driver": "emulated"}})
+    with build_station(config) as devices:
+        devices.stimulator = None  # as when its session could not be built
+        devices.unavailable["stimulator"] = "not installed"
+        with pytest.raises(DriverUnavailable, match="stimulator: not installed"):
+            devices.runtime()
+
+
+def test_frame_spec_files_are_accepted_relative_to_the_station_file(tmp_path: Path) -> None:
+    spec_file = DEVICE_DATA / "emg_int16_2ch_4k.toml"
+    (tmp_path / "specs").mkdir()
+    (tmp_path / "specs" / "emg.toml").write_text(spec_file.read_text())
+    station = tmp_path / "station.toml"
+    station.write_text(
+        '[emg]\ndriver = "framed-emg:specs/emg.toml"\nport = "/dev/ttyUSB1"\n'
+        f'[angle_encoder]\ndriver = "framed-angle:{DEVICE_DATA / "angle_deg_float32.toml"}"\n'
+        'port = "/dev/ttyUSB3"\n[imu]\ndriver = "none"\n'
+    )
+    config = load_station_config(station)
+    assert config.emg.spec == load_frame_spec(spec_file)
+    assert config.emg.spec is not None
+    assert config.emg.spec.name == "example-emg-int16-2ch-4k"
+    assert config.angle_encoder.spec is not None
+    assert config.angle_encoder.spec.unit == "deg"
+    (tmp_path / "specs" / "emg.toml").write_text(spec_file.read_text() + "\nsamples = 3\n")
+    with pytest.raises(StationConfigError, match="samples: unknown key") as caught:
+        load_station_config(station)
+    assert caught.value.key == "emg.driver"
+    assert "emg.toml" in str(caught.value)
+    station.write_text('[emg]\ndriver = "framed-emg:nope"\nport = "/dev/x"\n')
+    with pytest.raises(StationConfigError, match=r"or a spec file path ending in \.toml"):
+        load_station_config(station)
+
+
+def test_subject_driven_station_wires_one_subject() -> None:
+    with build_station(load_station_config(STATIONS / "emulated_subject.toml")) as devices:
+        assert devices.drive is not None
+        assert devices.rig is None
+        razor = next(r.emulator for r in devices.emulators if r.role == "imu")
+        assert isinstance(razor, RazorEmulator)
+        assert razor.gyro_axis == "-y"
+        assert razor.signal == devices.drive.joint
+        devices.angle.start(2.0)
+        deadline = time.monotonic() + 1.0
+        while devices.drive.idle_steps < 3:  # not stimulated: time runs with zero pulses
+            assert time.monotonic() < deadline, "the subject did not evolve without stimulation"
+            # The subject rests at its initial angle (nominal: 0 rad).
+            assert devices.angle.read(0.5).theta_rad == pytest.approx(0.0, abs=0.01)

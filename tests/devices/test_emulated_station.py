@@ -1,0 +1,151 @@
+"""End to end: the subject-driven emulated station under the station tick, in wall-clock time.
+
+``tests/data/stations/emulated_subject.toml``: one virtual subject behind the RehaStim 2, EMG,
+Razor and encoder emulators; the real drivers (RehaStim2Session, FramedEmgAmplifier, the
+FusedAngleSource over RazorImu and FramedAngleEncoder) talk to them over ptys, and
+:class:`server.runtime.tick.StationTick` runs the pipeline and the stimulation guard on them,
+assembled as :mod:`server.simulation` does on the simulated rig.
+
+The ticks are paced at Ta = 36 ms on the monotonic clock, the emulators' clock, half a period
+after the EMG frames arrive, so each tick reads one new frame. Wall-clock scheduling makes
+single ticks jitter, so the assertions are on the λ-range calibration as a whole (about 6 s:
+baseline, ramp up, ramp down) with margins far from the values measured here and on the
+simulated rig (feature 4.8e-6 V → 6.9e-4 V, θ up to 0.227 rad), not on individual samples.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from control_core.pipeline import ControlPipeline, PipelineConfig, PipelinePhase, Setpoints
+from control_core.signals import SAMPLE_PERIOD_S
+from devices.emulators.rehastim2 import RehaStim2Emulator
+from devices.interfaces import DeviceState, DeviceTimeout, PulseCommand
+from devices.sensors import FramedEmgAmplifier, FusedAngleSource
+from devices.station import build_station, load_station_config
+from devices.stimulators import RehaStim2Session
+from server.runtime.tick import StationDevices, StationTick
+from server.safety.guard import StimulationGuard
+from server.simulation import REHASTIM2_LIMITS, SIMULATION_CHANNEL_LIMITS, identified_parameters
+
+STATION = Path(__file__).parent.parent / "data" / "stations" / "emulated_subject.toml"
+START_TIMEOUT_S = 2.0
+#: Enough for the calibration on muscle 1: ramp-in, 54 baseline, 81 up, 27 down ticks.
+TICKS = 200
+#: A confirmed Stop within this (RehaStim 2 ack deadline 100 ms, two attempts).
+STOP_TIMEOUT_S = 0.3
+IDLE_DEADLINE_S = 2.0
+#: Ticks that may find no EMG frame in time on a loaded host (measured: 0 on an idle one).
+MAX_MISSED_TICKS = TICKS // 50
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float) -> float:
+    start = time.monotonic()
+    while not predicate():
+        if time.monotonic() - start > timeout_s:
+            pytest.fail(f"condition not met within {timeout_s} s")
+        time.sleep(0.002)
+    return time.monotonic() - start
+
+
+def test_subject_moves_under_the_real_drivers_and_stop_reaches_the_emulator() -> None:
+    config = load_station_config(STATION)
+    with build_station(config) as station:
+        assert isinstance(station.stimulator, RehaStim2Session)
+        assert isinstance(station.emg, FramedEmgAmplifier)
+        assert isinstance(station.angle, FusedAngleSource)
+        drive = station.drive
+        assert drive is not None
+        emulators = {item.role: item.emulator for item in station.emulators}
+        stimulator_emulator = emulators["stimulator"]
+        assert isinstance(stimulator_emulator, RehaStim2Emulator)
+        devices = StationDevices(*station.runtime())
+
+        subject = drive.subject.config
+        pipeline = ControlPipeline(PipelineConfig(parameters=identified_parameters(subject)))
+        guard = StimulationGuard(
+            REHASTIM2_LIMITS, dict.fromkeys(devices.channels, SIMULATION_CHANNEL_LIMITS)
+        )
+        tick = StationTick(devices, pipeline, guard)
+
+        devices.stimulator.connect(START_TIMEOUT_S)
+        assert devices.stimulator.init(list(devices.channels), SAMPLE_PERIOD_S, 0.5) == (
+            pytest.approx(SAMPLE_PERIOD_S)
+        )
+        devices.emg.start(START_TIMEOUT_S)
+        devices.angle.start(START_TIMEOUT_S)
+        # Run the channel list at zero from the start: every period is then a stimulus with
+        # its trigger, so the first tick finds an EMG frame (arming starts at zero).
+        devices.stimulator.update(dict.fromkeys(devices.channels, PulseCommand(0.0, 0.0)), 0.5)
+        devices.emg.read_frames(START_TIMEOUT_S)
+        guard.arm()
+
+        # Ticks half a period after the frames arrive: a frame early or late by up to Ta/2 is
+        # still read by the right tick (and a late one up to the tick's 30 ms device timeout).
+        setpoints = Setpoints(phase=PipelinePhase.LAMBDA_RANGE_CALIBRATION, muscle=1)
+        records = []
+        missed = 0
+        start = time.monotonic() + SAMPLE_PERIOD_S / 2
+        for n in range(TICKS + MAX_MISSED_TICKS):
+            if len(records) == TICKS:
+                break
+            time.sleep(max(0.0, start + n * SAMPLE_PERIOD_S - time.monotonic()))
+            try:
+                records.append(tick.step(setpoints))
+            except DeviceTimeout:
+                # The host was late (a loaded CI machine): no frame within the tick's 30 ms.
+                # Nothing was sent; the stimulator holds its last pulses, as after an overrun.
+                missed += 1
+
+        stop_called = time.monotonic()
+        devices.stimulator.stop(STOP_TIMEOUT_S)
+        assert stimulator_emulator.stop_received.is_set()
+        stop_latency_s = stimulator_emulator.received("stop")[-1].t_s - stop_called
+        assert devices.stimulator.state is DeviceState.READY
+        assert not stimulator_emulator.stimulating
+
+        # Without stimulation the subject keeps evolving: zero-pulse steps every Ta, and
+        # the EMG stream carries no more triggers.
+        stimuli = drive.stimuli
+        idle = drive.idle_steps
+        wait_until(lambda: drive.idle_steps >= idle + 10, IDLE_DEADLINE_S)
+        assert drive.stimuli == stimuli
+        emg_emulator = emulators["emg"]
+        assert emg_emulator.stimuli == stimuli  # EMG trigger k was stimulator stimulus k
+        late_triggers = emg_emulator.late_triggers
+
+    v1 = np.array([r["v1"] for r in records])
+    feature1 = np.array([r["feature1"] for r in records])
+    theta = np.array([r["theta"] for r in records])
+    current1 = np.array([r["stim_current_mA1"] for r in records])
+    width2 = np.array([r["stim_pulse_width_us2"] for r in records])
+    baseline = feature1[(v1 > 0) & (v1 <= 0.05 + 1e-9)]
+    peak = feature1[v1 >= 0.9]
+    print(
+        f"feature1 baseline {np.median(baseline):.3g} V, at v1 >= 0.9 {np.median(peak):.3g} V; "
+        f"theta max {theta.max():.3f} rad; Stop after {1e3 * stop_latency_s:.1f} ms; "
+        f"late EMG triggers {late_triggers}; missed ticks {missed}"
+    )
+    assert len(records) == TICKS
+    # The open-loop ramp went up to full intensity on muscle 1 only, through the guard.
+    assert v1.max() == pytest.approx(1.0)
+    assert current1.max() == pytest.approx(20.0)
+    assert np.all(width2 == 0.0)
+    # λ̂'s feature rises with v: the subject's M-waves came back through the EMG driver.
+    assert len(baseline) > 20
+    assert len(peak) > 5
+    assert np.median(baseline) < 2e-5
+    assert np.median(peak) > 4e-4
+    # The arm moved towards adduction (theta > 0) under the anterior deltoid, seen through
+    # the encoder + Razor fusion.
+    assert theta[0] == pytest.approx(0.0, abs=0.01)
+    assert theta.max() > 0.15
+    assert 0 <= stop_latency_s < STOP_TIMEOUT_S
+    result = pipeline.results.muscle(1)
+    assert result.lambda_range is not None, result.lambda_range_failure
+    assert result.lambda_range.snr > 100
