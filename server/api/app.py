@@ -2,8 +2,12 @@
 
 The lifespan owns every resource: it migrates the database (Alembic is the only thing that makes
 tables), opens the engine, marks the sessions this station left open as interrupted, and
-disposes of the engine on shutdown. The control runtime, once it exists, is handed in and
-reached through ``app.state.runtime`` (see ``server.services.health.RuntimeStatus``).
+disposes of the engine on shutdown. A :class:`~server.station_service.Station` (the devices
+and the session runtime) may be handed in: the lifespan then starts the session service and
+the live publisher on it, and on shutdown ends the running session (stimulation off, recording
+flushed) and closes the station. Without one the API serves the database only (sessions can
+be read and exported, not run). The health check reads ``app.state.runtime``
+(``server.services.health.RuntimeStatus``): the station, unless another runtime is given.
 """
 
 from __future__ import annotations
@@ -21,7 +25,10 @@ from server.api.routes import api_router
 from server.db import make_engine, make_session_factory, migrate
 from server.db.repository import interrupt_open_sessions
 from server.services.health import RuntimeStatus, package_version
+from server.services.live import LivePublisher
+from server.services.sessions import SessionService
 from server.settings import Settings
+from server.station_service import Station
 
 logger = logging.getLogger(__name__)
 
@@ -46,15 +53,36 @@ def _open_database(app: FastAPI, settings: Settings) -> None:
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     # Blocking database work runs off the event loop, like every sync endpoint.
-    await run_in_threadpool(_open_database, app, app.state.settings)
+    settings: Settings = app.state.settings
+    station: Station | None = app.state.station
+    await run_in_threadpool(_open_database, app, settings)
+    app.state.sessions = SessionService(app.state.session_factory, settings.station_id, station)
+    app.state.live = None if station is None else LivePublisher(station).start()
     try:
         yield
     finally:
-        app.state.engine.dispose()
+        try:
+            if app.state.live is not None:
+                app.state.live.stop()
+            # Stimulation off and the recording flushed before the database goes away.
+            await run_in_threadpool(app.state.sessions.close, "the station server shut down")
+            if station is not None:
+                station.close("the station server shut down")
+        finally:
+            app.state.engine.dispose()
 
 
-def create_app(settings: Settings, *, runtime: RuntimeStatus | None = None) -> FastAPI:
-    """The station's REST API under ``/api/v1`` (OpenAPI at ``/openapi.json``)."""
+def create_app(
+    settings: Settings,
+    *,
+    runtime: RuntimeStatus | None = None,
+    station: Station | None = None,
+) -> FastAPI:
+    """The station's REST API under ``/api/v1`` (OpenAPI at ``/openapi.json``).
+
+    ``station``: this server's devices, on which sessions run; the app owns it from now on
+    (its lifespan closes it).
+    """
     app = FastAPI(
         title="FES Station",
         summary="Clinician control station for closed-loop functional electrical stimulation",
@@ -63,7 +91,8 @@ def create_app(settings: Settings, *, runtime: RuntimeStatus | None = None) -> F
         lifespan=_lifespan,
     )
     app.state.settings = settings
-    app.state.runtime = runtime
+    app.state.station = station
+    app.state.runtime = runtime if runtime is not None else station
     register_exception_handlers(app)
     app.include_router(api_router, prefix=API_V1_PREFIX)
     return app

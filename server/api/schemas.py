@@ -21,7 +21,7 @@ from pydantic import (
 )
 
 from control_core.recruitment import RecruitmentShape
-from server.db.models import MUSCLE_LENGTH, USERNAME_LENGTH, ReferenceProfile
+from server.db.models import MUSCLE_LENGTH, USERNAME_LENGTH, ReferenceProfile, SessionState
 from server.db.repository import SUBJECT_CODE_PATTERN
 from server.security import Role
 from server.services import profiles
@@ -325,3 +325,63 @@ class HealthRead(ResponseModel):
     station_id: str
     devices: dict[str, Any] | None
     runtime_timing: dict[str, float] | None
+
+
+# --- sessions ------------------------------------------------------------------------------------
+
+
+class SessionCreate(RequestModel):
+    """A new session of a subject on this station with its protocol (``control_core.protocol``:
+    ``{"phases": [...]}``), checked against the subject's model before it is saved."""
+
+    subject_code: SubjectCode
+    protocol: JsonDocument
+
+
+class SessionRead(ResponseModel):
+    """A session; ``parameter_snapshot`` is everything its runtime is built from."""
+
+    id: int
+    subject_code: str
+    clinician: str
+    station_id: str
+    state: SessionState
+    end_reason: str | None
+    protocol: dict[str, Any]
+    parameter_snapshot: dict[str, Any]
+    created_at: datetime
+    armed_at: datetime | None
+    started_at: datetime | None
+    ended_at: datetime | None
+
+
+class AnnotationCreate(RequestModel):
+    """A note for the session's event log, with optional structured data."""
+
+    note: Annotated[Text, Field(min_length=1, max_length=MAX_NOTES_LENGTH)]
+    data: JsonDocument | None = None
+
+
+class EventRead(ResponseModel):
+    """One entry of a session's event log (supervisor, recorder and users' notes)."""
+
+    id: int
+    t_s: float
+    kind: str
+    message: str
+    data: dict[str, Any] | None
+    created_at: datetime
+
+
+class LiveStatisticsRead(ResponseModel):
+    """The running (or last run) session's runtime: ticks, loop timing, recorder, supervisor."""
+
+    session_id: int
+    state: SessionState
+    ticks: int
+    timing: dict[str, float]
+    recorder: dict[str, Any]
+    supervisor: str
+    faults: list[str]
+    phase: str | None
+    latest: dict[str, float | None] | None

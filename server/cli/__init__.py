@@ -11,7 +11,7 @@ import sys
 from collections.abc import Sequence
 
 from control_core.errors import ParameterError
-from server.cli import devices, simulate, users
+from server.cli import devices, serve, simulate, users
 from server.study_inputs import InputError
 
 EXIT_BAD_INPUT = 2
@@ -27,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.register(commands)
     users.register(commands)
     devices.register(commands)
+    serve.register(commands)
     return parser
 
 

@@ -75,6 +75,7 @@ IDENTIFICATION = {
     "provenance": {"method": "least-squares", "source_session_ids": [1]},
 }
 STEPS = {"kind": "steps", "levels_rad": [0.0, 0.1, -0.1], "step_duration_s": 0.36}
+SESSION_PROTOCOL = {"phases": [{"kind": "rest", "duration_s": 1.0}]}
 
 
 def settings_for(data_dir: Path, url: URL | str) -> Settings:
@@ -608,6 +609,27 @@ BAD_INPUTS = [
              check="/api/v1/reference-profiles"),
     BadInput("/api/v1/reference-profiles", _bad_profile(identification_version=1), 422,
              "identification_version", check="/api/v1/reference-profiles"),
+    BadInput("/api/v1/sessions", {"subject_code": "{code}", "protocol": {"phases": [
+             {"kind": "rest", "duration_s": 0}]}}, 422, "duration_s", check="/api/v1/sessions"),
+    BadInput("/api/v1/sessions", {"subject_code": "{code}", "protocol": {"phases": [
+             {"kind": "spin"}]}}, 422, "kind", check="/api/v1/sessions"),
+    BadInput("/api/v1/sessions", {"subject_code": "{code}", "protocol": SESSION_PROTOCOL,
+             "station": "x"}, 422, "station", check="/api/v1/sessions"),
+    BadInput("/api/v1/sessions", {"subject_code": "NOPE", "protocol": SESSION_PROTOCOL}, 404,
+             "NOPE", check="/api/v1/sessions"),
+    BadInput("/api/v1/sessions", {"subject_code": "{code}", "protocol": SESSION_PROTOCOL}, 409,
+             "no devices", check="/api/v1/sessions"),
+    *(BadInput(f"/api/v1/sessions/{{session_id}}/{action}", None, 404, "no session 999",
+               role, {"session_id": "999"}, check="/api/v1/sessions")
+      for action, role in (("arm", Role.CLINICIAN), ("start", Role.RESEARCHER),
+                           ("pause", Role.RESEARCHER), ("resume", Role.CLINICIAN),
+                           ("stop", Role.RESEARCHER), ("emergency-stop", Role.VIEWER))),
+    BadInput("/api/v1/sessions/{session_id}/arm", None, 422, "session_id",
+             path={"session_id": "0"}, check="/api/v1/sessions"),
+    BadInput("/api/v1/sessions/{session_id}/annotations", {"note": ""}, 422, "note",
+             path={"session_id": "999"}, check="/api/v1/sessions"),
+    BadInput("/api/v1/sessions/{session_id}/annotations", {"note": "x"}, 404, "no session 999",
+             path={"session_id": "999"}, check="/api/v1/sessions"),
 ]  # fmt: skip
 
 
@@ -657,7 +679,9 @@ def test_bad_input_is_a_4xx_naming_the_field_and_changes_nothing(
 
 # --- meta-tests ----------------------------------------------------------------------------------
 
-PATH_VALUES = {"code": "S-001", "version": "1", "muscle": "m", "name": "p", "username": "u"}
+PATH_VALUES = {
+    "code": "S-001", "version": "1", "muscle": "m", "name": "p", "username": "u", "session_id": "1"
+}  # fmt: skip
 PUBLIC_ROUTES = {"/api/v1/health", "/api/v1/auth/token"}
 
 
@@ -711,6 +735,8 @@ VALID_BODIES = {
     "/api/v1/subjects/{code}/calibrations": CALIBRATION,
     "/api/v1/subjects/{code}/identifications": IDENTIFICATION,
     "/api/v1/reference-profiles": {"name": "fuzzed", "definition": STEPS},
+    "/api/v1/sessions": {"subject_code": "S-001", "protocol": SESSION_PROTOCOL},
+    "/api/v1/sessions/{session_id}/annotations": {"note": "fuzzed"},
 }
 
 

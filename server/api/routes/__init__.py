@@ -8,7 +8,9 @@ from server.api.routes import (
     calibrations,
     health,
     identifications,
+    live,
     profiles,
+    sessions,
     setups,
     subjects,
     users,
@@ -24,6 +26,8 @@ for module in (
     calibrations,
     identifications,
     profiles,
+    sessions,
+    live,
     audit,
 ):
     api_router.include_router(module.router)

@@ -1,0 +1,161 @@
+"""``/sessions``: create and run stimulation sessions (``server.services.sessions``).
+
+Roles: creating, starting, pausing, stopping and annotating need ``run_protocol``; arming
+and resuming (which re-arms) need ``arm_stimulation`` (clinicians only, DESIGN.md §6.1); the
+emergency stop is open to every authenticated user; reading needs ``view_data``. A request in
+the wrong state is a 409 that names the state.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path as FilePath
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Path, Query, Request, status
+from fastapi.responses import FileResponse
+from starlette.background import BackgroundTask
+
+from server.api.deps import CurrentUser, ProtocolRunner, Reader, SessionDep, require_permission
+from server.api.schemas import (
+    MAX_INT32,
+    AnnotationCreate,
+    EventRead,
+    LiveStatisticsRead,
+    SessionCreate,
+    SessionRead,
+    SubjectCode,
+)
+from server.db.models import Event, SessionState, User
+from server.export import ExportFormat
+from server.security import Permission
+from server.services import sessions
+from server.services.sessions import Actor, SessionService, SessionView
+
+router = APIRouter(prefix="/sessions", tags=["sessions"])
+
+Armer = Annotated[User, require_permission(Permission.ARM_STIMULATION)]
+SessionId = Annotated[int, Path(ge=1, le=MAX_INT32)]
+
+_MEDIA_TYPES = {
+    ExportFormat.CSV: "application/zip",  # the CSV and its JSON sidecar
+    ExportFormat.HDF5: "application/x-hdf5",
+    ExportFormat.EDF: "application/octet-stream",
+    ExportFormat.BDF: "application/octet-stream",
+}
+
+
+def get_session_service(request: Request) -> SessionService:
+    """The session service the lifespan created."""
+    return request.app.state.sessions
+
+
+Sessions = Annotated[SessionService, Depends(get_session_service)]
+
+
+@router.post("", response_model=SessionRead, status_code=status.HTTP_201_CREATED)
+def create_session(body: SessionCreate, user: ProtocolRunner, service: Sessions) -> SessionView:
+    """Create a session with its protocol and parameter snapshot (one open per station)."""
+    return service.create(
+        subject_code=body.subject_code, protocol=body.protocol, user=Actor.of(user)
+    )
+
+
+@router.get("", response_model=list[SessionRead])
+def list_sessions(
+    _reader: Reader,
+    db: SessionDep,
+    subject_code: Annotated[SubjectCode | None, Query()] = None,
+    state: Annotated[SessionState | None, Query()] = None,
+) -> list[SessionView]:
+    """Sessions, newest first; optionally of one subject or in one state."""
+    return sessions.list_sessions(db, subject_code=subject_code, state=state)
+
+
+@router.get("/{session_id}", response_model=SessionRead)
+def read_session(session_id: SessionId, _reader: Reader, db: SessionDep) -> SessionView:
+    """One session with its state, end reason and parameter snapshot."""
+    return sessions.session_view(db, sessions.get_session(db, session_id))
+
+
+@router.post("/{session_id}/arm", response_model=SessionRead)
+def arm_session(session_id: SessionId, user: Armer, service: Sessions) -> SessionView:
+    """Arm stimulation (clinician): from zero, under the set-up's channel limits."""
+    return service.arm(session_id, Actor.of(user))
+
+
+@router.post("/{session_id}/start", response_model=SessionRead)
+def start_session(session_id: SessionId, user: ProtocolRunner, service: Sessions) -> SessionView:
+    """Start the protocol of an armed session."""
+    return service.start(session_id, Actor.of(user))
+
+
+@router.post("/{session_id}/pause", response_model=SessionRead)
+def pause_session(session_id: SessionId, user: ProtocolRunner, service: Sessions) -> SessionView:
+    """Hold the protocol and disarm."""
+    return service.pause(session_id, Actor.of(user))
+
+
+@router.post("/{session_id}/resume", response_model=SessionRead)
+def resume_session(session_id: SessionId, user: Armer, service: Sessions) -> SessionView:
+    """Re-arm (clinician) and continue the protocol."""
+    return service.resume(session_id, Actor.of(user))
+
+
+@router.post("/{session_id}/stop", response_model=SessionRead)
+def stop_session(session_id: SessionId, user: ProtocolRunner, service: Sessions) -> SessionView:
+    """End the session normally; the recording is flushed before the answer."""
+    return service.stop(session_id, Actor.of(user))
+
+
+@router.post("/{session_id}/emergency-stop", response_model=SessionRead)
+def emergency_stop(session_id: SessionId, user: CurrentUser, service: Sessions) -> SessionView:
+    """Stimulation off at once (any user), then the session ends aborted."""
+    return service.emergency_stop(session_id, Actor.of(user))
+
+
+@router.post(
+    "/{session_id}/annotations", response_model=EventRead, status_code=status.HTTP_201_CREATED
+)
+def annotate_session(
+    session_id: SessionId,
+    body: AnnotationCreate,
+    user: ProtocolRunner,
+    db: SessionDep,
+    service: Sessions,
+) -> Event:
+    """Add a note to the session's event log at the session's current time."""
+    return service.annotate(db, session_id, body.note, body.data, Actor.of(user))
+
+
+@router.get("/{session_id}/events", response_model=list[EventRead])
+def list_session_events(session_id: SessionId, _reader: Reader, db: SessionDep) -> list[Event]:
+    """The session's event log: supervisor events, recorder events and notes."""
+    return sessions.list_events(db, session_id)
+
+
+@router.get("/{session_id}/export")
+def export_session(
+    session_id: SessionId,
+    _reader: Reader,
+    db: SessionDep,
+    fmt: Annotated[ExportFormat, Query(alias="format")] = ExportFormat.CSV,
+) -> FileResponse:
+    """Download the recording: ``csv`` (zip with the JSON sidecar), ``h5``, ``edf``, ``bdf``."""
+    directory = sessions.export_directory()
+    try:
+        path = sessions.export(db, session_id, fmt, FilePath(directory.name))
+    except BaseException:
+        directory.cleanup()
+        raise
+    return FileResponse(
+        path,
+        media_type=_MEDIA_TYPES[fmt],
+        filename=path.name,
+        background=BackgroundTask(directory.cleanup),
+    )
+
+
+@router.get("/{session_id}/live-statistics", response_model=LiveStatisticsRead)
+def live_statistics(session_id: SessionId, _reader: Reader, service: Sessions) -> dict[str, Any]:
+    """Ticks, loop timing, recorder and supervisor state of the session's runtime."""
+    return service.live_statistics(session_id)

@@ -1,0 +1,64 @@
+"""``fes-station serve``: the station's API and status page on simulated or real devices."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from control_core.errors import ParameterError
+from devices.station import DEFAULT_CONFIG, StationConfigError, load_station_config
+from server.serve import serve
+from server.settings import settings_from_cli
+from server.study_inputs import InputError
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "serve",
+        help="run the station's API and status page",
+        description="Run the REST/WebSocket API and the viser status page of this station "
+        "until SIGINT or SIGTERM (which stop stimulation first). The database is migrated on "
+        "start. Devices are all simulated unless --devices names a station file.",
+    )
+    parser.add_argument("--host", help="interface to bind both servers to (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, help="port of the API (default 8000)")
+    parser.add_argument("--ui-port", type=int, help="port of the status page (default 8080)")
+    parser.add_argument(
+        "--data-dir", type=Path, help="data directory (default: FES_DATA_DIR, else ./var)"
+    )
+    parser.add_argument(
+        "--database-url",
+        help="SQLAlchemy URL of the database (default: FES_DATABASE_URL, else data-dir's SQLite)",
+    )
+    parser.add_argument(
+        "--devices", type=Path, metavar="CONFIG", help="station TOML file (default: simulated)"
+    )
+    parser.set_defaults(run=run_serve_command)
+
+
+_OPTION_OF = {"http_port": "--port", "viser_port": "--ui-port"}
+
+
+def run_serve_command(args: argparse.Namespace) -> int:
+    try:
+        settings = settings_from_cli(
+            {
+                "host": args.host,
+                "http_port": args.port,
+                "viser_port": args.ui_port,
+                "data_dir": args.data_dir,
+                "database_url": args.database_url,
+            }
+        )
+    except ValidationError as error:
+        first = error.errors()[0]
+        field = ".".join(str(part) for part in first["loc"]) or "settings"
+        option = _OPTION_OF.get(field, f"--{field.replace('_', '-')}")
+        raise ParameterError(option, first["msg"]) from None
+    try:
+        devices = DEFAULT_CONFIG if args.devices is None else load_station_config(args.devices)
+    except StationConfigError as error:
+        raise InputError(args.devices, str(error)) from None
+    return serve(settings, devices)

@@ -1,0 +1,168 @@
+"""The live view: decimated tick records from the ring buffer to any number of WebSocket clients.
+
+DESIGN.md §3 and notes/viser-realtime.md §2.4: the control thread only writes the ring; one
+publisher thread reads it every :data:`POLL_INTERVAL_S`, keeps every :data:`DECIMATION`-th
+tick (by sequence number, so a row is always the same tick of the session's recording) and
+hands each message to every client's bounded asyncio queue with
+``loop.call_soon_threadsafe``; a full queue drops its oldest message. A slow client therefore
+loses stale live data, never the recording (the recorder reads the ring on its own) and never
+slows the control thread or the other clients.
+
+Wire format (JSON text messages; the field names are sent once, then rows):
+
+* ``{"type": "schema", "fields": ["seq", <RUNTIME_RECORD_FIELDS>...], "decimation": 3,
+  "period_s": 0.036}`` — first, on every connection;
+* ``{"type": "ticks", "session_id": 5, "rows": [[seq, value, ...], ...]}`` — ``seq`` is the
+  tick's number in the session's recording (row ``seq`` of its export); a value that is not a
+  finite number is ``null``;
+* ``{"type": "status", "session_id": 5, "running": true, "supervisor": "armed",
+  "phase": "angle_control"}`` — whenever one of these changes. ``running`` false means the
+  session's runtime stopped: every tick it wrote was sent (or dropped) before this message.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import threading
+from dataclasses import dataclass, field
+
+from control_core.signals import SAMPLE_PERIOD_S
+from server.runtime.runtime import RUNTIME_RECORD_FIELDS
+from server.station_service import Station
+
+DECIMATION = 3
+"""Every 3rd tick: ≈ 9.3 Hz at Ta = 36 ms, smooth for a plot, a third of the bandwidth."""
+
+POLL_INTERVAL_S = 0.1
+"""How often the publisher reads the ring (≈ 3 ticks: about one row per message)."""
+
+CLIENT_QUEUE_MESSAGES = 64
+"""Messages a client may fall behind (≈ 6 s) before its oldest are dropped."""
+
+FIELDS = ("seq", *RUNTIME_RECORD_FIELDS)
+
+
+@dataclass(eq=False)
+class Subscription:
+    """One client's queue on its event loop; ``dropped`` counts messages it lost."""
+
+    loop: asyncio.AbstractEventLoop
+    queue: asyncio.Queue[str] = field(
+        default_factory=lambda: asyncio.Queue(maxsize=CLIENT_QUEUE_MESSAGES)
+    )
+    dropped: int = 0
+
+    def offer(self, message: str) -> None:
+        """Put ``message``, dropping the oldest when full (runs on the client's loop)."""
+        if self.queue.full():
+            self.queue.get_nowait()
+            self.dropped += 1
+        self.queue.put_nowait(message)
+
+
+def _number(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+class LivePublisher:
+    """The publisher thread between the station's ring and the WebSocket clients."""
+
+    def __init__(
+        self,
+        station: Station,
+        *,
+        decimation: int = DECIMATION,
+        poll_interval_s: float = POLL_INTERVAL_S,
+    ) -> None:
+        self.station = station
+        self.decimation = decimation
+        self.poll_interval_s = poll_interval_s
+        self.schema = json.dumps(
+            {
+                "type": "schema",
+                "fields": list(FIELDS),
+                "decimation": decimation,
+                "period_s": SAMPLE_PERIOD_S,
+            }
+        )
+        self._lock = threading.Lock()
+        self._subscriptions: list[Subscription] = []
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._ring: object | None = None
+        self._next = 0
+        self._status: dict[str, object] | None = None
+        self.status_text: str | None = None
+        """The last status message (a new client gets it after the schema)."""
+        self.messages = 0
+        """Messages published so far (to all clients)."""
+
+    def subscribe(self, loop: asyncio.AbstractEventLoop) -> Subscription:
+        """A new client on ``loop`` (its queue receives every message from now on)."""
+        subscription = Subscription(loop)
+        with self._lock:
+            self._subscriptions.append(subscription)
+        return subscription
+
+    def unsubscribe(self, subscription: Subscription) -> None:
+        with self._lock:
+            if subscription in self._subscriptions:
+                self._subscriptions.remove(subscription)
+
+    def start(self) -> LivePublisher:
+        self._thread = threading.Thread(target=self._run, name="live-publisher", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join()
+
+    def _run(self) -> None:
+        while not self._stopping.wait(self.poll_interval_s):
+            self.publish_once()
+
+    def publish_once(self) -> None:
+        """Read what the ring holds since the last call and fan it out."""
+        view = self.station.view
+        # The status before the rows: if it says the runtime stopped, every row it wrote is
+        # read below.
+        status = self.station.status()
+        if view is None or status.session_id != view.session_id:
+            return  # a session began in between: its view next time
+        if view.ring is not self._ring:
+            self._ring, self._next = view.ring, 0  # a new session: its ticks from 0
+        batch = view.ring.read(self._next)
+        self._next = batch.next
+        rows = [
+            [float(seq), *(_number(float(x)) for x in row)]
+            for seq, row in enumerate(batch.rows, start=batch.first)
+            if seq % self.decimation == 0
+        ]
+        if rows:
+            self._send({"type": "ticks", "session_id": view.session_id, "rows": rows})
+        current = {
+            "type": "status",
+            "session_id": status.session_id,
+            "running": status.running,
+            "supervisor": status.supervisor,
+            "phase": status.phase,
+        }
+        if current != self._status:
+            self._status = current
+            self.status_text = self._send(current)
+
+    def _send(self, message: dict[str, object]) -> str:
+        text = json.dumps(message, allow_nan=False)
+        self.messages += 1
+        with self._lock:
+            subscriptions = list(self._subscriptions)
+        for subscription in subscriptions:
+            try:
+                subscription.loop.call_soon_threadsafe(subscription.offer, text)
+            except RuntimeError:  # its loop closed: the client is gone
+                self.unsubscribe(subscription)
+        return text

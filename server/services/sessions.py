@@ -1,0 +1,816 @@
+"""Sessions and protocols: what a session runs, its life cycle, and how it is recorded.
+
+A session belongs to a subject, a clinician and a station. It is created with a protocol
+(``control_core.protocol``, checked against the subject's model before anything runs) and a
+full parameter snapshot — the identification, the calibrations, the set-up's channel limits,
+the safe angle range and the pipeline configuration — from which its runtime is later built,
+so what ran is exactly what was saved. States (``repository.SESSION_TRANSITIONS``)::
+
+    created --arm--> armed --start--> running --pause--> paused --resume--> armed -> running
+       |               |                 |                  |
+       +---------------+--------stop / emergency stop / fault / protocol end---> finished |
+                                                                                 aborted
+
+``finished`` is a normal end (a stop, or the protocol completed); ``aborted`` an abnormal one
+(emergency stop, a safety fault while armed, a failed protocol, the station shut down); each
+end has a reason. Pausing disarms (a pause is a latched stop), so resuming re-arms and is a
+clinician's action like arming. One session at a time per station.
+
+Events: arming builds the session's runtime on the :class:`~server.station_service.Station`
+and a :class:`~server.recording.Recorder` on its ring. The recorder's event source drains the
+supervisor's event log into the session's event table and hands each event to the session's
+monitor thread, which writes the arming, limit, fault and stop events to the audit log (with
+the user the event names, else the station) and ends the session on a fault or at the end of
+the protocol. The calibration and tuning results of the session are saved as new calibration
+versions of the subject's muscles when the session ends (however it ends), so that the next
+session starts from them.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import tempfile
+import threading
+import zipfile
+from collections.abc import Iterator, Mapping
+from concurrent.futures import Future
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+
+from control_core.emg import EmgCalibration
+from control_core.errors import ParameterError
+from control_core.lambda_control import LambdaControllerParams
+from control_core.parameters import parameter_set_from_mapping
+from control_core.pipeline import PipelineConfig, PipelineResults
+from control_core.protocol import Protocol, protocol_from_mapping
+from control_core.recruitment import RecruitmentCurve
+from server.db import repository
+from server.db.errors import NotFoundError
+from server.db.models import (
+    TERMINAL_SESSION_STATES,
+    Event,
+    ModelIdentification,
+    SessionState,
+    StimulationSession,
+    Subject,
+    User,
+)
+from server.export import ExportFormat, export_session
+from server.recording import Recorder, RecorderConfig
+from server.recording.recorder import _json_ready as json_ready
+from server.runtime.runtime import ControlRuntime
+from server.safety.events import EventKind, SafetyEvent
+from server.safety.guard import ChannelLimits
+from server.safety.supervisor import ArmRefused, FaultKind, LimitsRefused, SupervisorConfig
+from server.services.errors import StateConflictError
+from server.services.validation import field_prefix
+from server.station_service import RuntimePlan, Station, StationBusy
+
+logger = logging.getLogger(__name__)
+
+MUSCLES = (1, 2)
+"""Muscle 1 (adduction, anterior deltoid) and muscle 2 (abduction, posterior deltoid)."""
+
+ANNOTATION = "annotation"
+"""The event kind of a note a user adds to a session."""
+
+AUDITED_EVENTS = frozenset(
+    {
+        EventKind.ARMED,
+        EventKind.ARM_REFUSED,
+        EventKind.DISARMED,
+        EventKind.FAULT,
+        EventKind.STIMULATOR_STOPPED,
+        EventKind.STOP_UNCONFIRMED,
+        EventKind.LIMITS_CHANGED,
+        EventKind.LIMITS_REFUSED,
+    }
+)
+"""Supervisor events that also go to the audit log (DESIGN.md §6.6)."""
+
+ACTOR_KEYS = ("clinician", "by", "source")
+"""Where a supervisor event names the user who caused it (the session layer passes usernames)."""
+
+MONITOR_POLL_S = 0.05
+END_TIMEOUT_S = 15.0
+"""How long a stop waits for an end already under way (the recorder's flush is bounded by
+``RecorderConfig.stop_timeout_s`` = 10 s)."""
+
+OPEN_STATES = (SessionState.ARMED, SessionState.RUNNING, SessionState.PAUSED)
+"""States in which the session's runtime exists and may stimulate."""
+
+
+@dataclass(frozen=True, slots=True)
+class Actor:
+    """The user acting, by id and name (ORM rows stay in the request's own transaction)."""
+
+    id: int
+    username: str
+
+    @classmethod
+    def of(cls, user: User) -> Actor:
+        return cls(user.id, user.username)
+
+
+@dataclass(frozen=True, slots=True)
+class SessionView:
+    """A session as the API shows it."""
+
+    id: int
+    subject_code: str
+    clinician: str
+    station_id: str
+    state: SessionState
+    end_reason: str | None
+    protocol: dict[str, Any]
+    parameter_snapshot: dict[str, Any]
+    created_at: datetime
+    armed_at: datetime | None
+    started_at: datetime | None
+    ended_at: datetime | None
+
+
+def emergency_stop_reason(source: str) -> str:
+    """The end reason of a session stopped by an emergency stop from ``source``."""
+    return f"emergency stop by {source}"
+
+
+# --- snapshot and plan ---------------------------------------------------------------------------
+
+
+def _guard_limits(row: Mapping[str, Any]) -> ChannelLimits:
+    return ChannelLimits(
+        max_current_mA=row["max_current_mA"],
+        max_pulse_width_us=row["max_pulse_width_us"],
+        max_charge_nC=row["max_charge_nC"],
+        max_current_increase_mA_per_pulse=row["max_current_slew_mA_per_pulse"],
+        max_pulse_width_increase_us_per_pulse=row["max_pulse_width_slew_us_per_pulse"],
+    )
+
+
+def _muscle_changes(values: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``MuscleConfig`` fields a stored calibration sets (``with_muscle`` changes).
+
+    A feature-level calibration (``feature_level``) needs no normalisation of λ̂; its curve was
+    saved in λ̂ units (see :func:`_calibration_values`).
+    """
+    changes: dict[str, Any] = {}
+    if not values.get("feature_level", False):
+        changes["emg_calibration"] = EmgCalibration(values["lambda_base"], values["lambda_max"])
+    if values.get("curve") is not None:
+        changes["recruitment_curve"] = RecruitmentCurve(**values["curve"])
+    controller = values.get("controller")
+    if controller is not None:
+        params = LambdaControllerParams(**controller)
+        changes.update(lambda_gain=params.gain, v_min=params.v_min, v_max=params.v_max)
+    return changes
+
+
+def _calibration_values(
+    config: PipelineConfig, results: PipelineResults, muscle: int, before: Mapping[str, Any] | None
+) -> dict[str, Any] | None:
+    """What a session's procedures found for ``muscle`` as stored calibration values, taken
+    from the configuration the pipeline applied them to; None if nothing new was found."""
+    found = results.muscle(muscle)
+    if found.lambda_range is None and found.gain is None:
+        return None
+    applied = config.muscle(muscle)
+    values: dict[str, Any] = dict(before or {})
+    if found.lambda_range is not None:
+        result = found.lambda_range
+        values.update(
+            lambda_base=result.lambda_base,
+            lambda_max=result.lambda_max,
+            noise_std=result.noise_std,
+            feature_level=found.lambda_range_feature_level,
+        )
+    if applied.recruitment_curve is not None:
+        values["curve"] = json_ready(asdict(applied.recruitment_curve))
+    if applied.lambda_gain is not None:
+        values["controller"] = {
+            "gain": applied.lambda_gain,
+            "v_min": applied.v_min,
+            "v_max": applied.v_max,
+        }
+    return json_ready(values)
+
+
+def _plan(snapshot: Mapping[str, Any]) -> tuple[RuntimePlan, Protocol]:
+    """The runtime plan and the validated protocol of a session's snapshot."""
+    parameters = parameter_set_from_mapping(snapshot["identification"]["parameters"])
+    config = PipelineConfig(parameters=parameters)
+    for muscle in MUSCLES:
+        calibration = snapshot["calibrations"][str(muscle)]
+        if calibration["values"] is not None:
+            try:
+                config = config.with_muscle(muscle, **_muscle_changes(calibration["values"]))
+            except (ParameterError, KeyError, TypeError) as error:
+                raise StateConflictError(
+                    f"calibration v{calibration['version']} of {calibration['muscle']} cannot "
+                    f"be used ({error}); save a new one or activate another version"
+                ) from None
+    limits = {int(channel): _guard_limits(row) for channel, row in snapshot["limits"].items()}
+    supervisor = SupervisorConfig.for_plant(
+        parameters.plant, angle_range_rad=tuple(snapshot["angle_range_rad"])
+    )
+    protocol = protocol_from_mapping(
+        snapshot["protocol"], parameters.plant.Ta, angle_range_rad=supervisor.angle_range_rad
+    )
+    return RuntimePlan(config, limits, supervisor), protocol
+
+
+def _checked_model(
+    db: Session, subject: Subject, protocol: dict[str, Any]
+) -> tuple[ModelIdentification, SupervisorConfig]:
+    """The subject's active identification and safe angle range, with ``protocol`` checked
+    against them (a bad phase is a ParameterError naming ``protocol.phases[i].field``)."""
+    identification = repository.get_active_identification(db, subject)
+    if identification is None:
+        raise StateConflictError(
+            f"subject {subject.code!r} has no model identification: save one before a session"
+        )
+    plant = parameter_set_from_mapping(identification.parameters).plant
+    supervisor = SupervisorConfig.for_plant(plant)
+    with field_prefix("protocol"):
+        protocol_from_mapping(protocol, plant.Ta, angle_range_rad=supervisor.angle_range_rad)
+    return identification, supervisor
+
+
+def _snapshot(
+    db: Session,
+    subject: Subject,
+    station: Station,
+    identification: ModelIdentification,
+    supervisor: SupervisorConfig,
+    protocol: dict[str, Any],
+) -> dict[str, Any]:
+    """Everything the session will run with (module docstring)."""
+    setup = repository.get_active_setup(db, subject)
+    if setup is None:
+        raise StateConflictError(
+            f"subject {subject.code!r} has no stimulation set-up: save its channel limits first"
+        )
+    by_channel = {limits.channel: limits for limits in setup.channel_limits}
+    missing = [channel for channel in station.channels if channel not in by_channel]
+    if missing:
+        raise StateConflictError(
+            f"set-up v{setup.version} of {subject.code!r} has no limits for channel(s) "
+            f"{missing}: this station stimulates muscle 1 on channel {station.channels[0]} "
+            f"and muscle 2 on channel {station.channels[1]}"
+        )
+    limits: dict[str, Any] = {}
+    calibrations: dict[str, Any] = {}
+    for muscle, channel in zip(MUSCLES, station.channels, strict=True):
+        row = by_channel[channel]
+        limits[str(channel)] = {
+            name: getattr(row, name)
+            for name in (
+                "muscle",
+                "max_current_mA",
+                "max_pulse_width_us",
+                "max_charge_nC",
+                "max_current_slew_mA_per_pulse",
+                "max_pulse_width_slew_us_per_pulse",
+            )
+        }
+        active = repository.get_active_calibration(db, subject, row.muscle)
+        calibrations[str(muscle)] = {
+            "muscle": row.muscle,
+            "channel": channel,
+            "version": None if active is None else active.version,
+            "values": None if active is None else active.values,
+        }
+    snapshot = {
+        "station_id": station.station_id,
+        "identification": {
+            "version": identification.version,
+            "parameters": identification.parameters,
+        },
+        "setup_version": setup.version,
+        "limits": limits,
+        "calibrations": calibrations,
+        "angle_range_rad": list(supervisor.angle_range_rad),
+        "protocol": protocol,
+    }
+    plan, _ = _plan(snapshot)
+    snapshot["pipeline"] = json_ready(asdict(plan.config))
+    snapshot["supervisor"] = json_ready(asdict(plan.supervisor))
+    return snapshot
+
+
+# --- queries (the request's transaction) ---------------------------------------------------------
+
+
+def session_view(db: Session, row: StimulationSession) -> SessionView:
+    """The API's view of ``row``."""
+    return SessionView(
+        id=row.id,
+        subject_code=db.get_one(Subject, row.subject_id).code,
+        clinician=db.get_one(User, row.clinician_id).username,
+        station_id=row.station_id,
+        state=row.state,
+        end_reason=row.end_reason,
+        protocol=row.protocol,
+        parameter_snapshot=row.parameter_snapshot,
+        created_at=row.created_at,
+        armed_at=row.armed_at,
+        started_at=row.started_at,
+        ended_at=row.ended_at,
+    )
+
+
+def get_session(db: Session, session_id: int) -> StimulationSession:
+    """The session ``session_id`` (404 if unknown)."""
+    row = db.get(StimulationSession, session_id)
+    if row is None:
+        raise NotFoundError(f"no session {session_id}")
+    return row
+
+
+def list_sessions(
+    db: Session, *, subject_code: str | None = None, state: SessionState | None = None
+) -> list[SessionView]:
+    """Sessions, newest first, optionally of one subject or in one state."""
+    query = select(StimulationSession).order_by(StimulationSession.id.desc())
+    if subject_code is not None:
+        subject = repository.get_subject(db, subject_code)
+        query = query.where(StimulationSession.subject_id == subject.id)
+    if state is not None:
+        query = query.where(StimulationSession.state == state)
+    return [session_view(db, row) for row in db.scalars(query)]
+
+
+def list_events(db: Session, session_id: int) -> list[Event]:
+    """The session's event log in the order it was written."""
+    get_session(db, session_id)
+    return list(db.scalars(select(Event).where(Event.session_id == session_id).order_by(Event.id)))
+
+
+def export(db: Session, session_id: int, fmt: ExportFormat, directory: Path) -> Path:
+    """Write the session's recording as ``fmt`` into ``directory``; one file to download
+    (a zip when the format writes several, e.g. CSV and its JSON sidecar)."""
+    get_session(db, session_id)
+    files = export_session(db, session_id, directory / f"session-{session_id}.{fmt.value}", fmt)
+    if len(files) == 1:
+        return files[0]
+    archive = directory / f"session-{session_id}-{fmt.value}.zip"
+    with zipfile.ZipFile(archive, "w", compression=zipfile.ZIP_DEFLATED) as bundle:
+        for path in files:
+            bundle.write(path, arcname=path.name)
+    return archive
+
+
+def export_directory() -> tempfile.TemporaryDirectory[str]:
+    """A temporary directory for one export (the route deletes it after the download)."""
+    return tempfile.TemporaryDirectory(prefix="fes-export-")
+
+
+# --- the life cycle (own transactions: the monitor thread changes sessions too) ------------------
+
+
+class _Run:
+    """The runtime, recorder and monitor thread of the session being run."""
+
+    def __init__(
+        self,
+        service: SessionService,
+        session_id: int,
+        clinician: Actor,
+        runtime: ControlRuntime,
+        muscles: dict[int, str],
+        calibrations: dict[int, dict[str, Any] | None],
+    ) -> None:
+        self.service = service
+        self.session_id = session_id
+        self.clinician = clinician
+        self.runtime = runtime
+        self.muscles = muscles
+        self.calibrations = calibrations
+        self.lock = threading.Lock()  # one transition at a time: requests and the monitor
+        self.ended = threading.Event()
+        self._events: queue.SimpleQueue[SafetyEvent] = queue.SimpleQueue()
+        self.recorder = Recorder(
+            runtime.ring,
+            session_id,
+            service.session_factory,
+            event_source=self._drain,
+            config=service.recorder_config,
+        )
+        self.monitor = threading.Thread(
+            target=self._monitor, name=f"session-{session_id}-monitor", daemon=True
+        )
+
+    def start(self) -> None:
+        self.recorder.start()
+        self.monitor.start()
+
+    def _drain(self) -> list[SafetyEvent]:
+        """The recorder's event source: the supervisor's events, also handed to the monitor."""
+        events = self.runtime.events.drain()
+        for event in events:
+            self._events.put(event)
+        return events
+
+    def _monitor(self) -> None:
+        while True:
+            try:
+                event = self._events.get(timeout=MONITOR_POLL_S)
+            except queue.Empty:
+                if self.ended.is_set():
+                    return
+                continue
+            try:
+                self.service._audit_event(self.session_id, event)
+                end = _end_of(event)
+                if end is not None:
+                    self.finish(*end, actor=None)
+            except Exception:  # keep auditing the rest; the cause is in the log
+                logger.exception("session %d: monitor failed on %s", self.session_id, event.kind)
+
+    def finish(self, state: SessionState, reason: str, *, actor: Actor | None) -> bool:
+        """End the session: stimulation off, recording flushed, results saved, state set.
+
+        Returns False if it had ended already (another thread ended it first).
+        """
+        with self.lock:
+            if self.ended.is_set():
+                return False
+            try:
+                self.service.station.end(reason)
+                stats = self.recorder.stop()
+                if stats.fault is not None:
+                    logger.error(
+                        "session %d: recording incomplete: %s", self.session_id, stats.fault
+                    )
+                with self.service.session_factory.begin() as db:
+                    row = db.get_one(StimulationSession, self.session_id)
+                    self._save_results(db, row)
+                    if row.state not in TERMINAL_SESSION_STATES:
+                        repository.transition_session(
+                            db, row, state, actor=_user(db, actor), end_reason=reason
+                        )
+            finally:
+                self.ended.set()
+        return True
+
+    @contextmanager
+    def acting(self) -> Iterator[None]:
+        """Hold the transition lock of a session that has not ended (409 once it has)."""
+        with self.lock:
+            if self.ended.is_set():
+                raise StateConflictError(
+                    f"session {self.session_id} has just ended; reload it to see why"
+                )
+            yield
+
+    def _save_results(self, db: Session, row: StimulationSession) -> None:
+        """The session's calibration and tuning results as new active calibration versions."""
+        pipeline = self.runtime.tick.pipeline
+        config, results = pipeline.config, pipeline.results
+        subject = db.get_one(Subject, row.subject_id)
+        clinician = db.get_one(User, self.clinician.id)
+        for muscle in MUSCLES:
+            values = _calibration_values(config, results, muscle, self.calibrations[muscle])
+            if values is None:
+                continue
+            found = results.muscle(muscle).lambda_range
+            quality = None
+            if found is not None and math.isfinite(found.fit_r_squared):
+                quality = min(max(found.fit_r_squared, 0.0), 1.0)
+            repository.create_calibration_version(
+                db,
+                subject=subject,
+                muscle=self.muscles[muscle],
+                values=values,
+                quality=quality,
+                raw_data={"source_session_id": row.id, "muscle_index": muscle},
+                actor=clinician,
+            )
+
+    def join(self) -> None:
+        """Wait until the monitor has audited the events of the end."""
+        if threading.current_thread() is not self.monitor:
+            self.monitor.join(END_TIMEOUT_S)
+
+
+def _end_of(event: SafetyEvent) -> tuple[SessionState, str] | None:
+    """How an event ends the session, if it does."""
+    if event.kind is EventKind.PROTOCOL_ENDED:
+        failure = event.data.get("failure")
+        if failure is None:
+            return SessionState.FINISHED, "the protocol completed"
+        return SessionState.ABORTED, f"the protocol failed: {failure}"
+    if event.kind is EventKind.FAULT and event.data.get("was_armed"):
+        fault = event.data.get("fault")
+        if fault == FaultKind.SHUTDOWN.value:
+            return None  # a stop already under way
+        if fault == FaultKind.EMERGENCY_STOP.value:
+            return SessionState.ABORTED, emergency_stop_reason(str(event.data.get("source")))
+        return SessionState.ABORTED, f"safety fault ({fault}): {event.message}"
+    return None
+
+
+def _user(db: Session, actor: Actor | None) -> User | None:
+    return None if actor is None else db.get_one(User, actor.id)
+
+
+class SessionService:
+    """Creates sessions and runs them on this server's station (module docstring)."""
+
+    def __init__(
+        self,
+        session_factory: sessionmaker[Session],
+        station_id: str,
+        station: Station | None,
+        *,
+        recorder_config: RecorderConfig | None = None,
+    ) -> None:
+        self.session_factory = session_factory
+        self.station_id = station_id
+        self._station = station
+        self.recorder_config = recorder_config
+        self._lock = threading.Lock()  # creating sessions and runs
+        self._run: _Run | None = None
+
+    @property
+    def station(self) -> Station:
+        """The station's devices and runtime; 409 on a server without devices."""
+        if self._station is None:
+            raise StateConflictError(
+                f"station {self.station_id} has no devices attached to this server: sessions "
+                "run on a server started with `fes-station serve`"
+            )
+        return self._station
+
+    # -- create ----------------------------------------------------------------------------
+
+    def create(self, *, subject_code: str, protocol: dict[str, Any], user: Actor) -> SessionView:
+        """A new session in state ``created`` with its protocol and parameter snapshot."""
+        with self._lock, self.session_factory.begin() as db:
+            subject = repository.get_subject(db, subject_code)
+            identification, supervisor = _checked_model(db, subject, protocol)
+            snapshot = _snapshot(db, subject, self.station, identification, supervisor, protocol)
+            open_row = db.scalar(
+                select(StimulationSession)
+                .where(
+                    StimulationSession.station_id == self.station_id,
+                    StimulationSession.state.not_in(TERMINAL_SESSION_STATES),
+                )
+                .limit(1)
+            )
+            if open_row is not None:
+                raise StateConflictError(
+                    f"session {open_row.id} is still {open_row.state.value} on station "
+                    f"{self.station_id}: stop it first (one session at a time per station)"
+                )
+            row = repository.create_session(
+                db,
+                subject=subject,
+                clinician=db.get_one(User, user.id),
+                station_id=self.station_id,
+                protocol=protocol,
+                parameter_snapshot=snapshot,
+            )
+            return session_view(db, row)
+
+    # -- arm, start, pause, resume ---------------------------------------------------------
+
+    def arm(self, session_id: int, user: Actor) -> SessionView:
+        """Arm stimulation (clinician): builds the session's runtime and recorder on the first
+        arming; stimulation starts from zero under the snapshot's channel limits."""
+        with self._lock:
+            row = self._open_row(session_id, SessionState.CREATED)
+            with self.session_factory() as db:
+                subject = db.get_one(Subject, row.subject_id)
+                setup = repository.get_active_setup(db, subject)
+            expected = row.parameter_snapshot["setup_version"]
+            if setup is None or setup.version != expected:
+                now = "none" if setup is None else f"v{setup.version}"
+                raise StateConflictError(
+                    f"the active set-up of {subject.code!r} changed since session {session_id} "
+                    f"was created (v{expected} -> {now}): create a new session with these limits"
+                )
+            run = self._run
+            if run is None or run.session_id != session_id:
+                run = self._begin(row)
+        with run.acting():
+            self._command(run.runtime.arm(user.username), refused="arming refused")
+            return self._transition(session_id, SessionState.ARMED, user)
+
+    def start(self, session_id: int, user: Actor) -> SessionView:
+        """Start the protocol of an armed session."""
+        run = self._run_of(session_id, SessionState.ARMED)
+        _, protocol = _plan(self._row(session_id).parameter_snapshot)
+        with run.acting():
+            self._command(run.runtime.load_protocol(protocol), refused="start refused")
+            return self._transition(session_id, SessionState.RUNNING, user)
+
+    def pause(self, session_id: int, user: Actor) -> SessionView:
+        """Hold the protocol and disarm: stimulation stops until a clinician resumes."""
+        run = self._run_of(session_id, SessionState.RUNNING)
+        with run.acting():
+            self._command(run.runtime.pause(), refused="pause refused")
+            self._command(
+                run.runtime.disarm("session paused", by=user.username), refused="pause refused"
+            )
+            return self._transition(session_id, SessionState.PAUSED, user)
+
+    def resume(self, session_id: int, user: Actor) -> SessionView:
+        """Re-arm (clinician) and continue the protocol where it was paused."""
+        run = self._run_of(session_id, SessionState.PAUSED)
+        with run.acting():
+            self._command(run.runtime.arm(user.username), refused="re-arming refused")
+            self._transition(session_id, SessionState.ARMED, user)
+            self._command(run.runtime.resume(), refused="resume refused")
+            return self._transition(session_id, SessionState.RUNNING, user)
+
+    # -- stops -----------------------------------------------------------------------------
+
+    def stop(self, session_id: int, user: Actor) -> SessionView:
+        """End the session normally (``finished``; ``aborted`` if it was never armed)."""
+        row = self._open_row(session_id, SessionState.CREATED, *OPEN_STATES)
+        state = SessionState.FINISHED
+        reason = f"stopped by {user.username}"
+        if row.state is SessionState.CREATED:
+            state, reason = SessionState.ABORTED, f"{reason} before it was armed"
+        self._end(session_id, state, reason, user)
+        return self.view(session_id)
+
+    def emergency_stop(self, session_id: int, user: Actor) -> SessionView:
+        """Stimulation off at once (any user), ahead of every queue and lock; then the session
+        ends ``aborted``. Never refused: on an ended session it only stops the stimulator."""
+        if self._station is not None:
+            self._station.emergency_stop(user.username)
+        row = self._row(session_id)
+        if row.station_id == self.station_id and row.state not in TERMINAL_SESSION_STATES:
+            self._end(session_id, SessionState.ABORTED, emergency_stop_reason(user.username), user)
+        return self.view(session_id)
+
+    def close(self, reason: str) -> None:
+        """Server shutdown: the running session ends ``aborted`` with its recording flushed."""
+        run = self._run
+        if run is not None and not run.ended.is_set():
+            run.finish(SessionState.ABORTED, reason, actor=None)
+            run.join()
+
+    # -- annotations and live statistics ---------------------------------------------------
+
+    def annotate(
+        self, db: Session, session_id: int, note: str, data: dict[str, Any] | None, user: Actor
+    ) -> Event:
+        """Add a user's note to the session's event log, at the session's current time."""
+        get_session(db, session_id)
+        t_s = 0.0
+        view = None if self._station is None else self._station.view
+        if view is not None and view.session_id == session_id:
+            latest = view.ring.latest()
+            t_s = 0.0 if latest is None else latest["t"]
+        return repository.add_event(
+            db,
+            session_id=session_id,
+            t_s=t_s,
+            kind=ANNOTATION,
+            message=note,
+            data={"by": user.username, **(data or {})},
+        )
+
+    def live_statistics(self, session_id: int) -> dict[str, Any]:
+        """Ticks, loop timing, recorder and supervisor state of the session's runtime."""
+        row = self._row(session_id)
+        run = self._run
+        if run is None or run.session_id != session_id:
+            raise StateConflictError(
+                f"session {session_id} is {row.state.value} and has no runtime on station "
+                f"{self.station_id} (it was never armed here, or the server restarted)"
+            )
+        status = self.station.status()
+        return {
+            "session_id": session_id,
+            "state": row.state.value,
+            "ticks": run.runtime.ticks,
+            "timing": run.runtime.timing_statistics(),
+            "recorder": asdict(run.recorder.stats()),
+            "supervisor": status.supervisor,
+            "faults": status.faults,
+            "phase": status.phase,
+            "latest": json_ready(status.latest),
+        }
+
+    # -- helpers ---------------------------------------------------------------------------
+
+    def view(self, session_id: int) -> SessionView:
+        """A fresh read of the session (its own transaction: the monitor may have changed it)."""
+        with self.session_factory() as db:
+            return session_view(db, get_session(db, session_id))
+
+    def _row(self, session_id: int) -> StimulationSession:
+        with self.session_factory() as db:
+            return get_session(db, session_id)
+
+    def _open_row(self, session_id: int, *states: SessionState) -> StimulationSession:
+        """The session, if it is on this station and in one of ``states`` (409 naming its
+        state otherwise)."""
+        row = self._row(session_id)
+        if row.station_id != self.station_id:
+            raise StateConflictError(
+                f"session {session_id} belongs to station {row.station_id}, not {self.station_id}"
+            )
+        if row.state not in states:
+            allowed = " or ".join(state.value for state in states)
+            raise StateConflictError(
+                f"session {session_id} is {row.state.value}; this needs it {allowed}"
+            )
+        return row
+
+    def _run_of(self, session_id: int, state: SessionState) -> _Run:
+        self._open_row(session_id, state)
+        run = self._run
+        if run is None or run.session_id != session_id or run.ended.is_set():
+            raise StateConflictError(
+                f"session {session_id} has no runtime on this server (it restarted): stop it"
+            )
+        return run
+
+    def _begin(self, row: StimulationSession) -> _Run:
+        """The session's runtime, recorder and monitor (called with ``_lock`` held)."""
+        plan, _ = _plan(row.parameter_snapshot)
+        try:
+            runtime = self.station.begin(row.id, plan)
+        except StationBusy as error:
+            raise StateConflictError(str(error)) from None
+        calibrations = row.parameter_snapshot["calibrations"]
+        with self.session_factory() as db:
+            clinician = Actor.of(db.get_one(User, row.clinician_id))
+        run = _Run(
+            self,
+            row.id,
+            clinician,
+            runtime,
+            muscles={m: calibrations[str(m)]["muscle"] for m in MUSCLES},
+            calibrations={m: calibrations[str(m)]["values"] for m in MUSCLES},
+        )
+        run.start()
+        self._run = run
+        return run
+
+    def _command(self, future: Future[None], *, refused: str) -> None:
+        try:
+            self.station.apply(future)
+        except (ArmRefused, LimitsRefused) as error:
+            raise StateConflictError(f"{refused}: {error}") from None
+        except (TimeoutError, RuntimeError) as error:
+            # The control thread stopped or hangs: the session cannot go on (a fault ends it).
+            raise StateConflictError(
+                f"{refused}: the control runtime did not apply it ({error})"
+            ) from None
+
+    def _transition(self, session_id: int, state: SessionState, user: Actor) -> SessionView:
+        with self.session_factory.begin() as db:
+            row = get_session(db, session_id)
+            repository.transition_session(db, row, state, actor=_user(db, user))
+            return session_view(db, row)
+
+    def _end(self, session_id: int, state: SessionState, reason: str, user: Actor) -> None:
+        run = self._run
+        if run is not None and run.session_id == session_id:
+            run.finish(state, reason, actor=user)
+            run.join()
+            return
+        # Never armed on this server (or it restarted): nothing runs, only the state changes.
+        with self.session_factory.begin() as db:
+            row = get_session(db, session_id)
+            if row.state not in TERMINAL_SESSION_STATES:
+                repository.transition_session(
+                    db, row, state, actor=_user(db, user), end_reason=reason
+                )
+
+    def _audit_event(self, session_id: int, event: SafetyEvent) -> None:
+        """An arming, limit, fault or stop event in the audit log (monitor thread)."""
+        if event.kind not in AUDITED_EVENTS:
+            return
+        with self.session_factory.begin() as db:
+            actor = None
+            for key in ACTOR_KEYS:
+                name = event.data.get(key)
+                if isinstance(name, str):
+                    actor = db.scalar(select(User).where(User.username == name))
+                    if actor is not None:
+                        break
+            repository.append_audit(
+                db,
+                actor=actor,
+                action=f"safety.{event.kind.value}",
+                target=f"session:{session_id}",
+                after=json_ready(
+                    {"message": event.message, "tick": event.tick, "t_s": event.t_s, **event.data}
+                ),
+                station_id=self.station_id,
+            )

@@ -1,0 +1,261 @@
+"""The station of this server: its devices, and the control runtime of the session it runs.
+
+DESIGN.md §3: one station, one set of devices, at most one runtime ticking them. A
+:class:`Station` builds a new :class:`~server.runtime.runtime.ControlRuntime` for each session
+from a :class:`RuntimePlan` (the session's model, calibrations, clinician limits and safe
+angle range, all fixed at construction, so nothing can change them mid-session by accident),
+and keeps the last one after it stopped, so that the health check, the live view and the
+status page still show its timing and its final ticks. It knows nothing of the database: the
+session layer (:mod:`server.services.sessions`) decides what runs and records it.
+
+Two executors, chosen once (DESIGN.md §3): the wall clock (``virtual=False``: the runtime ticks
+on its own thread) or a virtual clock (``virtual=True``: nothing ticks until
+:meth:`Station.run_virtual` or a command is applied, which makes tests and headless runs
+deterministic). Command futures complete at the next tick boundary, which on the virtual clock
+is a tick that :meth:`Station.apply` runs itself.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Mapping
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Any
+
+from control_core.pipeline import PHASE_CODES, ControlPipeline, PipelineConfig
+from devices.station import DEFAULT_CONFIG, StationConfig, build_station
+from server.runtime.clock import MonotonicClock, VirtualClock
+from server.runtime.ring_buffer import RingBuffer
+from server.runtime.runtime import ControlRuntime, RuntimeOptions
+from server.runtime.tick import StationDevices, StationTick
+from server.safety.guard import ChannelLimits, DeviceLimits, StimulationGuard
+from server.safety.supervisor import SafetySupervisor, SupervisorConfig, SupervisorState
+from server.simulation import REHASTIM2_LIMITS
+
+DEVICE_START_TIMEOUT_S = 1.0
+"""Start-up timeout of the devices (simulated ones answer at once; a serial device within 1 s)."""
+
+COMMAND_TIMEOUT_S = 2.0
+"""Wall clock: how long a caller waits for a command to apply. It applies at the next tick
+boundary (≤ 36 ms); arming also initialises the stimulator (≤ 1 s, ``INIT_TIMEOUT_S``)."""
+
+_PHASE_NAMES = {code: phase.value for phase, code in PHASE_CODES.items()}
+
+
+class StationBusy(RuntimeError):
+    """A runtime of another session still runs on this station."""
+
+
+@dataclass(frozen=True, slots=True)
+class RuntimePlan:
+    """Everything a session's runtime is built from (see :meth:`Station.begin`).
+
+    Attributes:
+        config: the pipeline's model, calibrations and λ-gains.
+        limits: the clinician's limits per stimulator channel (the guard's table).
+        supervisor: fault thresholds and the safe angle range of the subject's model.
+    """
+
+    config: PipelineConfig
+    limits: Mapping[int, ChannelLimits]
+    supervisor: SupervisorConfig
+
+
+@dataclass(frozen=True, slots=True)
+class LiveView:
+    """The ring of the current (or last) runtime and the session it belongs to."""
+
+    session_id: int
+    ring: RingBuffer
+    runtime: ControlRuntime
+
+
+@dataclass(frozen=True, slots=True)
+class StationStatus:
+    """What the status page and the live statistics show (JSON-ready)."""
+
+    station_id: str
+    session_id: int | None
+    running: bool
+    supervisor: str
+    armed: bool
+    faulted: bool
+    faults: list[str]
+    ticks: int
+    phase: str | None
+    latest: dict[str, float] | None
+
+
+class Station:
+    """The station's devices and the runtime of its current session (module docstring)."""
+
+    def __init__(
+        self,
+        station_id: str,
+        devices: StationDevices,
+        *,
+        virtual: bool = False,
+        device_limits: DeviceLimits = REHASTIM2_LIMITS,
+        options: RuntimeOptions | None = None,
+        close_devices: Callable[[], None] | None = None,
+    ) -> None:
+        self.station_id = station_id
+        self.devices = devices
+        self.virtual = virtual
+        self.device_limits = device_limits
+        self.options = options
+        self._close_devices = close_devices
+        self._lock = threading.Lock()  # the current runtime and its ticks (virtual clock)
+        self._view: LiveView | None = None
+        self._active = False  # the view's runtime was begun and not yet ended
+
+    @classmethod
+    def from_config(
+        cls,
+        station_id: str,
+        config: StationConfig = DEFAULT_CONFIG,
+        *,
+        virtual: bool = False,
+        wrap_devices: Callable[[StationDevices], StationDevices] | None = None,
+        options: RuntimeOptions | None = None,
+    ) -> Station:
+        """Build and start the devices of ``config`` (default: all simulated).
+
+        ``wrap_devices`` may wrap them (tests inject faults this way).
+        """
+        built = build_station(config)
+        try:
+            devices = StationDevices(*built.runtime())
+            if wrap_devices is not None:
+                devices = wrap_devices(devices)
+            devices.stimulator.connect(DEVICE_START_TIMEOUT_S)
+            devices.emg.start(DEVICE_START_TIMEOUT_S)
+            devices.angle.start(DEVICE_START_TIMEOUT_S)
+        except BaseException:
+            built.close()
+            raise
+        return cls(station_id, devices, virtual=virtual, options=options, close_devices=built.close)
+
+    @property
+    def channels(self) -> tuple[int, int]:
+        """Stimulator channel of muscle 1 and of muscle 2."""
+        return self.devices.channels
+
+    @property
+    def view(self) -> LiveView | None:
+        """The current or last session's runtime (None before the first session)."""
+        return self._view
+
+    # -- the session's runtime --------------------------------------------------------------
+
+    def begin(self, session_id: int, plan: RuntimePlan) -> ControlRuntime:
+        """A new runtime for ``session_id``, ticking (wall clock) but not armed."""
+        with self._lock:
+            view = self._view
+            if view is not None and self._active:
+                raise StationBusy(
+                    f"session {view.session_id} still runs on station {self.station_id}"
+                )
+            clock = VirtualClock() if self.virtual else MonotonicClock()
+            guard = StimulationGuard(self.device_limits, dict(plan.limits))
+            supervisor = SafetySupervisor(
+                guard,
+                self.devices.stimulator,
+                channels=self.devices.channels,
+                period_s=plan.config.parameters.plant.Ta,
+                config=plan.supervisor,
+                now_s=lambda: clock.now_ns() / 1e9,
+            )
+            tick = StationTick(self.devices, ControlPipeline(plan.config), guard)
+            runtime = ControlRuntime(tick, supervisor, clock=clock, options=self.options)
+            self._view = LiveView(session_id, runtime.ring, runtime)
+            self._active = True
+        if not self.virtual:
+            runtime.start()
+        return runtime
+
+    def apply(self, future: Future[None]) -> None:
+        """Wait until a command submitted to the current runtime has applied (or raise its
+        refusal); on the virtual clock the tick that applies it runs here."""
+        if self.virtual:
+            with self._lock:
+                if self._view is not None and self._active:
+                    self._view.runtime.run_ticks(1)
+        future.result(timeout=COMMAND_TIMEOUT_S)
+
+    def run_virtual(self, max_ticks: int | None = None) -> int:
+        """Virtual clock only: run the current runtime until its protocol ends (or
+        ``max_ticks``); returns the ticks run. Tests and headless tools drive sessions so."""
+        if not self.virtual:
+            raise RuntimeError("the wall-clock runtime ticks on its own thread")
+        with self._lock:
+            if self._view is None or not self._active:
+                return 0
+            return self._view.runtime.run_until_done(max_ticks)
+
+    def emergency_stop(self, source: str) -> None:
+        """Stop stimulation now, from this thread, ahead of every queue and lock (§6.4)."""
+        view = self._view
+        if view is not None:
+            view.runtime.emergency_stop(source)
+
+    def end(self, reason: str) -> None:
+        """Stop the current runtime: stimulation off at once, its thread joined; idempotent."""
+        view = self._view
+        if view is None:
+            return
+        # Stimulation off before waiting for a virtual tick that may hold the lock.
+        view.runtime.stop(reason)
+        with self._lock:
+            self._active = False
+
+    def close(self, reason: str) -> None:
+        """Stimulation off (the runtime's stop), then release the devices; idempotent."""
+        self.end(reason)
+        if self._close_devices is not None:
+            self._close_devices()
+            self._close_devices = None
+
+    # -- status (any thread; health's RuntimeStatus) -----------------------------------------
+
+    def device_status(self) -> dict[str, Any]:
+        """The last runtime's device report, or the devices' states before the first one."""
+        view = self._view
+        if view is not None:
+            return view.runtime.device_status()
+        devices = self.devices
+        return {
+            "stimulator": {"state": devices.stimulator.state.value, "last_error": None},
+            "emg": {"state": devices.emg.state.value, "last_error": None},
+            "angle": {"state": devices.angle.state.value, "last_error": None},
+        }
+
+    def timing_statistics(self) -> dict[str, float]:
+        """Loop timing of the current or last runtime (empty before the first session)."""
+        view = self._view
+        return {} if view is None else view.runtime.timing_statistics()
+
+    def status(self) -> StationStatus:
+        """A snapshot for the status page and the live statistics."""
+        view = self._view
+        if view is None:
+            return StationStatus(
+                self.station_id, None, False, SupervisorState.DISARMED.value, False, False, [],
+                0, None, None,
+            )  # fmt: skip
+        runtime = view.runtime
+        supervisor = runtime.supervisor
+        latest = view.ring.latest()
+        return StationStatus(
+            station_id=self.station_id,
+            session_id=view.session_id,
+            running=self._active,
+            supervisor=supervisor.state.value,
+            armed=supervisor.armed,
+            faulted=supervisor.state is SupervisorState.FAULTED,
+            faults=[fault.message for fault in supervisor.faults],
+            ticks=runtime.ticks,
+            phase=None if latest is None else _PHASE_NAMES.get(latest["phase"]),
+            latest=latest,
+        )

@@ -1,0 +1,523 @@
+"""Sessions through the real app (lifespan included) on a simulated station, virtual clock.
+
+Every step is a REST call but one: the ticks. The station runs on the virtual clock and the
+test runs them with ``Station.run_virtual`` (no endpoint does that), so each run is
+deterministic and as fast as the pipeline. On SQLite and PostgreSQL.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+from hypothesis import given
+from hypothesis import settings as hypothesis_settings
+from hypothesis import strategies as st
+from sqlalchemy.engine import URL
+from starlette.websockets import WebSocketDisconnect
+
+from control_core.parameters import parameter_set_to_mapping
+from devices.interfaces import DeviceError
+from devices.simulated import load_subject_config
+from server.api import create_app
+from server.db import repository
+from server.db.errors import NotFoundError
+from server.db.recording import read_recording
+from server.runtime.tick import StationDevices
+from server.security import Role
+from server.services import users as user_service
+from server.services.live import FIELDS
+from server.simulation import identified_parameters
+from server.station_service import Station
+from tests.server.postgres import TemporaryPostgres
+from tests.server.test_api_endpoints import JSON_VALUES, PASSWORD, settings_for
+from tests.server.test_safety_supervisor import SpyStimulator
+
+USERS = {Role.CLINICIAN: "clin", Role.RESEARCHER: "res", Role.VIEWER: "view"}
+DEADLINE_S = 20.0
+"""Bound on waiting for a condition (a session's end, the last live message)."""
+
+NOMINAL = parameter_set_to_mapping(identified_parameters(load_subject_config("nominal")))
+"""The model of the station's simulated subject, as an identification would find it."""
+
+
+def limits(channel: int, muscle: str) -> dict[str, Any]:
+    return {
+        "channel": channel,
+        "muscle": muscle,
+        "max_current_mA": 25.0,
+        "max_pulse_width_us": 500.0,
+        "max_charge_nC": 10000.0,
+        "max_current_slew_mA_per_pulse": 5.0,
+        "max_pulse_width_slew_us_per_pulse": 50.0,
+    }
+
+
+SETUP = {"channel_limits": [limits(1, "anterior_deltoid"), limits(2, "posterior_deltoid")]}
+PROTOCOL = {
+    "phases": [
+        {"kind": "lambda_range_calibration", "timeout_s": 30.0},
+        {"kind": "lambda_gain_tuning", "timeout_s": 30.0},
+        {"kind": "rest", "duration_s": 1.0},
+        {
+            "kind": "angle_control",
+            "duration_s": 4.0,
+            "reference": {"shape": "steps", "levels": [0.0, 0.05, 0.0], "step_s": 1.3},
+        },
+        {"kind": "rest", "duration_s": 0.5},
+    ]
+}
+CONTROL_ONLY = {"phases": [PROTOCOL["phases"][3]]}
+
+
+@dataclass
+class Wiring:
+    """The wrappers around the station's devices, for injecting faults."""
+
+    stimulator: SpyStimulator | None = None
+
+    def wrap(self, devices: StationDevices) -> StationDevices:
+        self.stimulator = SpyStimulator(devices.stimulator)
+        return StationDevices(self.stimulator, devices.emg, devices.angle, devices.channels)
+
+
+@dataclass
+class StationApi:
+    app: FastAPI
+    client: TestClient
+    wiring: Wiring
+    tokens: dict[Role, str] = field(default_factory=dict)
+
+    @property
+    def station(self) -> Station:
+        return self.app.state.station
+
+    def auth(self, role: Role) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.tokens[role]}"}
+
+    def get(self, path: str, role: Role = Role.VIEWER, **kwargs: Any) -> httpx.Response:
+        return self.client.get(f"/api/v1{path}", headers=self.auth(role), **kwargs)
+
+    def post(self, path: str, role: Role, body: Any = None) -> httpx.Response:
+        return self.client.post(f"/api/v1{path}", headers=self.auth(role), json=body)
+
+    def ok(self, response: httpx.Response, status: int = 200) -> Any:
+        assert response.status_code == status, response.text
+        return response.json()
+
+    def subject(self) -> str:
+        """A subject with the station subject's model and limits for both channels."""
+        code = f"S-{uuid.uuid4().hex[:8]}"
+        self.ok(self.post("/subjects", Role.CLINICIAN, {"code": code}), 201)
+        identification = {"parameters": NOMINAL, "provenance": {"method": "simulation"}}
+        self.ok(
+            self.post(f"/subjects/{code}/identifications", Role.RESEARCHER, identification), 201
+        )
+        self.ok(self.post(f"/subjects/{code}/setups", Role.CLINICIAN, SETUP), 201)
+        return code
+
+    def session(self, code: str, protocol: dict[str, Any] = PROTOCOL) -> int:
+        body = {"subject_code": code, "protocol": protocol}
+        return self.ok(self.post("/sessions", Role.RESEARCHER, body), 201)["id"]
+
+    def armed_and_started(self, code: str, protocol: dict[str, Any] = PROTOCOL) -> int:
+        session_id = self.session(code, protocol)
+        assert self.ok(self.post(f"/sessions/{session_id}/arm", Role.CLINICIAN))["state"] == "armed"
+        started = self.ok(self.post(f"/sessions/{session_id}/start", Role.RESEARCHER))
+        assert started["state"] == "running"
+        return session_id
+
+    def wait_for_end(self, session_id: int) -> dict[str, Any]:
+        deadline = time.monotonic() + DEADLINE_S
+        while time.monotonic() < deadline:
+            session = self.ok(self.get(f"/sessions/{session_id}"))
+            if session["ended_at"] is not None:
+                return session
+            time.sleep(0.02)
+        raise AssertionError(f"session {session_id} did not end within {DEADLINE_S} s")
+
+    def recording(self, session_id: int) -> np.ndarray:
+        with self.app.state.session_factory() as db:
+            recording = read_recording(db, session_id)
+        assert recording.column_names == list(FIELDS[1:])
+        assert recording.first_tick == 0
+        return recording.values
+
+    def audit(self, session_id: int) -> list[dict[str, Any]]:
+        return self.ok(
+            self.get("/audit", Role.RESEARCHER, params={"target": f"session:{session_id}"})
+        )
+
+
+def station_api(url: URL, tmp_path: Any, station_id: str) -> Iterator[StationApi]:
+    """An app with a simulated station on the virtual clock, its users logged in."""
+    wiring = Wiring()
+    settings = settings_for(tmp_path, url).model_copy(update={"station_id": station_id})
+    station = Station.from_config(station_id, virtual=True, wrap_devices=wiring.wrap)
+    app = create_app(settings, station=station)
+    with TestClient(app) as client:
+        with app.state.session_factory.begin() as db:
+            for role, username in USERS.items():
+                try:
+                    repository.get_user(db, username)  # made by the other station's app
+                except NotFoundError:
+                    user_service.create_user(
+                        db, username=username, password=PASSWORD, role=role, actor=None
+                    )
+        api = StationApi(app, client, wiring)
+        for role, username in USERS.items():
+            response = client.post(
+                "/api/v1/auth/token", data={"username": username, "password": PASSWORD}
+            )
+            api.tokens[role] = api.ok(response)["access_token"]
+        yield api
+
+
+@pytest.fixture(
+    scope="module", params=["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)]
+)
+def api(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[StationApi]:
+    if request.param == "sqlite":
+        url = URL.create("sqlite", database=str(tmp_path_factory.mktemp("s") / "fes.sqlite3"))
+    else:
+        server: TemporaryPostgres = request.getfixturevalue("postgres_server")
+        url = server.create_database(f"fes_sessions_{uuid.uuid4().hex[:12]}")
+    yield from station_api(url, tmp_path_factory.mktemp("data"), "station-a")
+
+
+class LiveReader:
+    """Reads the live WebSocket on its own thread until the session's runtime stopped."""
+
+    def __init__(self, api: StationApi, *, token_in_query: bool) -> None:
+        self.api = api
+        self.token_in_query = token_in_query
+        self.messages: list[dict[str, Any]] = []
+        self.session_id: int | None = None
+        self.done = threading.Event()
+        self.connected = threading.Event()
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        token = self.api.tokens[Role.VIEWER]
+        path = f"/api/v1/live?token={token}" if self.token_in_query else "/api/v1/live"
+        try:
+            with self.api.client.websocket_connect(path) as socket:
+                if not self.token_in_query:
+                    socket.send_json({"token": token})
+                self.messages.append(socket.receive_json())
+                self.connected.set()
+                while True:
+                    message = socket.receive_json()
+                    self.messages.append(message)
+                    if (
+                        message["type"] == "status"
+                        and message["session_id"] == self.session_id
+                        and not message["running"]
+                    ):
+                        return  # every tick of the session was sent before this
+        except BaseException as error:
+            self.error = error
+        finally:
+            self.connected.set()
+            self.done.set()
+
+    def rows(self, session_id: int) -> list[list[float | None]]:
+        return [
+            row
+            for m in self.messages
+            if m["type"] == "ticks" and m["session_id"] == session_id
+            for row in m["rows"]
+        ]
+
+
+def test_a_scripted_protocol_calibrates_then_controls_and_streams_what_it_records(
+    api: StationApi,
+) -> None:
+    code = api.subject()
+    readers = [LiveReader(api, token_in_query=True), LiveReader(api, token_in_query=False)]
+    for reader in readers:
+        reader.thread.start()
+        assert reader.connected.wait(DEADLINE_S)
+        assert reader.error is None
+        assert reader.messages[0]["fields"] == list(FIELDS)
+    session_id = api.session(code)
+    for reader in readers:
+        reader.session_id = session_id
+    created = api.ok(api.get(f"/sessions/{session_id}"))
+    snapshot = created["parameter_snapshot"]
+    assert created["state"] == "created"
+    assert snapshot["identification"]["parameters"] == NOMINAL
+    assert snapshot["calibrations"]["1"] == {
+        "muscle": "anterior_deltoid", "channel": 1, "version": None, "values": None
+    }  # fmt: skip
+    assert snapshot["limits"]["2"]["max_current_mA"] == 25.0
+    assert api.ok(api.post(f"/sessions/{session_id}/arm", Role.CLINICIAN))["state"] == "armed"
+    assert api.ok(api.post(f"/sessions/{session_id}/start", Role.RESEARCHER))["state"] == "running"
+
+    ticks = api.station.run_virtual()
+    session = api.wait_for_end(session_id)
+    assert (session["state"], session["end_reason"]) == ("finished", "the protocol completed")
+    for reader in readers:
+        reader.thread.join(DEADLINE_S)
+        assert reader.done.is_set()
+        assert reader.error is None
+
+    stored = api.recording(session_id)
+    # The arm and the start applied at one tick each; then the protocol's ticks.
+    assert len(stored) == ticks + 2
+    phases = stored[:, FIELDS.index("phase") - 1]
+    assert {1.0, 3.0} <= set(phases)  # λ-range calibration, then angle control
+    assert stored[:, FIELDS.index("stim_current_mA1") - 1].max() > 0.0
+    for reader in readers:
+        streamed = reader.rows(session_id)
+        assert len(streamed) >= len(stored) // 3 // 2  # at most stale rows were dropped
+        for row in streamed:
+            seq = int(row[0])
+            assert seq % 3 == 0
+            expected = [None if not np.isfinite(x) else float(x) for x in stored[seq]]
+            assert row[1:] == expected, seq
+
+    # The calibration results are the subject's new active calibrations, per muscle …
+    calibrations = {c["muscle"]: c for c in api.ok(api.get(f"/subjects/{code}/calibrations"))}
+    assert set(calibrations) == {"anterior_deltoid", "posterior_deltoid"}
+    for calibration in calibrations.values():
+        assert calibration["version"] == 1
+        assert calibration["raw_data"]["source_session_id"] == session_id
+        assert calibration["values"]["lambda_max"] > calibration["values"]["lambda_base"]
+        assert calibration["values"]["controller"]["gain"] > 0.0
+    # … and the next session starts from them: angle control at once, no calibration.
+    second = api.armed_and_started(code, CONTROL_ONLY)
+    snapshot = api.ok(api.get(f"/sessions/{second}"))["parameter_snapshot"]
+    assert snapshot["calibrations"]["2"]["version"] == 1
+    api.station.run_virtual()
+    assert api.wait_for_end(second)["state"] == "finished"
+    control = api.recording(second)
+    assert control[:, FIELDS.index("closed_loop") - 1].max() == 1.0
+
+    kinds = [e["kind"] for e in api.ok(api.get(f"/sessions/{session_id}/events"))]
+    for kind in ("armed", "protocol_loaded", "protocol_ended", "disarmed", "runtime_stopped"):
+        assert kind in kinds
+    actions = [(e["action"], e["actor"]) for e in api.audit(session_id)]
+    assert ("safety.armed", "clin") in actions
+    assert ("session.finished", "system") in actions
+    assert api.ok(api.get("/health", Role.VIEWER))["runtime_timing"]["ticks"] > 0
+
+
+def _fault_ticks(stored: np.ndarray, tick: int) -> np.ndarray:
+    """The sent currents and armed flags of every tick after ``tick``."""
+    after = stored[tick + 1 :]
+    columns = [FIELDS.index(name) - 1 for name in ("stim_current_mA1", "stim_current_mA2", "armed")]
+    return after[:, columns]
+
+
+def test_an_emergency_stop_reaches_the_stimulator_at_once_and_is_recorded(api: StationApi) -> None:
+    session_id = api.armed_and_started(api.subject())
+    api.station.run_virtual(max_ticks=100)
+    spy = api.wiring.stimulator
+    assert spy is not None
+    calls = len(spy.calls)
+    stopped = api.ok(api.post(f"/sessions/{session_id}/emergency-stop", Role.VIEWER))
+    assert (stopped["state"], stopped["end_reason"]) == ("aborted", "emergency stop by view")
+    assert "emergency_stop" in spy.calls[calls:]
+    assert "update" not in spy.calls[calls:]
+    stored = api.recording(session_id)
+    assert len(stored) == 102
+    assert stored[:, FIELDS.index("stim_current_mA1") - 1].max() > 0.0
+    events = api.ok(api.get(f"/sessions/{session_id}/events"))
+    faults = [e["data"]["fault"] for e in events if e["kind"] == "fault"]
+    assert faults == ["emergency_stop", "shutdown"]  # then the runtime's stop
+    actions = [(e["action"], e["actor"]) for e in api.audit(session_id)]
+    assert ("safety.fault", "view") in actions
+    assert ("session.aborted", "view") in actions
+    # Pressed again, or on an ended session: never refused.
+    assert api.post(f"/sessions/{session_id}/emergency-stop", Role.VIEWER).status_code == 200
+
+
+def test_a_device_error_latches_stimulation_off_within_the_tick(api: StationApi) -> None:
+    session_id = api.armed_and_started(api.subject())
+    api.station.run_virtual(max_ticks=60)
+    spy = api.wiring.stimulator
+    assert spy is not None
+    spy.fail_update = DeviceError("stimulator link lost")
+    try:
+        api.station.run_virtual(max_ticks=20)
+    finally:
+        spy.fail_update = None
+    session = api.wait_for_end(session_id)
+    assert session["state"] == "aborted"
+    assert "stimulator_error" in session["end_reason"]
+    stored = api.recording(session_id)
+    fault_tick = 2 + 60  # arm, start, 60 ticks: the next one's update raised
+    assert stored[fault_tick, FIELDS.index("fault") - 1] > 0.0
+    assert not _fault_ticks(stored, fault_tick).any()
+    events = api.ok(api.get(f"/sessions/{session_id}/events"))
+    assert any(e["kind"] == "fault" and e["data"]["tick"] == fault_tick for e in events)
+    actions = [(e["action"], e["actor"]) for e in api.audit(session_id)]
+    assert ("safety.fault", "system") in actions
+    assert ("safety.stimulator_stopped", "system") in actions
+
+
+def test_pause_disarms_and_resume_rearms_from_zero(api: StationApi) -> None:
+    session_id = api.armed_and_started(api.subject(), CONTROL_ONLY)
+    api.station.run_virtual(max_ticks=30)
+    paused = api.ok(api.post(f"/sessions/{session_id}/pause", Role.RESEARCHER))
+    assert paused["state"] == "paused"
+    # A researcher may not re-arm; a clinician resumes.
+    assert api.post(f"/sessions/{session_id}/resume", Role.RESEARCHER).status_code == 403
+    api.station.run_virtual(max_ticks=10)
+    assert api.ok(api.post(f"/sessions/{session_id}/resume", Role.CLINICIAN))["state"] == "running"
+    statistics = api.ok(api.get(f"/sessions/{session_id}/live-statistics"))
+    assert statistics["state"] == "running"
+    assert statistics["supervisor"] == "armed"
+    note = api.ok(
+        api.post(f"/sessions/{session_id}/annotations", Role.RESEARCHER, {"note": "ok"}), 201
+    )
+    assert note["kind"] == "annotation"
+    assert note["t_s"] > 0.0
+    stopped = api.ok(api.post(f"/sessions/{session_id}/stop", Role.RESEARCHER))
+    assert (stopped["state"], stopped["end_reason"]) == ("finished", "stopped by res")
+    stored = api.recording(session_id)
+    armed = stored[:, FIELDS.index("armed") - 1]
+    current = (
+        stored[:, FIELDS.index("stim_current_mA1") - 1]
+        + stored[:, FIELDS.index("stim_current_mA2") - 1]
+    )
+    pause_ticks = slice(2 + 30 + 2, 2 + 30 + 2 + 10)  # after the pause and the disarm
+    assert not armed[pause_ticks].any()
+    assert not current[pause_ticks].any()
+    states = [e["action"] for e in api.audit(session_id) if e["action"].startswith("session.")]
+    assert states == [
+        f"session.{state}"
+        for state in ("create", "armed", "running", "paused", "armed", "running", "finished")
+    ]
+
+
+def test_wrong_states_and_a_second_session_are_409_naming_the_state(api: StationApi) -> None:
+    code = api.subject()
+    session_id = api.session(code)
+    response = api.post(f"/sessions/{session_id}/start", Role.RESEARCHER)
+    assert response.status_code == 409
+    assert "created" in response.json()["detail"]
+    response = api.post("/sessions", Role.RESEARCHER, {"subject_code": code, "protocol": PROTOCOL})
+    assert response.status_code == 409
+    assert f"session {session_id}" in response.json()["detail"]
+    assert api.post(f"/sessions/{session_id}/arm", Role.RESEARCHER).status_code == 403
+    # The set-up changed after the session was created: arming refuses the stale limits.
+    api.ok(api.post(f"/subjects/{code}/setups", Role.CLINICIAN, SETUP), 201)
+    response = api.post(f"/sessions/{session_id}/arm", Role.CLINICIAN)
+    assert response.status_code == 409
+    assert "v1 -> v2" in response.json()["detail"]
+    stopped = api.ok(api.post(f"/sessions/{session_id}/stop", Role.CLINICIAN))
+    assert stopped["state"] == "aborted"
+    assert "before it was armed" in stopped["end_reason"]
+    response = api.post(f"/sessions/{session_id}/pause", Role.RESEARCHER)
+    assert response.status_code == 409
+    assert "aborted" in response.json()["detail"]
+    bad = {"subject_code": code, "protocol": {"phases": [{"kind": "rest", "duration_s": -1}]}}
+    response = api.post("/sessions", Role.RESEARCHER, bad)
+    assert response.status_code == 422
+    assert response.json()["detail"][0]["loc"] == ["body", "protocol", "phases[0]", "duration_s"]
+    outside = {"phases": [{**CONTROL_ONLY["phases"][0], "reference": 2.0}]}
+    response = api.post("/sessions", Role.RESEARCHER, {"subject_code": code, "protocol": outside})
+    assert response.json()["detail"][0]["loc"][-2:] == ["phases[0]", "reference"]
+
+
+def test_exports_download_every_format(api: StationApi) -> None:
+    session_id = api.armed_and_started(api.subject(), CONTROL_ONLY)
+    api.station.run_virtual(max_ticks=20)
+    api.ok(api.post(f"/sessions/{session_id}/stop", Role.RESEARCHER))
+    for fmt, magic in (("csv", b"PK"), ("h5", b"\x89HDF"), ("edf", b"0 "), ("bdf", b"\xffBIOSEMI")):
+        response = api.get(f"/sessions/{session_id}/export", params={"format": fmt})
+        assert response.status_code == 200, response.text
+        assert response.content.startswith(magic), fmt
+    assert api.get(f"/sessions/{session_id}/export", params={"format": "xls"}).status_code == 422
+
+
+def test_the_live_socket_refuses_a_bad_token(api: StationApi) -> None:
+    for path, first in (("/api/v1/live?token=nope", None), ("/api/v1/live", {"tok": 1})):
+        with api.client.websocket_connect(path) as socket:
+            if first is not None:
+                socket.send_json(first)
+            with pytest.raises(WebSocketDisconnect) as closed:
+                socket.receive_json()
+        assert closed.value.code == 1008
+
+
+VALID_PROTOCOL_PHASE = CONTROL_ONLY["phases"][0]
+
+
+@pytest.fixture(scope="module")
+def fuzz_subject(api: StationApi) -> Iterator[str]:
+    code = api.subject()
+    yield code
+    for session in api.ok(api.get("/sessions", params={"subject_code": code})):
+        if session["ended_at"] is None:
+            api.ok(api.post(f"/sessions/{session['id']}/stop", Role.CLINICIAN))
+
+
+@hypothesis_settings(max_examples=40)
+@given(data=st.data())
+def test_random_protocols_never_give_a_5xx(
+    api: StationApi, fuzz_subject: str, data: st.DataObject
+) -> None:
+    phase = data.draw(
+        st.tuples(st.sampled_from([*VALID_PROTOCOL_PHASE, "extra"]), JSON_VALUES).map(
+            lambda change: {**VALID_PROTOCOL_PHASE, change[0]: change[1]}
+        )
+        | JSON_VALUES
+    )
+    body = {"subject_code": fuzz_subject, "protocol": {"phases": [phase]}}
+    response = api.client.post(
+        "/api/v1/sessions",
+        content=json.dumps(body),
+        headers={**api.auth(Role.RESEARCHER), "Content-Type": "application/json"},
+    )
+    assert response.status_code < 500, (body, response.text)
+
+
+@pytest.mark.postgres
+def test_two_stations_on_one_postgresql_run_sessions_at_once(
+    postgres_server: TemporaryPostgres, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    url = postgres_server.create_database(f"fes_two_{uuid.uuid4().hex[:12]}")
+    first = station_api(url, tmp_path_factory.mktemp("a"), "station-a")
+    second = station_api(url, tmp_path_factory.mktemp("b"), "station-b")
+    apis = [next(first), next(second)]
+    try:
+        sessions = [api.armed_and_started(api.subject(), CONTROL_ONLY) for api in apis]
+        ticks: dict[int, int] = {}
+
+        def run(api: StationApi, session_id: int) -> None:
+            ticks[session_id] = api.station.run_virtual()
+
+        threads = [
+            threading.Thread(target=run, args=pair) for pair in zip(apis, sessions, strict=True)
+        ]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(DEADLINE_S)
+        for api, session_id in zip(apis, sessions, strict=True):
+            session = api.wait_for_end(session_id)
+            assert session["state"] == "finished"
+            assert session["station_id"] == api.station.station_id
+            assert len(api.recording(session_id)) == ticks[session_id] + 2
+        # Each sees both sessions in the shared database, each ran on its own station.
+        listed = {s["id"]: s["station_id"] for s in apis[0].ok(apis[0].get("/sessions"))}
+        assert listed == {sessions[0]: "station-a", sessions[1]: "station-b"}
+    finally:
+        for generator in (first, second):
+            generator.close()
