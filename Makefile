@@ -15,9 +15,9 @@ $(STAMP): requirements.lock pyproject.toml
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation --config-settings editable_mode=compat -e .
 	touch $(STAMP)
 
-# Until the server exists: the simulation demo, which says where its output went.
+# The station with simulated devices: API on :8000, status page on :8080, data in ./var.
 serve: install
-	$(BIN)/fes-station simulate demo --out var/demo
+	$(BIN)/fes-station serve
 
 test: install
 	$(BIN)/python -m pytest
