@@ -7,6 +7,7 @@ devices chosen by configuration, never a code path in the runtime)::
     [stimulator]
     driver = "sciencemode2"          # simulated | emulated | sciencemode1 | sciencemode2
     port = "/dev/ttyUSB0"
+    trigger = "host"                 # optional, ScienceMode 1 only: device (default) | host
 
     [emg]
     driver = "framed-emg:generic-emg-int24-2ch-4k"   # simulated | emulated | framed-emg:<spec>
@@ -34,7 +35,10 @@ devices chosen by configuration, never a code path in the runtime)::
 A role left out is ``simulated``; an empty file (and :data:`DEFAULT_CONFIG`) is the all-simulated
 station. ``emulated`` starts the role's byte-level emulator (:mod:`devices.emulators.registry`)
 on a pty and connects the real driver to it (the stimulator picks its emulator with
-``emulator = "rehastim1" | "rehastim2"``). Without ``emulated.subject`` the emulators play
+``emulator = "rehastim1" | "rehastim2"``). ``stimulator.trigger`` selects the ScienceMode 1
+session's trigger (``driver = "sciencemode1"``, or ``"emulated"`` with ``emulator =
+"rehastim1"``): ``"device"`` = channel-list mode, ``"host"`` = host-triggered single pulses
+(:mod:`devices.stimulators.sciencemode1`). Without ``emulated.subject`` the emulators play
 built-in signals (a ±0.5 rad sine, fixed M-waves on their own 36 ms raster); with it every role
 must be emulated (``imu`` may be ``none``) and one virtual subject closes the loop through the
 real drivers: the emulated stimulator's pulses drive it, the EMG emulator streams its eEMG
@@ -89,12 +93,16 @@ STIMULATOR_SESSIONS = {
 _STIMULATOR_EMULATORS = {"rehastim1": "sciencemode1", "rehastim2": "sciencemode2"}
 #: The emulated stimulator when none is named (also ``devices emulate --all --subject``).
 DEFAULT_STIMULATOR_EMULATOR = "rehastim2"
+#: ``stimulator.trigger`` values (devices.stimulators.sciencemode1.TRIGGERS) and the one driver
+#: that takes them.
+STIMULATOR_TRIGGERS = ("device", "host")
+_TRIGGER_DRIVER = "sciencemode1"
 #: Emulator of each sensor role (registry names).
 _EMULATOR_OF_ROLE = {role: name for name, role in ROLES.items() if role != STIMULATOR}
 
 _COMMON_KEYS = ("driver", "port", "baud_rate")
 _ROLE_KEYS = {
-    STIMULATOR: (*_COMMON_KEYS, "emulator"),
+    STIMULATOR: (*_COMMON_KEYS, "emulator", "trigger"),
     EMG: _COMMON_KEYS,
     IMU: (*_COMMON_KEYS, "mode", "gyro_axis"),
     ANGLE_ENCODER: _COMMON_KEYS,
@@ -139,6 +147,8 @@ class RoleConfig:
     mode: RazorMode = RazorMode.BINARY
     gyro_axis: str = "z"
     emulator: str | None = None
+    trigger: str | None = None
+    """ScienceMode 1 trigger (``device`` | ``host``); None = the session's default."""
 
     @property
     def kind(self) -> str:
@@ -297,6 +307,21 @@ def _role(role: str, value: object, base_dir: Path) -> RoleConfig:
         options["emulator"] = emulator
     elif role == STIMULATOR and kind == EMULATED:
         options["emulator"] = DEFAULT_STIMULATOR_EMULATOR
+    if "trigger" in table:
+        trigger = table["trigger"]
+        session = _STIMULATOR_EMULATORS.get(options.get("emulator", ""), kind)
+        if session != _TRIGGER_DRIVER:
+            raise StationConfigError(
+                f"{role}.trigger",
+                f'only for the ScienceMode 1 stimulator (driver = "{_TRIGGER_DRIVER}", or '
+                f'"emulated" with emulator = "rehastim1"), not driver {driver!r}',
+            )
+        if trigger not in STIMULATOR_TRIGGERS:
+            raise StationConfigError(
+                f"{role}.trigger",
+                f"unknown trigger {trigger!r}; allowed: {', '.join(STIMULATOR_TRIGGERS)}",
+            )
+        options["trigger"] = trigger
     return RoleConfig(role, driver, port, baud, spec, **options)
 
 
@@ -489,7 +514,7 @@ def _build(config: StationConfig, devices: StationDevices) -> None:
         port = ports.get(STIMULATOR) or stimulator.port
         if port is not None:
             try:
-                devices.stimulator = _stimulator_session(driver, port)
+                devices.stimulator = _stimulator_session(driver, port, stimulator.trigger)
             except DriverUnavailable as error:
                 devices.unavailable[STIMULATOR] = str(error)
 
@@ -535,7 +560,7 @@ def _serial_options(role: RoleConfig) -> dict[str, Any]:
     return options
 
 
-def _stimulator_session(driver: str, port: str | None) -> Stimulator:
+def _stimulator_session(driver: str, port: str | None, trigger: str | None = None) -> Stimulator:
     module_name, class_name = STIMULATOR_SESSIONS[driver]
     try:
         session_class = getattr(importlib.import_module(module_name), class_name)
@@ -544,4 +569,6 @@ def _stimulator_session(driver: str, port: str | None) -> Stimulator:
             f"the {driver} stimulator session ({module_name}.{class_name}) is not installed "
             f"in this build ({error})"
         ) from None
+    if trigger is not None:
+        return session_class(port, trigger=trigger)
     return session_class(port)

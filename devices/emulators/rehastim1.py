@@ -11,6 +11,20 @@ on (every command received, the last pulse per channel, "Stop was received").
 (SM1-PDF §5.7). Like the real device it has **no link watchdog**: it keeps stimulating at the
 last parameters when the host goes away (notes §1.1, §5.2), which is the hazard the SM1
 session's stop-on-every-exit-path guards against.
+
+**Host-triggered stimuli.** A Single Pulse is delivered (``on_pulse``, the record) the moment
+it is decoded. For ``on_period`` the RehaStim 1 emulator groups a *burst* of single pulses
+into one stimulus, because the SM1 session's host-triggered mode (``trigger="host"``) sends
+one Single Pulse per active channel per control period and a simulated subject must see one
+step per period, not one per channel: single pulses on distinct channels, each within
+:data:`HOST_BURST_GAP_S` of the previous one, are one stimulus (``t_s`` = the first pulse).
+The burst is reported at the first tick more than the gap after its last pulse, when a pulse
+repeats a channel or comes later than the gap (that pulse starts the next burst), and at Stop
+or Init: at most HOST_BURST_GAP_S + one tick (10 ms) after its last pulse, within the EMG
+emulator's trigger latency. A lone single pulse is still one stimulus. While host-triggered
+pulses keep coming (the last one less than :data:`HOST_TRIGGER_HOLD_S` ago, no Stop since)
+:attr:`stimulating` is true, so a subject is not stepped with zero pulses between two host
+ticks; the device itself holds no state, so no pulse follows once the host stops sending.
 """
 
 from __future__ import annotations
@@ -27,6 +41,13 @@ from devices.interfaces import PulseMode
 #: Resolution of the emulated device timers (pulse raster, SM2 Init repetition and watchdog):
 #: 5 ms ≪ the 35.5 ms main time and the 500/1200 ms SM2 timers (our choice).
 TICK_PERIOD_S = 0.005
+#: Single pulses closer than this to the previous one (on distinct channels) are one stimulus:
+#: ≫ the ack round trip of one pulse on a pty, ≪ the 36 ms period (our choice; see the module
+#: docstring).
+HOST_BURST_GAP_S = 0.005
+#: :attr:`StimulatorEmulator.stimulating` stays true this long after a host-triggered pulse:
+#: longer than a control period plus host jitter (our choice, ≈ 3 × 36 ms).
+HOST_TRIGGER_HOLD_S = 0.1
 
 _ACK_OK = 0x01
 _IDENT_SHIFT = 5
@@ -66,11 +87,12 @@ class ReceivedCommand:
 
 @dataclass(frozen=True, slots=True)
 class StimulusPeriod:
-    """The pulses one stimulus delivered: a channel-list period, or one single pulse.
+    """The pulses one stimulus delivered: a channel-list period, or one burst of single pulses
+    (RehaStim 1: a host-triggered tick, see the module docstring; RehaStim 2: one pulse).
 
     ``t_s`` is the period's *nominal* start on the emulator's clock (the raster
-    t_first + n·t1), free of the emulator thread's tick jitter; for a single pulse it is the
-    time it was delivered.
+    t_first + n·t1), free of the emulator thread's tick jitter; for single pulses it is the
+    time the (first) pulse was delivered.
     """
 
     t_s: float
@@ -113,14 +135,18 @@ class StimulatorEmulator(PtyEmulator):
         self._stimulating = False
         self._next_period_s = 0.0
         self._drop_acks: list[str | None] = []
+        self._burst: list[AppliedPulse] = []
+        self._burst_t_s = 0.0
+        self._host_pulse_until_s = -1.0
 
     # --- what tests read ----------------------------------------------------------------------
 
     @property
     def stimulating(self) -> bool:
-        """Whether the channel list is running (pulses are being delivered every t1)."""
+        """Whether the channel list is running (pulses delivered every t1) or the host is
+        triggering pulses (one less than HOST_TRIGGER_HOLD_S ago, no Stop since)."""
         with self.state_lock:
-            return self._stimulating
+            return self._stimulating or self.now() < self._host_pulse_until_s
 
     @property
     def channels(self) -> tuple[int, ...]:
@@ -146,6 +172,8 @@ class StimulatorEmulator(PtyEmulator):
         """Deliver one period of pulses when t1 has elapsed (no catch-up after a gap)."""
         with self.state_lock:
             now = self.now()
+            if self._burst and now - self._burst[-1].t_s > HOST_BURST_GAP_S:
+                self._close_burst()
             if not self._stimulating or now < self._next_period_s:
                 return
             nominal_s = self._next_period_s
@@ -156,6 +184,14 @@ class StimulatorEmulator(PtyEmulator):
 
     def _deliver(self, t_s: float, pulses: list[tuple[int, PulseMode, int, int]]) -> None:
         """Deliver one stimulus: (channel, mode, width µs, current mA) per pulse."""
+        applied = self._apply_pulses(pulses)
+        if self.on_period is not None:
+            self.on_period(StimulusPeriod(t_s, applied))
+
+    def _apply_pulses(
+        self, pulses: list[tuple[int, PulseMode, int, int]]
+    ) -> tuple[AppliedPulse, ...]:
+        """Deliver pulses now: the record and ``on_pulse`` (no ``on_period``)."""
         now = self.now()
         applied = tuple(AppliedPulse(now, *pulse) for pulse in pulses)
         for pulse in applied:
@@ -163,8 +199,28 @@ class StimulatorEmulator(PtyEmulator):
             self.pulse_count += 1
             if self.on_pulse is not None:
                 self.on_pulse(pulse)
+        return applied
+
+    def _deliver_host_triggered(self, pulse: tuple[int, PulseMode, int, int]) -> None:
+        """A single pulse now, grouped with its burst for ``on_period`` (module docstring)."""
+        (applied,) = self._apply_pulses([pulse])
+        if self._burst and (
+            applied.t_s - self._burst[-1].t_s > HOST_BURST_GAP_S
+            or any(p.channel == applied.channel for p in self._burst)
+        ):
+            self._close_burst()
+        if not self._burst:
+            self._burst_t_s = applied.t_s
+        self._burst.append(applied)
+        self._host_pulse_until_s = applied.t_s + HOST_TRIGGER_HOLD_S
+
+    def _close_burst(self) -> None:
+        """Report the pending burst of single pulses as one stimulus (if any)."""
+        if not self._burst:
+            return
+        burst, self._burst = tuple(self._burst), []
         if self.on_period is not None:
-            self.on_period(StimulusPeriod(t_s, applied))
+            self.on_period(StimulusPeriod(self._burst_t_s, burst))
 
     def _record(self, name: str, detail: object, accepted: bool = True) -> None:
         self.commands.append(ReceivedCommand(self.now(), name, detail, accepted))
@@ -172,6 +228,7 @@ class StimulatorEmulator(PtyEmulator):
             self.stop_received.set()
 
     def _start_list(self, channels: tuple[int, ...], main_time_s: float) -> None:
+        self._close_burst()
         self._channels = channels
         self._main_time_s = main_time_s
         self._levels = {}
@@ -185,6 +242,8 @@ class StimulatorEmulator(PtyEmulator):
             self._next_period_s = self.now()  # the first pulses go out at the next tick
 
     def _stop_list(self) -> None:
+        self._close_burst()
+        self._host_pulse_until_s = -1.0
         self._stimulating = False
         self._channels = ()
         self._levels = {}
@@ -289,5 +348,5 @@ class RehaStim1Emulator(StimulatorEmulator):
             self._stop_list()
             return True
         pulse = (command.channel, PulseMode.SINGLE, command.pulse_width_us, command.current_mA)
-        self._deliver(self.now(), [pulse])
+        self._deliver_host_triggered(pulse)
         return True

@@ -17,19 +17,29 @@ stimulating at the last parameters until it receives Stop (notes §1.1, §5.2). 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Literal
 
 import serial
 
 from devices import sciencemode1 as sm1
 from devices.errors import ArgumentRangeError, FrameError
-from devices.interfaces import DeviceAbsent, PulseCommand, WrongDevice
+from devices.interfaces import (
+    DeviceAbsent,
+    DeviceError,
+    DeviceFault,
+    DeviceTimeout,
+    PulseCommand,
+    PulseMode,
+    WrongDevice,
+)
 from devices.stimulators._session import (
     READ_POLL_S,
     WRITE_TIMEOUT_S,
+    CommandCancelled,
     CommandRejected,
     Request,
     SerialStimulatorSession,
@@ -44,6 +54,38 @@ BAUD_RATE = 115_200
 ACK_DEADLINE_S = 0.05
 #: The Stop ack (Ident 2, accepted) that answers the connection probe (SM1-PDF §5.7).
 STOP_ACK = (sm1.Command.STOP << 6) | 0x01
+
+Trigger = Literal["device", "host"]
+#: ``device``: channel-list mode (the device times the pulses); ``host``: host-triggered single
+#: pulses, one per channel per update (see the module docstring).
+TRIGGERS: tuple[Trigger, ...] = ("device", "host")
+
+#: SM1-README: command latency 2 ms (the device's time from a command to its ack).
+COMMAND_LATENCY_S = 0.002
+#: Bytes of one Single Pulse command and of its ack (SM1-PDF §5.6, §5.7).
+SINGLE_PULSE_BYTES = 4
+ACK_BYTES = 1
+#: Host trigger: the period must be at least this many times the tick's wire + latency time,
+#: leaving the rest for USB latency, host jitter and the control computation (our choice).
+HOST_TICK_BUDGET_FACTOR = 2.0
+
+
+def bits_per_byte(settings: dict[str, Any]) -> float:
+    """Line bits per byte for pyserial ``settings``: start + data + parity + stop bits."""
+    parity = 0 if settings.get("parity", serial.PARITY_NONE) == serial.PARITY_NONE else 1
+    return 1 + settings.get("bytesize", serial.EIGHTBITS) + parity + settings.get("stopbits", 1)
+
+
+def host_tick_bytes(n_pulses: int) -> int:
+    """Bytes the host writes in one host-triggered tick of ``n_pulses`` pulses."""
+    return n_pulses * SINGLE_PULSE_BYTES
+
+
+def host_tick_time_s(n_pulses: int, baud_rate: float, bits: float = 11) -> float:
+    """Shortest duration of one host-triggered tick: per pulse, its 4 bytes out, the device
+    latency and the 1-byte ack back (stop-and-wait), at ``baud_rate`` with ``bits`` per byte."""
+    per_byte_s = bits / baud_rate
+    return n_pulses * ((SINGLE_PULSE_BYTES + ACK_BYTES) * per_byte_s + COMMAND_LATENCY_S)
 
 
 def nearest_main_time_ms(period_s: float) -> float:
@@ -68,11 +110,19 @@ def shortest_group_time_ms(channels: Sequence[int]) -> float:
     return math.ceil(needed / sm1.TIME_STEP_MS) * sm1.TIME_STEP_MS
 
 
+class _HostPulse(Request):
+    """One host-triggered Single Pulse; ``tick`` = all pulses of its update, in order."""
+
+    tick: tuple[Request, ...] = ()
+
+
 class RehaStim1Session(SerialStimulatorSession):
     """A RehaStim 1 in ScienceMode 1 on ``url`` (``/dev/ttyUSB0``, a pty path, any pyserial URL).
 
     ``clock`` (seconds) drives the ack deadlines. ``group_time_ms`` (t2, only relevant for
-    doublets and triplets) defaults to the shortest the channel list allows.
+    doublets and triplets) defaults to the shortest the channel list allows. ``trigger``:
+    ``"device"`` (channel-list mode) or ``"host"`` (host-triggered single pulses; module
+    docstring).
     """
 
     ack_deadline_s = ACK_DEADLINE_S
@@ -84,9 +134,161 @@ class RehaStim1Session(SerialStimulatorSession):
         *,
         clock: Callable[[], float] = time.monotonic,
         group_time_ms: float | None = None,
+        trigger: Trigger = "device",
     ) -> None:
+        if trigger not in TRIGGERS:
+            raise ArgumentRangeError("trigger", trigger, " or ".join(TRIGGERS))
         super().__init__(url, clock=clock)
         self.group_time_ms = group_time_ms
+        self.trigger: Trigger = trigger
+
+    # --- host trigger -----------------------------------------------------------------------------
+
+    def update(self, pulses: Mapping[int, PulseCommand], timeout_s: float) -> None:
+        """Device trigger: one Update. Host trigger: this period's single pulses, now.
+
+        As in device mode, a refused or failed update sends Stop before it raises.
+        """
+        if self.trigger == "device":
+            super().update(pulses, timeout_s)
+            return
+        try:
+            self._require_armed("update")
+            if set(self._channels) != set(pulses):
+                raise ArgumentRangeError(
+                    "pulses",
+                    sorted(pulses),
+                    f"exactly the initialised channels {list(self._channels)}",
+                )
+            built = [
+                self._host_pulse_request(channel, pulses[channel], timeout_s)
+                for channel in self._channels
+            ]  # every channel validated before the first pulse is queued
+            requests = [request for request in built if request is not None]
+            for request in requests:
+                request.tick = tuple(requests)
+            self._call_in_order(requests, timeout_s)
+            with self._lock:
+                if not self._initialised:  # a Stop overtook the last ack
+                    raise CommandCancelled("update superseded by Stop")
+                self._stimulating = True
+        except CommandCancelled:
+            raise  # a Stop already went out, or the session is disarmed
+        except BaseException:
+            with contextlib.suppress(DeviceError):
+                self._priority_stop("stop after a failed update")
+            raise
+
+    def _host_pulse_request(
+        self, channel: int, command: PulseCommand, timeout_s: float
+    ) -> _HostPulse | None:
+        """The channel's Single Pulse, or None for a zero pulse (0 µs or 0 mA: nothing sent)."""
+        if command.mode is not PulseMode.SINGLE:
+            raise ArgumentRangeError(
+                f"pulses[{channel}].mode",
+                command.mode,
+                "PulseMode.SINGLE",
+                "Host-triggered stimulation sends Single Pulse commands; use trigger='device' "
+                "for doublets and triplets",
+            )
+        width = wire_value(
+            f"pulses[{channel}].pulse_width_us",
+            command.pulse_width_us,
+            sm1.PULSE_WIDTH_MAX_US,
+            "µs",
+        )
+        current = wire_value(
+            f"pulses[{channel}].current_mA", command.current_mA, sm1.CURRENT_MAX_MA, "mA"
+        )
+        frame = sm1.encode_single_pulse(channel, width, current)  # refuses 1…19 µs
+        if width == 0 or current == 0:
+            return None
+        return _HostPulse(
+            f"Single pulse (host trigger, channel {channel})",
+            lambda: (frame, sm1.Command.SINGLE_PULSE),
+            deadline_s=self._now() + timeout_s,
+            idempotent=False,  # never resent: a resend could deliver a second pulse
+        )
+
+    def _retry_or_fail(self, request: Request, error: DeviceError) -> None:
+        """A host-triggered pulse failed: its tick's later pulses never reach the wire.
+
+        Runs on the session thread, so no later pulse of the tick is sent in between.
+        """
+        if isinstance(request, _HostPulse):
+            with self._lock:
+                rest = [r for r in request.tick if r is not request and not r.done.is_set()]
+                for later in rest:
+                    later.cancelled = True
+            for later in rest:
+                self._finish(
+                    later, error=CommandCancelled(f"{later.name} cancelled: {request.name} failed")
+                )
+        super()._retry_or_fail(request, error)
+
+    def _call_in_order(self, requests: Sequence[Request], timeout_s: float) -> None:
+        """Queue ``requests`` together (sent one by one, each after the previous ack) and wait
+        for all of them within ``timeout_s`` (real time, as ``_call``)."""
+        if not requests:
+            return
+        with self._lock:
+            if self._fault is not None:
+                raise DeviceFault(f"{requests[0].name} refused: {self._fault}")
+            self._queue.extend(requests)
+        self._wake()
+        deadline = time.monotonic() + timeout_s
+        for request in requests:
+            if not request.done.wait(max(0.0, deadline - time.monotonic())):
+                with self._lock:
+                    for pending in requests:
+                        pending.cancelled = True  # if still queued it is never sent
+                raise DeviceTimeout(
+                    f"The {self.device_name} did not acknowledge {request.name} within "
+                    f"{timeout_s:.3f} s. Check the USB cable and that the device is in "
+                    "ScienceMode."
+                )
+            if request.error is not None:
+                with self._lock:
+                    for pending in requests:
+                        pending.cancelled = True
+                raise request.error
+
+    def _host_init_request(
+        self, channels: tuple[int, ...], period_s: float
+    ) -> tuple[Request, float]:
+        if not channels or len(set(channels)) != len(channels):
+            raise ArgumentRangeError(
+                "channels", channels, "one or more distinct channel numbers 1…8"
+            )
+        for channel in channels:
+            if isinstance(channel, bool) or not isinstance(channel, int):
+                raise ArgumentRangeError("channels[]", channel, "1…8 (channel number)")
+            if not sm1.CHANNEL_MIN <= channel <= sm1.CHANNEL_MAX:
+                raise ArgumentRangeError("channels[]", channel, "1…8 (channel number)")
+        if (
+            isinstance(period_s, bool)
+            or not isinstance(period_s, int | float)
+            or not math.isfinite(period_s)
+            or period_s <= 0
+        ):
+            raise ArgumentRangeError("period_s", period_s, "a positive number of seconds")
+        settings = self._open_settings()
+        baud_rate = settings["baudrate"]
+        tick_s = host_tick_time_s(len(channels), baud_rate, bits_per_byte(settings))
+        shortest_s = HOST_TICK_BUDGET_FACTOR * tick_s
+        if period_s < shortest_s:
+            raise ArgumentRangeError(
+                "period_s",
+                period_s,
+                f"≥ {shortest_s * 1000:.1f} ms for {len(channels)} host-triggered channels",
+                f"One tick is {host_tick_bytes(len(channels))} bytes out and "
+                f"{len(channels) * ACK_BYTES} ack bytes back at {baud_rate} baud plus "
+                f"{COMMAND_LATENCY_S * 1000:.0f} ms device latency per pulse = "
+                f"{tick_s * 1000:.2f} ms; the period must be ≥ {HOST_TICK_BUDGET_FACTOR:g}× "
+                "that. Use fewer channels, a longer period or trigger='device'",
+            )
+        request = self._stop_request("Stop (host-trigger init: no channel list running)")
+        return request, float(period_s)
 
     # --- protocol hooks ---------------------------------------------------------------------------
 
@@ -170,6 +372,8 @@ class RehaStim1Session(SerialStimulatorSession):
     def _init_request(
         self, channels: tuple[int, ...], period_s: float, timeout_s: float
     ) -> tuple[Request, float]:
+        if self.trigger == "host":
+            return self._host_init_request(channels, period_s)
         main_time_ms = nearest_main_time_ms(period_s)
         group_time_ms = (
             self.group_time_ms

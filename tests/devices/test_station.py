@@ -9,7 +9,7 @@ import pytest
 
 from devices.emulators.razor import RazorEmulator
 from devices.framing import EMG_INT24_2CH_4KHZ, load_frame_spec
-from devices.interfaces import DeviceState
+from devices.interfaces import DeviceState, PulseCommand
 from devices.sensors import FramedAngleEncoder, FramedEmgAmplifier, FusedAngleSource, RazorImu
 from devices.sensors.razor import RazorMode
 from devices.simulated.rig import SimulatedRig
@@ -21,7 +21,7 @@ from devices.station import (
     load_station_config,
     station_config_from_mapping,
 )
-from devices.stimulators import RehaStim2Session
+from devices.stimulators import RehaStim1Session, RehaStim2Session
 
 STATIONS = Path(__file__).parent.parent / "data" / "stations"
 DEVICE_DATA = Path(__file__).parent.parent / "data" / "devices"
@@ -66,6 +66,21 @@ def test_lab_example_is_valid() -> None:
         ({"simulated": {"seed": "1"}}, "simulated.seed", "integer"),
         ({"imu": {"driver": "razor", "port": "/x"}}, "imu.driver", 'must be "simulated"'),
         ({"angle_encoder": {"driver": "emulated"}}, "imu.driver", "cannot be fused"),
+        (
+            {"stimulator": {"driver": "sciencemode1", "port": "/x", "trigger": "external"}},
+            "stimulator.trigger",
+            "unknown trigger 'external'; allowed: device, host",
+        ),
+        (
+            {"stimulator": {"driver": "sciencemode2", "port": "/x", "trigger": "host"}},
+            "stimulator.trigger",
+            "only for the ScienceMode 1 stimulator",
+        ),
+        (
+            {"stimulator": {"driver": "emulated", "emulator": "rehastim2", "trigger": "host"}},
+            "stimulator.trigger",
+            "only for the ScienceMode 1 stimulator",
+        ),
     ],
 )
 def test_invalid_configs_name_the_key(data: dict, key: str, message: str) -> None:
@@ -219,3 +234,26 @@ def test_subject_driven_station_wires_one_subject() -> None:
             assert time.monotonic() < deadline, "the subject did not evolve without stimulation"
             # The subject rests at its initial angle (nominal: 0 rad).
             assert devices.angle.read(0.5).theta_rad == pytest.approx(0.0, abs=0.01)
+
+
+def test_sciencemode1_trigger_is_selected_by_the_config() -> None:
+    real = {"stimulator": {"driver": "sciencemode1", "port": "/dev/ttyUSB0", "trigger": "host"}}
+    config = station_config_from_mapping(real)
+    assert config.stimulator.trigger == "host"
+    with build_station(config) as devices:
+        assert isinstance(devices.stimulator, RehaStim1Session)
+        assert devices.stimulator.trigger == "host"
+        assert devices.stimulator.state is DeviceState.ABSENT  # constructed, not connected
+    default = {"stimulator": {"driver": "sciencemode1", "port": "/dev/ttyUSB0"}}
+    with build_station(station_config_from_mapping(default)) as devices:
+        assert isinstance(devices.stimulator, RehaStim1Session)
+        assert devices.stimulator.trigger == "device"
+
+    emulated = {"stimulator": {"driver": "emulated", "emulator": "rehastim1", "trigger": "host"}}
+    with build_station(station_config_from_mapping(emulated)) as devices:
+        stimulator = devices.stimulator
+        assert isinstance(stimulator, RehaStim1Session)
+        stimulator.connect(2.0)
+        assert stimulator.init([1, 2], 0.036, 2.0) == 0.036  # host period, no channel list
+        stimulator.update({1: PulseCommand(200, 20), 2: PulseCommand(250, 16)}, 2.0)
+        assert stimulator.state is DeviceState.STIMULATING

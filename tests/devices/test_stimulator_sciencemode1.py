@@ -1,7 +1,8 @@
 """RehaStim1Session against the emulated RehaStim 1 on a pty, end to end, with injected faults.
 
 ScienceMode 1 has no link watchdog, so besides the typed states these tests check that Stop
-reaches the device on every exit path the session can reach (DESIGN.md §6.5).
+reaches the device on every exit path the session can reach (DESIGN.md §6.5), and that in
+host-triggered mode (``trigger="host"``) stimulation ends by itself when the host goes silent.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from collections.abc import Callable, Iterator
 import pytest
 
 from devices.emulators.pty import PtyEmulator
-from devices.emulators.rehastim1 import AppliedPulse, RehaStim1Emulator
+from devices.emulators.rehastim1 import AppliedPulse, RehaStim1Emulator, StimulusPeriod
 from devices.emulators.rehastim2 import RehaStim2Emulator
 from devices.errors import ArgumentRangeError
 from devices.interfaces import (
@@ -24,12 +25,13 @@ from devices.interfaces import (
     DeviceState,
     DeviceTimeout,
     PulseCommand,
+    PulseMode,
     Stimulator,
     WrongDevice,
 )
 from devices.stimulators import CommandCancelled, CommandRejected, RehaStim1Session
 from devices.stimulators._session import MAX_ATTEMPTS
-from devices.stimulators.sciencemode1 import ACK_DEADLINE_S
+from devices.stimulators.sciencemode1 import ACK_DEADLINE_S, host_tick_bytes, host_tick_time_s
 
 TIMEOUT_S = 2.0
 PERIOD_S = 0.036
@@ -294,3 +296,197 @@ def test_interpreter_exit_without_close_still_sends_stop() -> None:
         assert wait_until(lambda: len(emu.received("stop")) == 2)  # probe, then the finalizer
         assert emu.received("update")
         assert not emu.stimulating
+
+
+# --- host trigger (trigger="host": single pulses timed by the station) -------------------------
+
+
+@pytest.fixture
+def host_rig() -> Iterator[tuple[RehaStim1Emulator, RehaStim1Session, list[StimulusPeriod]]]:
+    """A connected, initialised host-triggered session and the stimuli its emulator reported."""
+    periods: list[StimulusPeriod] = []
+    emu = RehaStim1Emulator(on_period=periods.append, seed=1)
+    session = RehaStim1Session(emu.start(), trigger="host")
+    try:
+        session.connect(TIMEOUT_S)
+        assert session.init([1, 2], PERIOD_S, TIMEOUT_S) == PERIOD_S  # the host's period
+        emu.stop_received.clear()  # the probe and init's Stop
+        yield emu, session, periods
+    finally:
+        session.close()
+        emu.stop()
+
+
+def _single_pulses(emu: RehaStim1Emulator) -> list[tuple[int, int, int]]:
+    return [
+        (c.detail.channel, c.detail.pulse_width_us, c.detail.current_mA)
+        for c in emu.received("single_pulse")
+    ]
+
+
+def test_host_trigger_init_sends_no_channel_list_only_a_confirmed_stop(
+    host_rig: tuple[RehaStim1Emulator, RehaStim1Session, list[StimulusPeriod]],
+) -> None:
+    emu, session, _ = host_rig
+    assert [c.name for c in emu.commands] == ["stop", "stop"]  # probe, init
+    assert emu.channels == ()
+    assert not emu.stimulating
+    assert session.state is DeviceState.READY
+
+
+def test_host_trigger_delivers_one_pulse_per_channel_per_update(
+    host_rig: tuple[RehaStim1Emulator, RehaStim1Session, list[StimulusPeriod]],
+) -> None:
+    emu, session, periods = host_rig
+    expected: list[tuple[int, int, int]] = []
+    for k in range(5):
+        tick = {1: PulseCommand(200 + 10 * k, 20 + 2 * k), 2: PulseCommand(250, 16 + k)}
+        session.update(tick, TIMEOUT_S)
+        expected += [(1, 200 + 10 * k, 20 + 2 * k), (2, 250, 16 + k)]
+        # Each pulse is acked after delivery: on return the device has delivered exactly these.
+        assert _single_pulses(emu) == expected
+        assert emu.pulse_count == len(expected)
+        assert session.state is DeviceState.STIMULATING
+    assert emu.received("update") == emu.received("init") == []
+    # One stimulus per update for the subject (on_period), with both channels' pulses.
+    assert wait_until(lambda: len(periods) == 5)
+    assert [[(p.channel, p.pulse_width_us, p.current_mA) for p in s.pulses] for s in periods] == [
+        expected[2 * k : 2 * k + 2] for k in range(5)
+    ]
+    assert session.counters.acks_matched == 1 + 10  # init's Stop, then one ack per pulse
+    assert session.counters.unmatched_acks == session.counters.retries == 0
+
+
+def test_host_trigger_sends_nothing_for_a_zero_pulse(
+    host_rig: tuple[RehaStim1Emulator, RehaStim1Session, list[StimulusPeriod]],
+) -> None:
+    emu, session, _ = host_rig
+    session.update({1: PulseCommand(200, 20), 2: PulseCommand(0, 0)}, TIMEOUT_S)
+    session.update({1: PulseCommand(0, 20), 2: PulseCommand(300, 10)}, TIMEOUT_S)
+    assert _single_pulses(emu) == [(1, 200, 20), (2, 300, 10)]
+
+
+def test_host_trigger_stimulation_ends_when_updates_stop_device_mode_keeps_going(
+    host_rig: tuple[RehaStim1Emulator, RehaStim1Session, list[StimulusPeriod]],
+) -> None:
+    emu, session, _ = host_rig
+    for _ in range(3):
+        session.update(PULSES, TIMEOUT_S)
+    delivered = emu.pulse_count
+    assert delivered == 6
+    # The host goes silent (no Stop): within 5 periods the device delivers nothing more.
+    assert not wait_until(lambda: emu.pulse_count > delivered, timeout_s=5 * PERIOD_S)
+    assert wait_until(lambda: not emu.stimulating)
+    assert not emu.stop_received.is_set()
+
+    # Contrast, channel-list mode: one update and the device keeps stimulating by itself.
+    with RehaStim1Emulator() as device_emu, RehaStim1Session(device_emu.path) as device:
+        device.connect(TIMEOUT_S)
+        device.init([1, 2], PERIOD_S, TIMEOUT_S)
+        device.update(PULSES, TIMEOUT_S)
+        assert wait_until(lambda: device_emu.pulse_count >= 2 * 5)  # ≥ 5 periods, 1 update
+        assert device_emu.stimulating
+        assert len(device_emu.received("update")) == 1
+
+
+def test_host_trigger_byte_budget_must_fit_the_period() -> None:
+    assert host_tick_bytes(2) == 8
+    # 8N2 = 11 bits per byte at 115 200 baud: per pulse 5 bytes (4 out, 1 ack) + 2 ms latency.
+    assert host_tick_time_s(2, 115_200) == pytest.approx(2 * (5 * 11 / 115_200 + 0.002))
+    with RehaStim1Emulator() as emu, RehaStim1Session(emu.path, trigger="host") as session:
+        session.connect(TIMEOUT_S)
+        with pytest.raises(ArgumentRangeError, match=r"≥ 9\.9 ms for 2 host-triggered"):
+            session.init([1, 2], 0.008, TIMEOUT_S)
+        with pytest.raises(ArgumentRangeError, match="8 host-triggered channels"):
+            session.init(range(1, 9), 1 / 28, TIMEOUT_S)  # 8 × 2.48 ms × 2 > 35.7 ms
+        assert [c.name for c in emu.commands] == ["stop"]  # refused before any byte was sent
+        assert session.init([1, 2], 0.010, TIMEOUT_S) == 0.010
+
+
+def test_host_trigger_stop_cancels_and_still_sends_stop(
+    host_rig: tuple[RehaStim1Emulator, RehaStim1Session, list[StimulusPeriod]],
+) -> None:
+    emu, session, _ = host_rig
+    session.update(PULSES, TIMEOUT_S)
+    session.stop(TIMEOUT_S)
+    assert emu.stop_received.is_set()
+    assert emu.commands[-1].name == "stop"
+    assert session.state is DeviceState.READY
+    assert not emu.stimulating
+    with pytest.raises(CommandCancelled):
+        session.update(PULSES, TIMEOUT_S)
+    assert len(emu.received("single_pulse")) == 2
+    assert session.init([1, 2], PERIOD_S, TIMEOUT_S) == PERIOD_S  # re-armed explicitly
+    session.update(PULSES, TIMEOUT_S)
+    assert len(emu.received("single_pulse")) == 4
+
+
+def test_host_trigger_emergency_stop_jumps_the_queued_pulses(
+    host_rig: tuple[RehaStim1Emulator, RehaStim1Session, list[StimulusPeriod]],
+) -> None:
+    emu, session, _ = host_rig
+    session.ack_deadline_s = 0.3  # keep channel 1's pulse in flight while we stop
+    emu.drop_next_acks(1, "single_pulse")
+    outcome: list[BaseException | None] = []
+
+    def update() -> None:
+        try:
+            session.update(PULSES, TIMEOUT_S)
+            outcome.append(None)
+        except Exception as error:
+            outcome.append(error)
+
+    worker = threading.Thread(target=update)
+    worker.start()
+    assert wait_until(lambda: len(session._inflight) == 1 and len(session._queue) == 1)
+    session.emergency_stop()
+    worker.join(TIMEOUT_S)
+    assert isinstance(outcome[0], CommandCancelled)
+    assert _single_pulses(emu) == [(1, 200, 20)]  # channel 2's pulse never reached the wire
+    assert emu.commands[-1].name == "stop"
+    assert session.state is DeviceState.READY
+
+
+def test_host_trigger_rejected_pulse_is_not_resent_and_stops(
+    host_rig: tuple[RehaStim1Emulator, RehaStim1Session, list[StimulusPeriod]],
+) -> None:
+    emu, session, _ = host_rig
+    emu.nak_next(1, "single_pulse")
+    with pytest.raises(CommandRejected):
+        session.update(PULSES, TIMEOUT_S)
+    assert len(emu.received("single_pulse")) == 1  # never resent, channel 2 cancelled
+    assert emu.stop_received.wait(TIMEOUT_S)
+    assert session.counters.retries == 0
+
+
+def test_host_trigger_stall_times_out_and_stops(
+    host_rig: tuple[RehaStim1Emulator, RehaStim1Session, list[StimulusPeriod]],
+) -> None:
+    emu, session, _ = host_rig
+    session.update(PULSES, TIMEOUT_S)
+    emu.stall()
+    start = time.monotonic()
+    with pytest.raises(DeviceTimeout):
+        session.update(PULSES, TIMEOUT_S)
+    assert time.monotonic() - start < ACK_DEADLINE_S + 0.2  # one attempt: never resent
+    assert session.state is DeviceState.STALLED
+
+
+def test_host_trigger_refuses_doublets_out_of_range_pulses_and_unknown_triggers(
+    host_rig: tuple[RehaStim1Emulator, RehaStim1Session, list[StimulusPeriod]],
+) -> None:
+    emu, session, _ = host_rig
+    with pytest.raises(ArgumentRangeError, match="trigger='device'"):
+        session.update(
+            {1: PulseCommand(200, 20, PulseMode.DOUBLET), 2: PulseCommand(200, 20)}, TIMEOUT_S
+        )
+    assert emu.stop_received.wait(TIMEOUT_S)
+    for bad in (PulseCommand(200, 127), PulseCommand(float("nan"), 20), PulseCommand(10, 20)):
+        session.init([1, 2], PERIOD_S, TIMEOUT_S)
+        emu.stop_received.clear()
+        with pytest.raises(ArgumentRangeError):
+            session.update({1: PulseCommand(200, 20), 2: bad}, TIMEOUT_S)  # ch1 not sent either
+        assert emu.stop_received.wait(TIMEOUT_S)
+    assert emu.received("single_pulse") == []
+    with pytest.raises(ArgumentRangeError, match="device or host"):
+        RehaStim1Session("/dev/null", trigger="external")  # type: ignore[arg-type]
