@@ -25,6 +25,7 @@ from server.db.models import MUSCLE_LENGTH, USERNAME_LENGTH, ReferenceProfile, S
 from server.db.repository import SUBJECT_CODE_PATTERN
 from server.security import Role
 from server.services import profiles
+from server.services.sessions import MAX_HEARTBEAT_TIMEOUT_S, MIN_HEARTBEAT_TIMEOUT_S
 from server.services.validation import storable_json, storable_text
 
 # PostgreSQL INTEGER: the largest version number or id a row can hold.
@@ -332,10 +333,19 @@ class HealthRead(ResponseModel):
 
 class SessionCreate(RequestModel):
     """A new session of a subject on this station with its protocol (``control_core.protocol``:
-    ``{"phases": [...]}``), checked against the subject's model before it is saved."""
+    ``{"phases": [...]}``), checked against the subject's model before it is saved.
+
+    ``heartbeat_timeout_s`` (null or absent: off): while armed, a heartbeat
+    (``POST /sessions/{id}/heartbeat``) must arrive at least this often, else stimulation
+    latches off (fault ``heartbeat_lost``). Strict: a number, never a boolean or a string.
+    """
 
     subject_code: SubjectCode
     protocol: JsonDocument
+    heartbeat_timeout_s: (
+        Annotated[float, Field(ge=MIN_HEARTBEAT_TIMEOUT_S, le=MAX_HEARTBEAT_TIMEOUT_S, strict=True)]
+        | None
+    ) = None
 
 
 class SessionRead(ResponseModel):
@@ -353,6 +363,14 @@ class SessionRead(ResponseModel):
     armed_at: datetime | None
     started_at: datetime | None
     ended_at: datetime | None
+
+
+class HeartbeatRead(ResponseModel):
+    """An accepted heartbeat: the session is armed or running; its timeout restarted."""
+
+    session_id: int
+    state: SessionState
+    heartbeat_timeout_s: float | None
 
 
 class AnnotationCreate(RequestModel):

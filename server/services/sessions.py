@@ -16,6 +16,12 @@ so what ran is exactly what was saved. States (``repository.SESSION_TRANSITIONS`
 end has a reason. Pausing disarms (a pause is a latched stop), so resuming re-arms and is a
 clinician's action like arming. One session at a time per station.
 
+Heartbeat: a session created with ``heartbeat_timeout_s`` (0.2 .. 60 s, saved in its snapshot)
+runs under a supervisor that latches stimulation off (fault ``heartbeat_lost``, which ends the
+session) unless :meth:`SessionService.heartbeat` is called at least that often while it is
+armed: a dead-man's switch for remote scripts (DESIGN.md §6.3). The heartbeat only reads
+memory (the run's state and its runtime), never the database, unless it is refused.
+
 Events: arming builds the session's runtime on the :class:`~server.station_service.Station`
 and a :class:`~server.recording.Recorder` on its ring. The recorder's event source drains the
 supervisor's event log into the session's event table and hands each event to the session's
@@ -107,6 +113,17 @@ END_TIMEOUT_S = 15.0
 OPEN_STATES = (SessionState.ARMED, SessionState.RUNNING, SessionState.PAUSED)
 """States in which the session's runtime exists and may stimulate."""
 
+HEARTBEAT_STATES = (SessionState.ARMED, SessionState.RUNNING)
+"""States in which a session accepts a heartbeat (a paused session is disarmed)."""
+
+MIN_HEARTBEAT_TIMEOUT_S = 0.2
+"""Shortest heartbeat timeout: 5.6 periods of 36 ms, so one late tick or a GC pause of the
+script's host does not stop a session."""
+
+MAX_HEARTBEAT_TIMEOUT_S = 60.0
+"""Longest heartbeat timeout: beyond a minute the switch would no longer stop a runaway
+stimulation in useful time."""
+
 
 @dataclass(frozen=True, slots=True)
 class Actor:
@@ -136,6 +153,36 @@ class SessionView:
     armed_at: datetime | None
     started_at: datetime | None
     ended_at: datetime | None
+
+
+@dataclass(frozen=True, slots=True)
+class HeartbeatView:
+    """The answer to a heartbeat: the session is still armed or running."""
+
+    session_id: int
+    state: SessionState
+    heartbeat_timeout_s: float | None
+
+
+def checked_heartbeat_timeout(value: object) -> float | None:
+    """``heartbeat_timeout_s`` of a new session: None (off) or a number of seconds in
+    :data:`MIN_HEARTBEAT_TIMEOUT_S` .. :data:`MAX_HEARTBEAT_TIMEOUT_S` (ParameterError)."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ParameterError(
+            "heartbeat_timeout_s", f"must be a number of seconds or null: {value!r}"
+        )
+    timeout = float(value)
+    if not (
+        math.isfinite(timeout) and MIN_HEARTBEAT_TIMEOUT_S <= timeout <= MAX_HEARTBEAT_TIMEOUT_S
+    ):
+        raise ParameterError(
+            "heartbeat_timeout_s",
+            f"must be {MIN_HEARTBEAT_TIMEOUT_S:g} .. {MAX_HEARTBEAT_TIMEOUT_S:g} s or null "
+            f"(no heartbeat), got {value!r}",
+        )
+    return timeout
 
 
 def emergency_stop_reason(source: str) -> str:
@@ -219,7 +266,10 @@ def _plan(snapshot: Mapping[str, Any]) -> tuple[RuntimePlan, Protocol]:
                 ) from None
     limits = {int(channel): _guard_limits(row) for channel, row in snapshot["limits"].items()}
     supervisor = SupervisorConfig.for_plant(
-        parameters.plant, angle_range_rad=tuple(snapshot["angle_range_rad"])
+        parameters.plant,
+        angle_range_rad=tuple(snapshot["angle_range_rad"]),
+        # Absent from snapshots saved before the heartbeat existed: off.
+        heartbeat_timeout_s=snapshot.get("heartbeat_timeout_s"),
     )
     protocol = protocol_from_mapping(
         snapshot["protocol"], parameters.plant.Ta, angle_range_rad=supervisor.angle_range_rad
@@ -251,6 +301,7 @@ def _snapshot(
     identification: ModelIdentification,
     supervisor: SupervisorConfig,
     protocol: dict[str, Any],
+    heartbeat_timeout_s: float | None,
 ) -> dict[str, Any]:
     """Everything the session will run with (module docstring)."""
     setup = repository.get_active_setup(db, subject)
@@ -298,6 +349,7 @@ def _snapshot(
         "limits": limits,
         "calibrations": calibrations,
         "angle_range_rad": list(supervisor.angle_range_rad),
+        "heartbeat_timeout_s": heartbeat_timeout_s,
         "protocol": protocol,
     }
     plan, _ = _plan(snapshot)
@@ -396,6 +448,9 @@ class _Run:
         self.calibrations = calibrations
         self.lock = threading.Lock()  # one transition at a time: requests and the monitor
         self.ended = threading.Event()
+        self.state = SessionState.CREATED
+        """The state the last transition of a request saved (the heartbeat reads it, not the
+        database); the end is ``ended``."""
         self._events: queue.SimpleQueue[SafetyEvent] = queue.SimpleQueue()
         self.recorder = Recorder(
             runtime.ring,
@@ -552,12 +607,26 @@ class SessionService:
 
     # -- create ----------------------------------------------------------------------------
 
-    def create(self, *, subject_code: str, protocol: dict[str, Any], user: Actor) -> SessionView:
-        """A new session in state ``created`` with its protocol and parameter snapshot."""
+    def create(
+        self,
+        *,
+        subject_code: str,
+        protocol: dict[str, Any],
+        user: Actor,
+        heartbeat_timeout_s: float | None = None,
+    ) -> SessionView:
+        """A new session in state ``created`` with its protocol and parameter snapshot.
+
+        With ``heartbeat_timeout_s`` (seconds, see :func:`checked_heartbeat_timeout`) a lost
+        heartbeat latches stimulation off (module docstring); None: no heartbeat needed.
+        """
+        timeout = checked_heartbeat_timeout(heartbeat_timeout_s)
         with self._lock, self.session_factory.begin() as db:
             subject = repository.get_subject(db, subject_code)
             identification, supervisor = _checked_model(db, subject, protocol)
-            snapshot = _snapshot(db, subject, self.station, identification, supervisor, protocol)
+            snapshot = _snapshot(
+                db, subject, self.station, identification, supervisor, protocol, timeout
+            )
             open_row = db.scalar(
                 select(StimulationSession)
                 .where(
@@ -631,6 +700,38 @@ class SessionService:
             self._transition(session_id, SessionState.ARMED, user)
             self._command(run.runtime.resume(), refused="resume refused")
             return self._transition(session_id, SessionState.RUNNING, user)
+
+    # -- heartbeat -------------------------------------------------------------------------
+
+    def heartbeat(self, session_id: int) -> HeartbeatView:
+        """A remote script is alive: restart the session's heartbeat timeout.
+
+        The accepted path reads memory only (no database, no lock a tick or a transition
+        holds): the session must be this station's current run, armed or running, with
+        stimulation armed. Otherwise 404 (unknown) or 409 naming the state.
+        """
+        run = self._run
+        if run is not None and run.session_id == session_id and not run.ended.is_set():
+            state = run.state
+            if state in HEARTBEAT_STATES:
+                runtime = run.runtime
+                supervisor = runtime.supervisor
+                if supervisor.armed:
+                    runtime.heartbeat()
+                    return HeartbeatView(session_id, state, supervisor.config.heartbeat_timeout_s)
+                faults = ", ".join(fault.kind.value for fault in supervisor.faults)
+                latched = f" ({faults})" if faults else ""
+                raise StateConflictError(
+                    f"session {session_id} is {state.value} but stimulation is "
+                    f"{supervisor.state.value}{latched}: a heartbeat needs it armed, and "
+                    "re-arming is a clinician's action"
+                )
+        # Refused: the database says why (404 unknown, 409 naming its state or station).
+        row = self._open_row(session_id, *HEARTBEAT_STATES)
+        raise StateConflictError(
+            f"session {session_id} is {row.state.value} but has no runtime on station "
+            f"{self.station_id} (the server restarted, or the state is changing): retry or stop it"
+        )
 
     # -- stops -----------------------------------------------------------------------------
 
@@ -776,7 +877,11 @@ class SessionService:
         with self.session_factory.begin() as db:
             row = get_session(db, session_id)
             repository.transition_session(db, row, state, actor=_user(db, user))
-            return session_view(db, row)
+            view = session_view(db, row)
+        run = self._run
+        if run is not None and run.session_id == session_id:
+            run.state = state  # saved: the heartbeat may now rely on it
+        return view
 
     def _end(self, session_id: int, state: SessionState, reason: str, user: Actor) -> None:
         run = self._run

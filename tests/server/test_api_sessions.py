@@ -8,6 +8,7 @@ deterministic and as fast as the pipeline. On SQLite and PostgreSQL.
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 import uuid
@@ -368,6 +369,116 @@ def test_a_device_error_latches_stimulation_off_within_the_tick(api: StationApi)
     actions = [(e["action"], e["actor"]) for e in api.audit(session_id)]
     assert ("safety.fault", "system") in actions
     assert ("safety.stimulator_stopped", "system") in actions
+
+
+HEARTBEAT_S = 0.5
+"""The remote script's heartbeat timeout: 13.9 periods of 36 ms (not a whole number of ticks,
+so the fault tick does not hinge on rounding)."""
+
+
+class NoDatabase:
+    """A session factory that fails: the heartbeat's accepted path must not need one."""
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        raise AssertionError("the heartbeat touched the database")
+
+    begin = __call__
+
+
+def test_a_lost_heartbeat_latches_stimulation_off_within_a_tick(api: StationApi) -> None:
+    code = api.subject()
+    body = {"subject_code": code, "protocol": PROTOCOL, "heartbeat_timeout_s": HEARTBEAT_S}
+    session_id = api.ok(api.post("/sessions", Role.RESEARCHER, body), 201)["id"]
+    snapshot = api.ok(api.get(f"/sessions/{session_id}"))["parameter_snapshot"]
+    assert snapshot["heartbeat_timeout_s"] == HEARTBEAT_S
+    assert snapshot["supervisor"]["heartbeat_timeout_s"] == HEARTBEAT_S
+    response = api.post(f"/sessions/{session_id}/heartbeat", Role.RESEARCHER)
+    assert response.status_code == 409
+    assert "created" in response.json()["detail"]
+    api.ok(api.post(f"/sessions/{session_id}/arm", Role.CLINICIAN))
+    api.ok(api.post(f"/sessions/{session_id}/start", Role.RESEARCHER))
+    runtime = api.station.view.runtime  # type: ignore[union-attr]
+    assert runtime.supervisor.config.heartbeat_timeout_s == HEARTBEAT_S
+    period_s = runtime.options.period_s
+    spy = api.wiring.stimulator
+    assert spy is not None
+
+    # The script beats every 10 ticks (0.36 s < 0.5 s): stimulation goes on, for 80 ticks.
+    service = api.app.state.sessions
+    for beat in range(8):
+        assert api.station.run_virtual(max_ticks=10) == 10
+        role = Role.RESEARCHER if beat % 2 else Role.CLINICIAN  # both may run protocols
+        factory, service.session_factory = service.session_factory, NoDatabase()
+        try:
+            answer = api.ok(api.post(f"/sessions/{session_id}/heartbeat", role))
+        finally:
+            service.session_factory = factory
+        assert answer == {
+            "session_id": session_id, "state": "running", "heartbeat_timeout_s": HEARTBEAT_S
+        }  # fmt: skip
+    assert runtime.supervisor.armed
+    last_beat = runtime.ticks  # the beat came at the wake-up of tick last_beat - 1
+    assert last_beat == 2 + 80
+
+    # The script goes silent: the first tick that wakes more than 0.5 s after the last beat
+    # latches in its begin_tick, before it computes, so its pulses are already zero.
+    updates = spy.calls.count("update")
+    assert api.station.run_virtual(max_ticks=30) == 30
+    silent_ticks = math.floor(HEARTBEAT_S / period_s)  # 13 ticks still within the timeout
+    fault_tick = last_beat + silent_ticks
+    assert spy.calls.count("update") - updates == silent_ticks  # nothing sent from the fault on
+    latency_s = (fault_tick + 1 - last_beat) * period_s  # from the last beat to the fault tick
+    assert HEARTBEAT_S < latency_s <= HEARTBEAT_S + period_s
+
+    session = api.wait_for_end(session_id)
+    assert session["state"] == "aborted"
+    assert "heartbeat_lost" in session["end_reason"]
+    stored = api.recording(session_id)
+    fault = stored[:, FIELDS.index("fault") - 1]
+    assert not fault[:fault_tick].any()
+    assert fault[fault_tick] > 0.0
+    currents = stored[:, [FIELDS.index(f"stim_current_mA{m}") - 1 for m in (1, 2)]]
+    assert currents[last_beat:fault_tick].max() > 0.0  # it stimulated until the fault …
+    assert not _fault_ticks(stored, fault_tick - 1).any()  # … and not from the fault tick on
+    events = api.ok(api.get(f"/sessions/{session_id}/events"))
+    lost = [e for e in events if e["kind"] == "fault" and e["data"]["fault"] == "heartbeat_lost"]
+    assert [e["data"]["tick"] for e in lost] == [fault_tick]
+    audited = [
+        e
+        for e in api.audit(session_id)
+        if e["action"] == "safety.fault" and e["after"]["fault"] == "heartbeat_lost"
+    ]
+    assert [(e["actor"], e["after"]["tick"]) for e in audited] == [("system", fault_tick)]
+
+    # Nothing revives it: a late heartbeat is refused, and this session cannot be re-armed;
+    # stimulating again takes a new session armed by a clinician.
+    updates = spy.calls.count("update")
+    for path, role in (("heartbeat", Role.RESEARCHER), ("arm", Role.CLINICIAN)):
+        response = api.post(f"/sessions/{session_id}/{path}", role)
+        assert response.status_code == 409
+        assert "aborted" in response.json()["detail"]
+    assert api.station.run_virtual(max_ticks=10) == 0
+    assert spy.calls.count("update") == updates
+
+
+def test_a_heartbeat_needs_an_armed_or_running_session(api: StationApi) -> None:
+    assert api.post("/sessions/999999/heartbeat", Role.RESEARCHER).status_code == 404
+    session_id = api.armed_and_started(api.subject(), CONTROL_ONLY)
+    snapshot = api.ok(api.get(f"/sessions/{session_id}"))["parameter_snapshot"]
+    assert snapshot["heartbeat_timeout_s"] is None
+    # Without a timeout nothing needs a heartbeat (100 silent ticks), but one is accepted.
+    api.station.run_virtual(max_ticks=100)
+    beat = api.ok(api.post(f"/sessions/{session_id}/heartbeat", Role.RESEARCHER))
+    assert (beat["state"], beat["heartbeat_timeout_s"]) == ("running", None)
+    assert api.post(f"/sessions/{session_id}/heartbeat", Role.VIEWER).status_code == 403
+    api.ok(api.post(f"/sessions/{session_id}/pause", Role.RESEARCHER))
+    response = api.post(f"/sessions/{session_id}/heartbeat", Role.RESEARCHER)
+    assert response.status_code == 409
+    assert "paused" in response.json()["detail"]
+    api.ok(api.post(f"/sessions/{session_id}/stop", Role.RESEARCHER))
+    response = api.post(f"/sessions/{session_id}/heartbeat", Role.RESEARCHER)
+    assert response.status_code == 409
+    assert "finished" in response.json()["detail"]
 
 
 def test_pause_disarms_and_resume_rearms_from_zero(api: StationApi) -> None:

@@ -1,6 +1,7 @@
 """``/sessions``: create and run stimulation sessions (``server.services.sessions``).
 
-Roles: creating, starting, pausing, stopping and annotating need ``run_protocol``; arming
+Roles: creating, starting, pausing, stopping, annotating and the heartbeat need
+``run_protocol`` (so does the creator of a session: the role is read at each request); arming
 and resuming (which re-arms) need ``arm_stimulation`` (clinicians only, DESIGN.md §6.1); the
 emergency stop is open to every authenticated user; reading needs ``view_data``. A request in
 the wrong state is a 409 that names the state.
@@ -20,6 +21,7 @@ from server.api.schemas import (
     MAX_INT32,
     AnnotationCreate,
     EventRead,
+    HeartbeatRead,
     LiveStatisticsRead,
     SessionCreate,
     SessionRead,
@@ -29,7 +31,7 @@ from server.db.models import Event, SessionState, User
 from server.export import ExportFormat
 from server.security import Permission
 from server.services import sessions
-from server.services.sessions import Actor, SessionService, SessionView
+from server.services.sessions import Actor, HeartbeatView, SessionService, SessionView
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -56,7 +58,10 @@ Sessions = Annotated[SessionService, Depends(get_session_service)]
 def create_session(body: SessionCreate, user: ProtocolRunner, service: Sessions) -> SessionView:
     """Create a session with its protocol and parameter snapshot (one open per station)."""
     return service.create(
-        subject_code=body.subject_code, protocol=body.protocol, user=Actor.of(user)
+        subject_code=body.subject_code,
+        protocol=body.protocol,
+        user=Actor.of(user),
+        heartbeat_timeout_s=body.heartbeat_timeout_s,
     )
 
 
@@ -105,6 +110,13 @@ def resume_session(session_id: SessionId, user: Armer, service: Sessions) -> Ses
 def stop_session(session_id: SessionId, user: ProtocolRunner, service: Sessions) -> SessionView:
     """End the session normally; the recording is flushed before the answer."""
     return service.stop(session_id, Actor.of(user))
+
+
+@router.post("/{session_id}/heartbeat", response_model=HeartbeatRead)
+def heartbeat(session_id: SessionId, _runner: ProtocolRunner, service: Sessions) -> HeartbeatView:
+    """A remote script is alive: restarts the session's ``heartbeat_timeout_s`` (memory only;
+    409 naming the state unless the session is armed or running with stimulation armed)."""
+    return service.heartbeat(session_id)
 
 
 @router.post("/{session_id}/emergency-stop", response_model=SessionRead)
