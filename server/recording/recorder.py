@@ -660,7 +660,7 @@ def _session_event(event: SourceEvent) -> SessionEvent:
         value = getattr(event, name, None)
         if value is not None:
             data.setdefault(name, value)
-    data = _json_ready(data)
+    data = json_ready(data)
     t_s = float(event.t_s)
     return SessionEvent(
         t_s=t_s if math.isfinite(t_s) else 0.0,
@@ -670,13 +670,13 @@ def _session_event(event: SourceEvent) -> SessionEvent:
     )
 
 
-def _json_ready(value: Any) -> Any:
+def json_ready(value: Any) -> Any:
     """``value`` as JSON the database accepts: an odd value becomes its text, a non-finite
     float None (PostgreSQL's JSON has no NaN), rather than an event that cannot be saved."""
     if isinstance(value, Mapping):
-        return {str(key): _json_ready(item) for key, item in value.items()}
+        return {str(key): json_ready(item) for key, item in value.items()}
     if isinstance(value, list | tuple):
-        return [_json_ready(item) for item in value]
+        return [json_ready(item) for item in value]
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if value is None or isinstance(value, str | int):

@@ -71,7 +71,7 @@ from server.db.models import (
 )
 from server.export import ExportFormat, export_session
 from server.recording import Recorder, RecorderConfig
-from server.recording.recorder import _json_ready as json_ready
+from server.recording.recorder import json_ready
 from server.runtime.runtime import ControlRuntime
 from server.safety.events import EventKind, SafetyEvent
 from server.safety.guard import ChannelLimits
