@@ -60,11 +60,10 @@ from pathlib import Path
 from typing import Any
 
 from devices.errors import ArgumentRangeError
+from devices.stream_decoding import DiscardedBytes
 
 #: Serial bits per byte with 8N1 framing (start + 8 data + stop).
 BITS_PER_BYTE_8N1 = 10
-#: Discarded bytes are reported in records of at most this size.
-MAX_DISCARD_RECORD_BYTES = 4096
 TRIGGER_STIMULUS_BIT = 0x01
 
 
@@ -376,8 +375,7 @@ class FrameDecoder:
     def __init__(self, spec: FrameSpec) -> None:
         self.spec = spec
         self._buffer = bytearray()
-        self._discarded = bytearray()
-        self._reason = ""
+        self._discards: DiscardedBytes[FrameDecodeError] = DiscardedBytes(FrameDecodeError)
         self._last_counter: int | None = None
         self._sample_offsets = [
             len(spec.sync) + spec.counter_bytes + i * spec.sample_block_bytes
@@ -401,7 +399,7 @@ class FrameDecoder:
                 if start < 0:
                     break
                 continue
-            self._emit_discarded(out)
+            self._discards.flush(out)
             if len(self._buffer) < size:
                 break
             frame = bytes(self._buffer[:size])
@@ -417,7 +415,7 @@ class FrameDecoder:
         """End of stream: report whatever is still buffered as discarded."""
         out: list[Frame | FrameDecodeError] = []
         self._discard(len(self._buffer), "incomplete frame at end of stream", out)
-        self._emit_discarded(out)
+        self._discards.flush(out)
         return [record for record in out if isinstance(record, FrameDecodeError)]
 
     def _check(self, frame: bytes) -> str:
@@ -458,19 +456,7 @@ class FrameDecoder:
     def _discard(self, count: int, reason: str, out: list[Frame | FrameDecodeError]) -> None:
         data = bytes(self._buffer[:count])
         del self._buffer[:count]
-        while data:
-            if not self._discarded:
-                self._reason = reason
-            room = MAX_DISCARD_RECORD_BYTES - len(self._discarded)
-            self._discarded += data[:room]
-            data = data[room:]
-            if len(self._discarded) >= MAX_DISCARD_RECORD_BYTES:
-                self._emit_discarded(out)
-
-    def _emit_discarded(self, out: list[Frame | FrameDecodeError]) -> None:
-        if self._discarded:
-            out.append(FrameDecodeError(self._reason, bytes(self._discarded)))
-            self._discarded.clear()
+        self._discards.add(data, reason, out)
 
 
 # --- Specs from TOML files --------------------------------------------------------------------

@@ -43,6 +43,8 @@ import struct
 from dataclasses import dataclass
 from enum import Enum
 
+from devices.stream_decoding import DiscardedBytes
+
 # --- Firmware constants (Razor-FW Razor_AHRS.ino) -------------------------------------------
 BAUD_RATE = 57600
 OUTPUT_INTERVAL_S = 0.020
@@ -59,7 +61,6 @@ SENSOR_ABS_MAX = 65536.0
 #: Longest text line we wait for; the longest firmware line (#YPRAG) is about 100 bytes.
 MAX_LINE_BYTES = 160
 #: Unsynchronised binary bytes are reported in records of at most this size.
-MAX_DISCARD_RECORD_BYTES = 4096
 
 SYNCH_PREFIX = b"#SYNCH"
 _SYNCH_REPLY_BYTES = len(SYNCH_PREFIX) + 2 + 2
@@ -263,7 +264,7 @@ class RazorParser:
         self._output = output
         self._buffer = bytearray()
         self._synced = output.frame_bytes == 0
-        self._discarded = bytearray()
+        self._discards: DiscardedBytes[ParseError] = DiscardedBytes(ParseError)
 
     @property
     def output(self) -> RazorOutput:
@@ -302,12 +303,12 @@ class RazorParser:
         out: list[Sample | ParseError] = []
         self._discard(bytes(self._buffer), out)
         self._buffer.clear()
-        self._emit_discarded(out)
+        self._discards.flush(out)
         return [record for record in out if isinstance(record, ParseError)]
 
     def _synch_reply(self, out: list[Sample | ParseError]) -> None:
         """Consume the complete synch reply at the buffer start."""
-        self._emit_discarded(out)
+        self._discards.flush(out)
         reply = bytes(self._buffer[:_SYNCH_REPLY_BYTES])
         del self._buffer[:_SYNCH_REPLY_BYTES]
         if reply.endswith(_LINE_END):
@@ -326,21 +327,7 @@ class RazorParser:
         return position >= 0
 
     def _discard(self, data: bytes, out: list[Sample | ParseError]) -> None:
-        while data:
-            room = MAX_DISCARD_RECORD_BYTES - len(self._discarded)
-            self._discarded += data[:room]
-            data = data[room:]
-            if len(self._discarded) >= MAX_DISCARD_RECORD_BYTES:
-                self._emit_discarded(out)
-
-    def _emit_discarded(self, out: list[Sample | ParseError]) -> None:
-        if self._discarded:
-            out.append(
-                ParseError(
-                    "binary stream outside synch (no synch reply yet)", bytes(self._discarded)
-                )
-            )
-            self._discarded.clear()
+        self._discards.add(data, "binary stream outside synch (no synch reply yet)", out)
 
     def _binary_frame(self, out: list[Sample | ParseError]) -> bool:
         size = self._output.frame_bytes

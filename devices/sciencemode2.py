@@ -29,6 +29,7 @@ from enum import IntEnum
 from devices.codec_arguments import channel_mask, check_int, check_pulse, time_code
 from devices.errors import ArgumentRangeError, FrameError
 from devices.framing import crc8_07
+from devices.stream_decoding import DiscardedBytes
 
 # --- Framing constants (SM2-PDF §2.2, Table 5) ----------------------------------------------
 START_BYTE = 0xF0
@@ -536,7 +537,6 @@ def parse_single_pulse(data: bytes) -> SinglePulse:
 
 _WAIT = "wait"
 #: Discarded bytes are reported in records of at most this size (bounded memory on a flood).
-MAX_DISCARD_RECORD_BYTES = 4096
 
 
 class PacketDecoder:
@@ -554,8 +554,7 @@ class PacketDecoder:
 
     def __init__(self) -> None:
         self._buffer = bytearray()
-        self._discarded = bytearray()
-        self._reason = ""
+        self._discards: DiscardedBytes[DecodeError] = DiscardedBytes(DecodeError)
 
     def feed(self, data: bytes) -> list[Packet | DecodeError]:
         """Add received bytes; return every packet and error record completed by them."""
@@ -567,7 +566,7 @@ class PacketDecoder:
                 end = len(self._buffer) if start < 0 else start
                 self._discard(end, "bytes outside a packet (no start byte 0xF0)", out)
                 continue
-            self._emit_discarded(out)
+            self._discards.flush(out)
             verdict = self._examine()
             if verdict == _WAIT:
                 break
@@ -583,25 +582,13 @@ class PacketDecoder:
         """End of stream: report whatever is still buffered as discarded."""
         out: list[Packet | DecodeError] = []
         self._discard(len(self._buffer), "incomplete packet at end of stream", out)
-        self._emit_discarded(out)
+        self._discards.flush(out)
         return [record for record in out if isinstance(record, DecodeError)]
 
     def _discard(self, count: int, reason: str, out: list[Packet | DecodeError]) -> None:
         data = bytes(self._buffer[:count])
         del self._buffer[:count]
-        while data:
-            if not self._discarded:
-                self._reason = reason
-            room = MAX_DISCARD_RECORD_BYTES - len(self._discarded)
-            self._discarded += data[:room]
-            data = data[room:]
-            if len(self._discarded) >= MAX_DISCARD_RECORD_BYTES:
-                self._emit_discarded(out)
-
-    def _emit_discarded(self, out: list[Packet | DecodeError]) -> None:
-        if self._discarded:
-            out.append(DecodeError(self._reason, bytes(self._discarded)))
-            self._discarded.clear()
+        self._discards.add(data, reason, out)
 
     def _examine(self) -> str | tuple[Packet, int]:
         """Judge the candidate packet at the buffer start (which is a start byte).

@@ -1,0 +1,43 @@
+"""What every incremental decoder of a byte stream does with bytes that form no record.
+
+The ScienceMode 2, framed-serial and Razor decoders never raise on line noise: bytes they
+skip while resynchronising are gathered and reported as one error record per run of garbage
+(DESIGN.md §6: bad input gets a clear report), at most :data:`MAX_DISCARD_RECORD_BYTES` each, so
+a stream of noise cannot grow one record without bound.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Generic, TypeVar
+
+MAX_DISCARD_RECORD_BYTES = 4096
+"""Largest run of skipped bytes reported in one error record."""
+
+R = TypeVar("R")
+
+
+class DiscardedBytes(Generic[R]):
+    """Collects skipped bytes; ``make_record(reason, data)`` builds the decoder's error record."""
+
+    def __init__(self, make_record: Callable[[str, bytes], R]) -> None:
+        self._make_record = make_record
+        self._data = bytearray()
+        self._reason = ""
+
+    def add(self, data: bytes, reason: str, out: list) -> None:
+        """Skip ``data``; a run's first reason names it. Full runs are reported into ``out``."""
+        while data:
+            if not self._data:
+                self._reason = reason
+            room = MAX_DISCARD_RECORD_BYTES - len(self._data)
+            self._data += data[:room]
+            data = data[room:]
+            if len(self._data) >= MAX_DISCARD_RECORD_BYTES:
+                self.flush(out)
+
+    def flush(self, out: list) -> None:
+        """Report the run gathered so far (a valid record or the stream's end follows it)."""
+        if self._data:
+            out.append(self._make_record(self._reason, bytes(self._data)))
+            self._data.clear()
