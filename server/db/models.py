@@ -375,6 +375,39 @@ class RecordingChunk(ImmutableRow, Base):
     )
 
 
+class EmgChunk(ImmutableRow, Base):
+    """A block of consecutive raw eEMG frames of a session (one frame per muscle per tick).
+
+    ``payload`` is zlib-compressed little-endian float32, ``tick_count`` × ``channel_count`` ×
+    ``samples_per_frame``, row-major; sample 0 of a frame is its stimulus, NaN is a missing
+    frame. Committed like :class:`RecordingChunk`: ``sequence`` and ``first_tick`` continue the
+    previous chunk exactly (migration 0002).
+    """
+
+    __tablename__ = "emg_chunks"
+
+    id: Mapped[int] = mapped_column(BigIntegerKey, primary_key=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("sessions.id"))
+    sequence: Mapped[int]
+    first_tick: Mapped[int] = mapped_column(BigInteger)
+    tick_count: Mapped[int]
+    channel_count: Mapped[int]
+    samples_per_frame: Mapped[int]
+    sample_rate_hz: Mapped[float]
+    payload: Mapped[bytes] = mapped_column(LargeBinary)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    __table_args__ = (
+        UniqueConstraint("session_id", "sequence"),
+        CheckConstraint("sequence >= 0", name="sequence_not_negative"),
+        CheckConstraint("first_tick >= 0", name="first_tick_not_negative"),
+        CheckConstraint("tick_count > 0", name="tick_count_positive"),
+        CheckConstraint("channel_count > 0", name="channel_count_positive"),
+        CheckConstraint("samples_per_frame > 0", name="samples_per_frame_positive"),
+        CheckConstraint("sample_rate_hz > 0", name="sample_rate_hz_positive"),
+    )
+
+
 class Event(ImmutableRow, Base):
     """Something that happened during a session at session time ``t_s`` (fault, mark, stop)."""
 

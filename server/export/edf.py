@@ -1,7 +1,8 @@
 """EDF+ (16-bit) and BDF+ (24-bit) export of a session's per-tick eEMG and control signals.
 
-The tick records hold no raw eEMG samples (the 144-sample frames stay in the EMG pipeline), so
-the exported signals are per-tick ones at the tick rate 1/Ta ≈ 27.8 Hz: λ̂ and the eEMG
+The tick records hold no raw eEMG samples (the 144-sample frames are recorded apart, in
+``emg_chunks``, and exported at 4 kHz by :mod:`server.export.emg_edf`), so the signals here
+are per-tick ones at the tick rate 1/Ta ≈ 27.8 Hz: λ̂ and the eEMG
 features of both muscles, the λ references, the stimulation charge and the joint angle
 (:data:`DEFAULT_SIGNALS`; any recorded field can be chosen). Files are EDF+C / BDF+C
 (continuous) with an annotation signal holding the session's events and phase changes.

@@ -1,5 +1,6 @@
 """Recording (DESIGN.md §3, §7): the recorder thread from the ring buffer to the database."""
 
+from server.recording.emg import EmgRecorder
 from server.recording.recorder import (
     RECORDING_DROPPED,
     RECORDING_EVENT_KINDS,
@@ -16,6 +17,7 @@ __all__ = [
     "RECORDING_EVENT_KINDS",
     "RECORDING_FAULT",
     "RECORDING_OUTAGE",
+    "EmgRecorder",
     "Recorder",
     "RecorderConfig",
     "RecorderStats",

@@ -45,6 +45,7 @@ from server.db.errors import NotFoundError
 from server.db.models import Event, StimulationSession
 from server.db.recording import append_recording_chunk, last_recording_chunk
 from server.db.repository import add_event
+from server.runtime.emg_ring import EmgRing
 from server.runtime.ring_buffer import RingBuffer
 
 logger = logging.getLogger(__name__)
@@ -190,7 +191,7 @@ class Recorder:
 
     def __init__(
         self,
-        ring: RingBuffer,
+        ring: RingBuffer | EmgRing,
         session_id: int,
         session_factory: SessionFactory,
         *,
@@ -243,10 +244,7 @@ class Recorder:
         with self._factory() as db:
             if db.get(StimulationSession, self.session_id) is None:
                 raise NotFoundError(f"no session {self.session_id}")
-            last = last_recording_chunk(db, self.session_id)
-        if last is not None:
-            self._next_sequence = last.sequence + 1
-        saved_end = 0 if last is None else last.first_tick + last.tick_count
+            self._next_sequence, saved_end = self._resume(db)
         first = saved_end if self._start_tick is None else self._start_tick
         self._next_read = self._committed_next = first
         self._writer_alive = True
@@ -519,14 +517,27 @@ class Recorder:
                     data=event.data,
                 )
             if work.rows is not None:
-                append_recording_chunk(
-                    db,
-                    session_id=self.session_id,
-                    sequence=self._next_sequence,
-                    first_tick=work.first,
-                    column_names=self._columns,
-                    values=work.rows,
-                )
+                self._append_chunk(db, self._next_sequence, work.first, work.rows)
+
+    # --- what is saved (a sibling recorder, e.g. the raw eEMG one, overrides these) -------
+
+    def _resume(self, db: Session) -> tuple[int, int]:
+        """(the next chunk's sequence, the ring sequence number the saved chunks end at)."""
+        last = last_recording_chunk(db, self.session_id)
+        if last is None:
+            return 0, 0
+        return last.sequence + 1, last.first_tick + last.tick_count
+
+    def _append_chunk(self, db: Session, sequence: int, first: int, rows: np.ndarray) -> None:
+        """Add the chunk of ring rows ``first`` .. (NaN rows: lost ticks) to ``db``."""
+        append_recording_chunk(
+            db,
+            session_id=self.session_id,
+            sequence=sequence,
+            first_tick=first,
+            column_names=self._columns,
+            values=rows,
+        )
 
     def _committed(self, work: _Work) -> None:
         """Remove what ``work`` saved from the pending buffers."""

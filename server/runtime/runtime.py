@@ -13,7 +13,9 @@ its absolute deadline (``t_next += period``, never ``sleep(period)``):
 7. timing: an overrun (the tick ended after the next deadline) is counted and the schedule
    skips to the next free slot, keeping its phase; K in a row is a fault;
 8. the record (:data:`RUNTIME_RECORD_FIELDS`) goes into the preallocated
-   :class:`~server.runtime.ring_buffer.RingBuffer`; statistics are updated.
+   :class:`~server.runtime.ring_buffer.RingBuffer`; statistics are updated. The raw eEMG
+   frames of step 3 (if the amplifier delivers any) were copied into the preallocated
+   :class:`~server.runtime.emg_ring.EmgRing` right after the measurement.
 
 Executors: :meth:`ControlRuntime.start` runs the ticks on a dedicated thread with the wall
 clock, with the mitigations of notes/viser-realtime.md §2.4 for a thread in a busy process:
@@ -56,6 +58,7 @@ from server.runtime.commands import (
     SetLimits,
     SetSetpoints,
 )
+from server.runtime.emg_ring import DEFAULT_EMG_RING_CAPACITY, EmgRing
 from server.runtime.ring_buffer import RingBuffer
 from server.runtime.tick import TICK_FIELDS, StationTick
 from server.runtime.timing import TimingStatistics
@@ -105,6 +108,7 @@ class RuntimeOptions:
     Attributes:
         period_s: Ta; the paper's 36 ms.
         ring_capacity: rows of the ring buffer.
+        emg_ring_capacity: rows (ticks) of the raw eEMG ring.
         fifo_priority: SCHED_FIFO priority of the control thread; None = do not ask.
         switch_interval_s: ``sys.setswitchinterval`` while running; None = leave it.
         freeze_gc: ``gc.collect(); gc.freeze()`` at :meth:`ControlRuntime.start`.
@@ -112,6 +116,7 @@ class RuntimeOptions:
 
     period_s: float = SAMPLE_PERIOD_S
     ring_capacity: int = DEFAULT_RING_CAPACITY
+    emg_ring_capacity: int = DEFAULT_EMG_RING_CAPACITY
     fifo_priority: int | None = FIFO_PRIORITY
     switch_interval_s: float | None = SWITCH_INTERVAL_S
     freeze_gc: bool = True
@@ -134,6 +139,9 @@ class ControlRuntime:
         self.options = options or RuntimeOptions()
         self.period_ns = round(self.options.period_s * 1e9)
         self.ring = RingBuffer(RUNTIME_RECORD_FIELDS, self.options.ring_capacity)
+        self.emg_ring = EmgRing(self.options.emg_ring_capacity)
+        """The raw eEMG frames of every tick once the amplifier delivered one (row i = tick
+        ``emg_ring.first_tick + i``); stays empty for a feature-level amplifier."""
         self.statistics = TimingStatistics(self.options.period_s)
         self.sched_fifo: bool | None = None
         """Whether SCHED_FIFO was granted to the control thread (None: not started)."""
@@ -394,6 +402,7 @@ class ControlRuntime:
             measured = False
             supervisor.sensor_error(error)
             measurement = self._invalid_measurement()
+        self.emg_ring.append_frames(self._ticks, measurement.emg_frames)  # one copy, no alloc
         result = tick.pipeline.step(measurement, setpoints)
         supervisor.check_record(result.record, measured=measured)
         permit = supervisor.send_permit()

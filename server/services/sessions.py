@@ -23,7 +23,8 @@ armed: a dead-man's switch for remote scripts (DESIGN.md §6.3). The heartbeat o
 memory (the run's state and its runtime), never the database, unless it is refused.
 
 Events: arming builds the session's runtime on the :class:`~server.station_service.Station`
-and a :class:`~server.recording.Recorder` on its ring. The recorder's event source drains the
+and a :class:`~server.recording.Recorder` on its ring (and an
+:class:`~server.recording.EmgRecorder` on its raw eEMG ring). The recorder's event source drains the
 supervisor's event log into the session's event table and hands each event to the session's
 monitor thread, which writes the arming, limit, fault and stop events to the audit log (with
 the user the event names, else the station) and ends the session on a fault or at the end of
@@ -70,7 +71,7 @@ from server.db.models import (
     User,
 )
 from server.export import ExportFormat, export_session
-from server.recording import Recorder, RecorderConfig
+from server.recording import EmgRecorder, Recorder, RecorderConfig
 from server.recording.recorder import json_ready
 from server.runtime.runtime import ControlRuntime
 from server.safety.events import EventKind, SafetyEvent
@@ -459,12 +460,19 @@ class _Run:
             event_source=self._drain,
             config=service.recorder_config,
         )
+        self.emg_recorder = EmgRecorder(
+            runtime.emg_ring,
+            session_id,
+            service.session_factory,
+            config=service.recorder_config,
+        )
         self.monitor = threading.Thread(
             target=self._monitor, name=f"session-{session_id}-monitor", daemon=True
         )
 
     def start(self) -> None:
         self.recorder.start()
+        self.emg_recorder.start()
         self.monitor.start()
 
     def _drain(self) -> list[SafetyEvent]:
@@ -500,11 +508,12 @@ class _Run:
                 return False
             try:
                 self.service.station.end(reason)
-                stats = self.recorder.stop()
-                if stats.fault is not None:
-                    logger.error(
-                        "session %d: recording incomplete: %s", self.session_id, stats.fault
-                    )
+                for recorder in (self.recorder, self.emg_recorder):
+                    stats = recorder.stop()
+                    if stats.fault is not None:
+                        logger.error(
+                            "session %d: recording incomplete: %s", self.session_id, stats.fault
+                        )
                 with self.service.session_factory.begin() as db:
                     row = db.get_one(StimulationSession, self.session_id)
                     self._save_results(db, row)

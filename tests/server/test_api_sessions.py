@@ -33,7 +33,7 @@ from devices.simulated import load_subject_config
 from server.api import create_app
 from server.db import repository
 from server.db.errors import NotFoundError
-from server.db.recording import read_recording
+from server.db.recording import read_emg, read_recording
 from server.runtime.tick import StationDevices
 from server.security import Role
 from server.services import users as user_service
@@ -550,7 +550,13 @@ def test_exports_download_every_format(api: StationApi) -> None:
     session_id = api.armed_and_started(api.subject(), CONTROL_ONLY)
     api.station.run_virtual(max_ticks=20)
     api.ok(api.post(f"/sessions/{session_id}/stop", Role.RESEARCHER))
-    for fmt, magic in (("csv", b"PK"), ("h5", b"\x89HDF"), ("edf", b"0 "), ("bdf", b"\xffBIOSEMI")):
+    formats = [("csv", b"PK"), ("h5", b"\x89HDF"), ("edf", b"0 "), ("bdf", b"\xffBIOSEMI")]
+    formats += [("emg.edf", b"0 "), ("emg.bdf", b"\xffBIOSEMI")]  # the raw eEMG at 4 kHz
+    with api.app.state.session_factory() as db:
+        emg = read_emg(db, session_id)  # the session wiring recorded every tick's raw frames
+    assert (emg.first_tick, emg.ticks) == (0, len(api.recording(session_id)))
+    assert np.isfinite(emg.frames).all()
+    for fmt, magic in formats:
         response = api.get(f"/sessions/{session_id}/export", params={"format": fmt})
         assert response.status_code == 200, response.text
         assert response.content.startswith(magic), fmt

@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from control_core.pipeline import PHASE_CODES
 from devices.simulated import load_subject_config
 from server.db.models import SessionState, StimulationSession, User
-from server.db.recording import append_recording_chunk
+from server.db.recording import append_emg_chunk, append_recording_chunk
 from server.db.repository import add_event, transition_session
 from server.export import (
     ExportEvent,
@@ -243,6 +243,17 @@ def test_a_saved_session_exports_in_every_format(
                 values=table[first : first + 27],
             )
         add_event(db, session_id=session_id, t_s=1.0, kind="armed", data={"tick": 27})
+        frames = np.sin(np.arange(len(table) * 2 * 144, dtype=np.float32) / 7.0) * 1e-3
+        frames = frames.reshape(len(table), 2, 144)
+        for sequence, first in enumerate(range(0, len(table), 27)):
+            append_emg_chunk(
+                db,
+                session_id=session_id,
+                sequence=sequence,
+                first_tick=first,
+                frames=frames[first : first + 27],
+                sample_rate_hz=4000.0,
+            )
     with session_factory() as db:
         written = {
             fmt: export_session(db, session_id, tmp_path / f"s.{fmt}", fmt) for fmt in ExportFormat
@@ -261,4 +272,12 @@ def test_a_saved_session_exports_in_every_format(
     for fmt, sample_bytes in ((ExportFormat.EDF, 2), (ExportFormat.BDF, 3)):
         parsed = parse_edf((tmp_path / f"s.{fmt}").read_bytes(), sample_bytes)
         assert _text(parsed["header"]["patient"]).startswith(subject_code)
+        assert any(b"armed" in tal for tal in parsed["tals"])
+    for fmt, sample_bytes in ((ExportFormat.EMG_EDF, 2), (ExportFormat.EMG_BDF, 3)):
+        (path,) = written[fmt]
+        assert path.name == f"s.{fmt.value}"
+        parsed = parse_edf(path.read_bytes(), sample_bytes)
+        labels = [_text(signal["label"]) for signal in parsed["signals"]]
+        assert labels[:2] == ["eEMG muscle 1", "eEMG muscle 2"]
+        assert [int(signal["samples"]) for signal in parsed["signals"][:2]] == [28 * 144] * 2
         assert any(b"armed" in tal for tal in parsed["tals"])

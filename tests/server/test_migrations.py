@@ -11,7 +11,7 @@ from alembic.autogenerate import compare_metadata
 from alembic.config import Config
 from alembic.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import inspect
+from sqlalchemy import inspect, text
 from sqlalchemy.engine import URL
 
 from server.db import alembic_config, make_engine, migrate
@@ -31,10 +31,12 @@ APP_TABLES = {
     "reference_profiles",
     "sessions",
     "recording_chunks",
+    "emg_chunks",
     "events",
     "audit_log",
 }
 POSTGRES_IDENTIFIER_LIMIT = 63
+HEAD = "0002"
 
 
 def _tables(url: URL) -> set[str]:
@@ -58,15 +60,16 @@ def test_models_cover_exactly_the_app_tables() -> None:
     assert set(Base.metadata.tables) == APP_TABLES
 
 
-def test_single_head_is_the_initial_revision() -> None:
+def test_single_head_is_the_emg_revision() -> None:
     script = ScriptDirectory.from_config(alembic_config("sqlite:///unused.sqlite3"))
-    assert script.get_heads() == ["0001"]
+    assert script.get_heads() == [HEAD]
+    assert script.get_revision(HEAD).down_revision == "0001"
 
 
 def test_upgrade_downgrade_upgrade(database_url: URL) -> None:
     migrate(database_url)
     assert _tables(database_url) == APP_TABLES | {"alembic_version"}
-    assert _revision(database_url) == "0001"
+    assert _revision(database_url) == HEAD
 
     command.downgrade(alembic_config(database_url), "base")
     assert _tables(database_url) == {"alembic_version"}
@@ -74,7 +77,43 @@ def test_upgrade_downgrade_upgrade(database_url: URL) -> None:
 
     migrate(database_url)
     assert _tables(database_url) == APP_TABLES | {"alembic_version"}
+    assert _revision(database_url) == HEAD
+
+
+def test_emg_revision_down_and_up(database_url: URL) -> None:
+    """0002 alone: down to 0001 drops only ``emg_chunks`` (and its trigger), up adds it back,
+    and its saved rows are immutable for raw SQL too."""
+    migrate(database_url)
+    command.downgrade(alembic_config(database_url), "0001")
+    assert _tables(database_url) == APP_TABLES - {"emg_chunks"} | {"alembic_version"}
     assert _revision(database_url) == "0001"
+    command.upgrade(alembic_config(database_url), "0002")
+    assert _tables(database_url) == APP_TABLES | {"alembic_version"}
+    assert _revision(database_url) == HEAD
+    engine = make_engine(database_url)
+    try:
+        columns = {column["name"] for column in inspect(engine).get_columns("emg_chunks")}
+        assert columns == {
+            "id",
+            "session_id",
+            "sequence",
+            "first_tick",
+            "tick_count",
+            "channel_count",
+            "samples_per_frame",
+            "sample_rate_hz",
+            "payload",
+            "created_at",
+        }
+        trigger = (
+            "SELECT count(*) FROM pg_trigger WHERE tgname = 'trg_emg_chunks_immutable'"
+            if engine.dialect.name == "postgresql"
+            else "SELECT count(*) FROM sqlite_master WHERE name = 'trg_emg_chunks_no_update'"
+        )
+        with engine.connect() as connection:
+            assert connection.execute(text(trigger)).scalar() == 1
+    finally:
+        engine.dispose()
 
 
 def test_migrated_schema_matches_the_models(database_url: URL) -> None:
@@ -91,7 +130,7 @@ def test_migrated_schema_matches_the_models(database_url: URL) -> None:
 def test_migrate_is_idempotent(sqlite_url: URL) -> None:
     migrate(sqlite_url)
     migrate(sqlite_url)
-    assert _revision(sqlite_url) == "0001"
+    assert _revision(sqlite_url) == HEAD
 
 
 def test_every_constraint_and_index_is_named_within_postgres_limits() -> None:

@@ -43,6 +43,8 @@ _MEDIA_TYPES = {
     ExportFormat.HDF5: "application/x-hdf5",
     ExportFormat.EDF: "application/octet-stream",
     ExportFormat.BDF: "application/octet-stream",
+    ExportFormat.EMG_EDF: "application/octet-stream",  # the raw eEMG at 4 kHz
+    ExportFormat.EMG_BDF: "application/octet-stream",
 }
 
 
