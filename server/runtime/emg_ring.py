@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from control_core.signals import EMG_FRAME_SAMPLES, EMG_SAMPLE_RATE_HZ
-from server.runtime.ring_buffer import Batch
+from server.runtime.ring_buffer import Batch, SeqlockRing
 
 EMG_CHANNELS = 2
 """Muscle 1 (anterior) and muscle 2 (posterior deltoid)."""
@@ -27,7 +27,7 @@ DEFAULT_EMG_RING_CAPACITY = 2048
 """Ticks the raw ring holds: ≈ 74 s at 36 ms (4.7 MB), far beyond the recorder's ≥ 1 Hz reads."""
 
 
-class EmgRing:
+class EmgRing(SeqlockRing):
     """``capacity`` rows of ``channels × samples`` float32 eEMG samples, one row per tick."""
 
     def __init__(
@@ -38,9 +38,7 @@ class EmgRing:
         samples: int = EMG_FRAME_SAMPLES,
         sample_rate_hz: float = EMG_SAMPLE_RATE_HZ,
     ) -> None:
-        if capacity < 2:
-            raise ValueError(f"capacity: need at least 2 rows, got {capacity}")
-        self.capacity = capacity
+        super().__init__(capacity)
         self.channels = channels
         self.samples = samples
         self.sample_rate_hz = sample_rate_hz
@@ -50,9 +48,6 @@ class EmgRing:
         self._ticks = np.zeros(capacity, dtype=np.int64)
         self.first_tick: int | None = None
         """The tick of row 0 (None until the first raw frame)."""
-        self.written = 0
-        """Rows published so far (the next row's sequence number)."""
-        self._claimed = 0
 
     def column(self, name: str) -> int:
         return self.fields.index(name)
@@ -64,9 +59,7 @@ class EmgRing:
             if all(frame is None for frame in frames):
                 return None
             self.first_tick = tick  # set before the first row is published
-        seq = self.written
-        self._claimed = seq + 1  # announce the slot before touching it (seqlock)
-        slot = seq % self.capacity
+        seq, slot = self._claim()
         row = self._rows[slot]
         samples = self.samples
         for channel in range(self.channels):
@@ -80,7 +73,7 @@ class EmgRing:
             if n < samples:
                 part[n:] = np.nan
         self._ticks[slot] = tick
-        self.written = seq + 1  # publish
+        self._publish(seq)
         return seq
 
     def read(self, since: int, limit: int | None = None) -> Batch:
@@ -97,23 +90,5 @@ class EmgRing:
         return first, ticks, rows.reshape(len(rows), self.channels, self.samples)
 
     def _read(self, since: int, limit: int | None) -> tuple[np.ndarray, np.ndarray, int]:
-        end = self.written
-        if limit is not None:
-            end = min(end, since + limit)
-        start = max(since, end - self.capacity)
-        rows, ticks = self._copy(self._rows, start, end), self._copy(self._ticks, start, end)
-        overwritten = self._claimed - self.capacity
-        if overwritten > start:
-            cut = min(overwritten - start, len(rows))
-            rows, ticks = rows[cut:], ticks[cut:]
-            start += cut
+        start, (rows, ticks) = self._read_arrays((self._rows, self._ticks), since, limit)
         return rows, ticks, start
-
-    def _copy(self, data: np.ndarray, start: int, end: int) -> np.ndarray:
-        count = end - start
-        if count <= 0:
-            return np.empty((0, *data.shape[1:]), dtype=data.dtype)
-        first = start % self.capacity
-        if first + count <= self.capacity:
-            return data[first : first + count].copy()
-        return np.concatenate((data[first:], data[: first + count - self.capacity]))

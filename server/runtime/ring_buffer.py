@@ -35,21 +35,70 @@ class Batch:
         return self.first + len(self.rows)
 
 
-class RingBuffer:
-    """``capacity`` rows of float64 tick records with the columns ``fields``."""
+class SeqlockRing:
+    """The single-writer, many-reader protocol shared by the tick ring and the eEMG ring.
 
-    def __init__(self, fields: Sequence[str], capacity: int) -> None:
+    The writer :meth:`_claim`s a slot before touching it and :meth:`_publish`es it afterwards;
+    readers copy rows with :meth:`_read_arrays` and drop any the writer may have reached
+    meanwhile (module docstring).
+    """
+
+    def __init__(self, capacity: int) -> None:
         if capacity < 2:
             raise ValueError(f"capacity: need at least 2 rows, got {capacity}")
-        if len(set(fields)) != len(fields):
-            raise ValueError("fields: every column name must be unique")
-        self.fields = tuple(fields)
         self.capacity = capacity
-        self._index = {name: i for i, name in enumerate(self.fields)}
-        self._rows = np.zeros((capacity, len(self.fields)))
         self.written = 0
         """Rows published so far (the next row's sequence number)."""
         self._claimed = 0
+
+    def _claim(self) -> tuple[int, int]:
+        """(sequence number, slot) of the next row, announced before it is written."""
+        seq = self.written
+        self._claimed = seq + 1
+        return seq, seq % self.capacity
+
+    def _publish(self, seq: int) -> None:
+        self.written = seq + 1  # readers see the row only from now on
+
+    def _read_arrays(
+        self, arrays: Sequence[np.ndarray], since: int, limit: int | None
+    ) -> tuple[int, list[np.ndarray]]:
+        """(first sequence number, the rows of each array) from ``since`` on."""
+        end = self.written
+        if limit is not None:
+            end = min(end, since + limit)
+        start = max(since, end - self.capacity)
+        copies = [self._copy(array, start, end) for array in arrays]
+        # Rows the writer reached while we copied may be torn: drop them, never return them.
+        # ``_claimed``, not ``written``: the row being filled (not yet published) already
+        # overwrites the slot of the row ``capacity`` before it.
+        overwritten = self._claimed - self.capacity
+        if overwritten > start:
+            cut = min(overwritten - start, end - start)
+            copies = [copy[cut:] for copy in copies]
+            start += cut
+        return start, copies
+
+    def _copy(self, data: np.ndarray, start: int, end: int) -> np.ndarray:
+        count = end - start
+        if count <= 0:
+            return np.empty((0, *data.shape[1:]), dtype=data.dtype)
+        first = start % self.capacity
+        if first + count <= self.capacity:
+            return data[first : first + count].copy()
+        return np.concatenate((data[first:], data[: first + count - self.capacity]))
+
+
+class RingBuffer(SeqlockRing):
+    """``capacity`` rows of float64 tick records with the columns ``fields``."""
+
+    def __init__(self, fields: Sequence[str], capacity: int) -> None:
+        super().__init__(capacity)
+        if len(set(fields)) != len(fields):
+            raise ValueError("fields: every column name must be unique")
+        self.fields = tuple(fields)
+        self._index = {name: i for i, name in enumerate(self.fields)}
+        self._rows = np.zeros((capacity, len(self.fields)))
 
     def column(self, name: str) -> int:
         """The column index of ``name``."""
@@ -57,29 +106,16 @@ class RingBuffer:
 
     def append(self, record: Mapping[str, float]) -> int:
         """Write one record (every field must be present); returns its sequence number."""
-        seq = self.written
-        self._claimed = seq + 1  # announce the slot before touching it (seqlock)
-        row = self._rows[seq % self.capacity]
+        seq, slot = self._claim()
+        row = self._rows[slot]
         for i, name in enumerate(self.fields):
             row[i] = record[name]
-        self.written = seq + 1  # publish: readers see the row only from now on
+        self._publish(seq)
         return seq
 
     def read(self, since: int, limit: int | None = None) -> Batch:
         """The rows from sequence number ``since`` on (at most ``limit``), oldest first."""
-        end = self.written
-        if limit is not None:
-            end = min(end, since + limit)
-        start = max(since, end - self.capacity)
-        rows = self._copy(start, end)
-        # Rows the writer reached while we copied may be torn: drop them, never return them.
-        # ``_claimed``, not ``written``: the row being filled (not yet published) already
-        # overwrites the slot of the row ``capacity`` before it.
-        overwritten = self._claimed - self.capacity
-        if overwritten > start:
-            cut = min(overwritten - start, len(rows))
-            rows = rows[cut:]
-            start += cut
+        start, (rows,) = self._read_arrays((self._rows,), since, limit)
         return Batch(first=start, rows=rows, dropped=start - since)
 
     def latest(self) -> dict[str, float] | None:
@@ -88,12 +124,3 @@ class RingBuffer:
         if len(batch.rows) == 0:
             return None
         return dict(zip(self.fields, (float(x) for x in batch.rows[-1]), strict=True))
-
-    def _copy(self, start: int, end: int) -> np.ndarray:
-        count = end - start
-        if count <= 0:
-            return np.empty((0, len(self.fields)))
-        first = start % self.capacity
-        if first + count <= self.capacity:
-            return self._rows[first : first + count].copy()
-        return np.concatenate((self._rows[first:], self._rows[: first + count - self.capacity]))
