@@ -273,9 +273,13 @@ class SafetySupervisor:
         self._last_heartbeat_s = self._now_s()
 
     def shutdown(self, reason: str) -> None:
-        """Stimulation off for good on this runtime (process or runtime shutdown, §6.5)."""
+        """Stimulation off for good on this runtime (process or runtime shutdown, §6.5).
+
+        It always latches; it is announced as a fault only when something was armed (a
+        shutdown after a session ended normally is no alarm for the therapist's log).
+        """
         self._shut_down = True
-        self._latch(FaultKind.SHUTDOWN, reason, {})
+        self._latch(FaultKind.SHUTDOWN, reason, {}, announce=self.armed)
         self._stop_stimulator(reason)
 
     # -- the control thread, at tick boundaries -------------------------------------------
@@ -464,8 +468,10 @@ class SafetySupervisor:
         # Always: a stop costs nothing when idle, and "idle" is the host's belief, not the device's.
         self._stop_stimulator(message)
 
-    def _latch(self, kind: FaultKind, message: str, data: Mapping[str, Any]) -> None:
-        """FAULTED, guard off, stop generation bumped, event."""
+    def _latch(
+        self, kind: FaultKind, message: str, data: Mapping[str, Any], *, announce: bool = True
+    ) -> None:
+        """FAULTED, guard off, stop generation bumped, event (unless ``announce`` is False)."""
         now = self._now_s()
         with self._lock:
             was_armed = self._state is SupervisorState.ARMED
@@ -474,7 +480,10 @@ class SafetySupervisor:
             self._faults.append(Fault(kind, message, now, self._tick))
             self._generation += 1
             self._stimulator_ready = False
-        self._emit(EventKind.FAULT, message, {"fault": kind.value, "was_armed": was_armed, **data})
+        if announce:
+            self._emit(
+                EventKind.FAULT, message, {"fault": kind.value, "was_armed": was_armed, **data}
+            )
 
     def _stop_stimulator(self, reason: str) -> None:
         """Stop, falling back to the emergency stop; an unconfirmed stop is an event."""

@@ -339,7 +339,8 @@ def test_an_emergency_stop_reaches_the_stimulator_at_once_and_is_recorded(api: S
     assert stored[:, FIELDS.index("stim_current_mA1") - 1].max() > 0.0
     events = api.ok(api.get(f"/sessions/{session_id}/events"))
     faults = [e["data"]["fault"] for e in events if e["kind"] == "fault"]
-    assert faults == ["emergency_stop", "shutdown"]  # then the runtime's stop
+    # The runtime's stop afterwards latches again but is no second alarm: nothing was armed.
+    assert faults == ["emergency_stop"]
     actions = [(e["action"], e["actor"]) for e in api.audit(session_id)]
     assert ("safety.fault", "view") in actions
     assert ("session.aborted", "view") in actions

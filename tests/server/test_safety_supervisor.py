@@ -490,3 +490,16 @@ def test_limit_changes_are_events_and_raising_while_armed_needs_confirmation() -
     kinds = [event.kind for event in rig.runtime.events.drain()]
     assert kinds.count(EventKind.LIMITS_CHANGED) == 2
     assert kinds.count(EventKind.LIMITS_REFUSED) == 1
+
+
+def test_stopping_an_unarmed_runtime_latches_without_an_alarm() -> None:
+    rig = Rig()
+    rig.runtime.run_ticks(3)
+    rig.runtime.events.drain()
+    rig.runtime.stop("the session ended")
+    assert rig.supervisor.state is SupervisorState.FAULTED  # latched for good all the same
+    kinds = [event.kind for event in rig.runtime.events.drain()]
+    assert EventKind.FAULT not in kinds
+    assert EventKind.STIMULATOR_STOPPED in kinds
+    with pytest.raises(ArmRefused, match="shut down"):
+        rig.arm()
