@@ -23,34 +23,80 @@ PAYLOAD_DTYPE = np.dtype("<f8")  # little-endian float64, whatever the host's by
 ZLIB_LEVEL = 1
 
 
+Chunk = RecordingChunk | EmgChunk
+
+
+def _compress(block: ArrayLike, dtype: np.dtype) -> bytes:
+    return zlib.compress(np.ascontiguousarray(block, dtype=dtype).tobytes(), ZLIB_LEVEL)
+
+
+def _decompress(payload: bytes, dtype: np.dtype, shape: tuple[int, ...], what: str) -> NDArray:
+    """The block of ``shape``; zlib's checksum detects a corrupted payload."""
+    try:
+        raw = zlib.decompress(payload)
+    except zlib.error as error:
+        raise RecordingError(f"corrupted {what} chunk ({error})") from None
+    values = np.frombuffer(raw, dtype=dtype)
+    expected = int(np.prod(shape))
+    if values.size != expected:
+        dims = " × ".join(str(n) for n in shape)
+        raise RecordingError(f"{what} chunk holds {values.size} values, expected {dims}")
+    return values.reshape(shape)
+
+
+def _last_chunk(db: Session, model: type[Chunk], session_id: int) -> Chunk | None:
+    return db.scalar(
+        select(model).where(model.session_id == session_id).order_by(model.sequence.desc()).limit(1)
+    )
+
+
+def _all_chunks(db: Session, model: type[Chunk], session_id: int) -> list[Chunk]:
+    return list(
+        db.scalars(select(model).where(model.session_id == session_id).order_by(model.sequence))
+    )
+
+
+def _check_continues(
+    db: Session,
+    previous: Chunk | None,
+    *,
+    session_id: int,
+    sequence: int,
+    first_tick: int,
+    what: str,
+) -> None:
+    """The new chunk must follow ``previous`` exactly (or start a session that exists).
+
+    ``what`` prefixes "chunk" in the message ("" for the tick recording, "eEMG ").
+    """
+    if previous is None:
+        if db.get(StimulationSession, session_id) is None:
+            raise NotFoundError(f"no session {session_id}")
+        expected_sequence, expected_tick = 0, first_tick
+    else:
+        expected_sequence = previous.sequence + 1
+        expected_tick = previous.first_tick + previous.tick_count
+    if (sequence, first_tick) != (expected_sequence, expected_tick):
+        raise RecordingError(
+            f"session {session_id}: expected {what}chunk {expected_sequence} starting at tick "
+            f"{expected_tick}, got chunk {sequence} starting at tick {first_tick}"
+        )
+
+
 def encode_payload(values: NDArray[np.float64]) -> bytes:
     """Compress a (ticks × columns) float64 block, row-major."""
-    return zlib.compress(np.ascontiguousarray(values, dtype=PAYLOAD_DTYPE).tobytes(), ZLIB_LEVEL)
+    return _compress(values, PAYLOAD_DTYPE)
 
 
 def decode_payload(payload: bytes, tick_count: int, column_count: int) -> NDArray[np.float64]:
     """The (ticks × columns) block of a chunk; zlib's checksum detects a corrupted payload."""
-    try:
-        raw = zlib.decompress(payload)
-    except zlib.error as error:
-        raise RecordingError(f"corrupted recording chunk ({error})") from None
-    values = np.frombuffer(raw, dtype=PAYLOAD_DTYPE)
-    if values.size != tick_count * column_count:
-        raise RecordingError(
-            f"chunk holds {values.size} values, "
-            f"expected {tick_count} ticks × {column_count} columns"
-        )
-    return values.reshape(tick_count, column_count).astype(np.float64)
+    block = _decompress(payload, PAYLOAD_DTYPE, (tick_count, column_count), "recording")
+    return block.astype(np.float64)
 
 
 def last_recording_chunk(db: Session, session_id: int) -> RecordingChunk | None:
     """The newest chunk of ``session_id``'s recording (where the next one must continue)."""
-    return db.scalar(
-        select(RecordingChunk)
-        .where(RecordingChunk.session_id == session_id)
-        .order_by(RecordingChunk.sequence.desc())
-        .limit(1)
-    )
+    return _last_chunk(db, RecordingChunk, session_id)  # type: ignore[return-value]
 
 
 def append_recording_chunk(
@@ -77,22 +123,18 @@ def append_recording_chunk(
     if len(set(names)) != len(names):
         raise RecordingError(f"duplicate column names in {names}")
     previous = last_recording_chunk(db, session_id)
-    if previous is None:
-        if db.get(StimulationSession, session_id) is None:
-            raise NotFoundError(f"no session {session_id}")
-        expected_sequence, expected_tick = 0, first_tick
-    else:
-        expected_sequence = previous.sequence + 1
-        expected_tick = previous.first_tick + previous.tick_count
-        if names != previous.column_names:
-            raise RecordingError(
-                f"chunk {sequence} has columns {names}, the recording has {previous.column_names}"
-            )
-    if (sequence, first_tick) != (expected_sequence, expected_tick):
+    if previous is not None and names != previous.column_names:
         raise RecordingError(
-            f"session {session_id}: expected chunk {expected_sequence} starting at tick "
-            f"{expected_tick}, got chunk {sequence} starting at tick {first_tick}"
+            f"chunk {sequence} has columns {names}, the recording has {previous.column_names}"
         )
+    _check_continues(
+        db,
+        previous,
+        session_id=session_id,
+        sequence=sequence,
+        first_tick=first_tick,
+        what="",
+    )
     chunk = RecordingChunk(
         session_id=session_id,
         sequence=sequence,
@@ -121,13 +163,7 @@ class Recording:
 
 def read_recording(db: Session, session_id: int) -> Recording:
     """Every saved chunk of ``session_id``, concatenated in tick order."""
-    chunks = list(
-        db.scalars(
-            select(RecordingChunk)
-            .where(RecordingChunk.session_id == session_id)
-            .order_by(RecordingChunk.sequence)
-        )
-    )
+    chunks = _all_chunks(db, RecordingChunk, session_id)
     if not chunks:
         raise NotFoundError(f"session {session_id} has no recording")
     columns = chunks[0].column_names
@@ -144,35 +180,20 @@ EMG_PAYLOAD_DTYPE = np.dtype("<f4")  # little-endian float32, whatever the host'
 
 def encode_emg_payload(frames: NDArray[np.float32]) -> bytes:
     """Compress a (ticks × channels × samples) float32 block, row-major."""
-    block = np.ascontiguousarray(frames, dtype=EMG_PAYLOAD_DTYPE)
-    return zlib.compress(block.tobytes(), ZLIB_LEVEL)
+    return _compress(frames, EMG_PAYLOAD_DTYPE)
 
 
 def decode_emg_payload(
     payload: bytes, ticks: int, channels: int, samples: int
 ) -> NDArray[np.float32]:
     """The (ticks × channels × samples) float32 block of an EMG chunk."""
-    try:
-        raw = zlib.decompress(payload)
-    except zlib.error as error:
-        raise RecordingError(f"corrupted eEMG chunk ({error})") from None
-    values = np.frombuffer(raw, dtype=EMG_PAYLOAD_DTYPE)
-    if values.size != ticks * channels * samples:
-        raise RecordingError(
-            f"eEMG chunk holds {values.size} samples, "
-            f"expected {ticks} ticks × {channels} channels × {samples} samples"
-        )
-    return values.reshape(ticks, channels, samples).astype(np.float32)
+    block = _decompress(payload, EMG_PAYLOAD_DTYPE, (ticks, channels, samples), "eEMG")
+    return block.astype(np.float32)
 
 
 def last_emg_chunk(db: Session, session_id: int) -> EmgChunk | None:
     """The newest eEMG chunk of ``session_id`` (where the next one must continue)."""
-    return db.scalar(
-        select(EmgChunk)
-        .where(EmgChunk.session_id == session_id)
-        .order_by(EmgChunk.sequence.desc())
-        .limit(1)
-    )
+    return _last_chunk(db, EmgChunk, session_id)  # type: ignore[return-value]
 
 
 def append_emg_chunk(
@@ -199,24 +220,16 @@ def append_emg_chunk(
         raise RecordingError(f"sample rate must be > 0 Hz, got {sample_rate_hz}")
     ticks, channels, samples = block.shape
     previous = last_emg_chunk(db, session_id)
-    if previous is None:
-        if db.get(StimulationSession, session_id) is None:
-            raise NotFoundError(f"no session {session_id}")
-        expected_sequence, expected_tick = 0, first_tick
-    else:
-        expected_sequence = previous.sequence + 1
-        expected_tick = previous.first_tick + previous.tick_count
+    if previous is not None:
         saved = (previous.channel_count, previous.samples_per_frame, previous.sample_rate_hz)
         if (channels, samples, sample_rate_hz) != saved:
             raise RecordingError(
                 f"eEMG chunk {sequence} has {channels} channels × {samples} samples at "
                 f"{sample_rate_hz} Hz, the recording has {saved[0]} × {saved[1]} at {saved[2]} Hz"
             )
-    if (sequence, first_tick) != (expected_sequence, expected_tick):
-        raise RecordingError(
-            f"session {session_id}: expected eEMG chunk {expected_sequence} starting at tick "
-            f"{expected_tick}, got chunk {sequence} starting at tick {first_tick}"
-        )
+    _check_continues(
+        db, previous, session_id=session_id, sequence=sequence, first_tick=first_tick, what="eEMG "
+    )
     chunk = EmgChunk(
         session_id=session_id,
         sequence=sequence,
@@ -261,11 +274,7 @@ def has_emg(db: Session, session_id: int) -> bool:
 
 def read_emg(db: Session, session_id: int) -> EmgRecording:
     """Every saved eEMG chunk of ``session_id``, concatenated in tick order."""
-    chunks = list(
-        db.scalars(
-            select(EmgChunk).where(EmgChunk.session_id == session_id).order_by(EmgChunk.sequence)
-        )
-    )
+    chunks = _all_chunks(db, EmgChunk, session_id)
     if not chunks:
         raise NotFoundError(f"session {session_id} has no raw eEMG recording")
     blocks = [
