@@ -16,7 +16,6 @@ simulated rig (feature 4.8e-6 V → 6.9e-4 V, θ up to 0.227 rad), not on indivi
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +31,7 @@ from devices.stimulators import RehaStim2Session
 from server.runtime.tick import StationDevices, StationTick
 from server.safety.guard import StimulationGuard
 from server.simulation import REHASTIM2_LIMITS, SIMULATION_CHANNEL_LIMITS, identified_parameters
+from tests.waiting import wait_until
 
 STATION = Path(__file__).parent.parent / "data" / "stations" / "emulated_subject.toml"
 START_TIMEOUT_S = 2.0
@@ -42,15 +42,6 @@ STOP_TIMEOUT_S = 0.3
 IDLE_DEADLINE_S = 2.0
 #: Ticks that may find no EMG frame in time on a loaded host (measured: 0 on an idle one).
 MAX_MISSED_TICKS = TICKS // 50
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float) -> float:
-    start = time.monotonic()
-    while not predicate():
-        if time.monotonic() - start > timeout_s:
-            pytest.fail(f"condition not met within {timeout_s} s")
-        time.sleep(0.002)
-    return time.monotonic() - start
 
 
 def test_subject_moves_under_the_real_drivers_and_stop_reaches_the_emulator() -> None:

@@ -3,24 +3,15 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
 import serial
 
 from devices.emulators.pty import EmulatorCrashed, PtyEmulator
+from tests.waiting import wait_until
 
 TIMEOUT_S = 2.0
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = TIMEOUT_S) -> bool:
-    """Poll ``predicate`` until true or the deadline; returns its last value."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.002)
-    return predicate()
 
 
 class Echo(PtyEmulator):
@@ -66,7 +57,7 @@ def test_drop_next_drops_exactly_that_many_messages(echo: tuple[Echo, serial.Ser
     emu.drop_next(2)
     for message in (b"a", b"b", b"c"):
         port.write(message)
-        assert wait_until(lambda m=message: emu.received.endswith(m))
+        wait_until(lambda m=message: emu.received.endswith(m))
     assert port.read(3) == b"c"
     assert emu.counters.messages_dropped == 2
 
@@ -80,7 +71,7 @@ def test_drop_probability_is_seeded_and_reproducible() -> None:
             got = []
             for value in range(20):
                 port.write(bytes((value,)))
-                assert wait_until(lambda v=value: len(emu.received) == v + 1)
+                wait_until(lambda v=value: len(emu.received) == v + 1)
                 got.append(len(port.read(1)))
             return got
         finally:
@@ -107,12 +98,12 @@ def test_stall_suppresses_output_and_ticks_but_still_hears_the_host() -> None:
         emu.stall()
         ticks = emu.ticks
         port.write(b"x")
-        assert wait_until(lambda: emu.received == b"x")
+        wait_until(lambda: emu.received == b"x")
         assert port.read(1) == b""
         assert emu.ticks == ticks
         assert emu.counters.messages_suppressed == 1
         emu.stall(False)
-        assert wait_until(lambda: emu.ticks > ticks)
+        wait_until(lambda: emu.ticks > ticks)
     finally:
         port.close()
         emu.stop()
@@ -121,7 +112,7 @@ def test_stall_suppresses_output_and_ticks_but_still_hears_the_host() -> None:
 def test_tick_follows_the_period() -> None:
     with Echo(tick_period_s=0.01) as emu:
         start = time.monotonic()
-        assert wait_until(lambda: emu.ticks >= 20)
+        wait_until(lambda: emu.ticks >= 20)
         elapsed = time.monotonic() - start
     assert 0.15 < elapsed < 1.0
 
@@ -137,7 +128,7 @@ def test_disconnect_gives_the_host_an_error_and_keeps_ticking() -> None:
         with pytest.raises(serial.SerialException):
             port.write(b"x")
         ticks = emu.ticks
-        assert wait_until(lambda: emu.ticks > ticks + 3)
+        wait_until(lambda: emu.ticks > ticks + 3)
     finally:
         port.close()
         emu.stop()
@@ -161,7 +152,7 @@ def test_a_callback_crash_is_reported_by_stop() -> None:
     emu = Crashing()
     port = serial.serial_for_url(emu.start(), timeout=0.05)
     port.write(b"x")
-    assert wait_until(lambda: emu.counters.bytes_received == 1)
+    wait_until(lambda: emu.counters.bytes_received == 1)
     port.close()
     with pytest.raises(EmulatorCrashed, match="emulator bug"):
         emu.stop()

@@ -5,8 +5,6 @@ from __future__ import annotations
 import contextlib
 import math
 import struct
-import time
-from collections.abc import Callable
 
 import pytest
 
@@ -21,6 +19,7 @@ from devices.razor import GYRO_GAIN_DEG_S_PER_COUNT, RazorOutput
 from devices.sensors import FramedAngleEncoder, FramedEmgAmplifier
 from devices.simulated import load_subject_config
 from devices.stimulators import RehaStim2Session
+from tests.waiting import wait_until
 
 TIMEOUT_S = 2.0
 #: The nominal subject's stimulation artefact at sample 0 (nominal.toml: 2 mV per mA).
@@ -31,15 +30,6 @@ FRAME_TIMEOUT_S = 0.3
 #: Host-side bound on the trigger latency beyond the emulator's output delay: one EMG tick
 #: (2 ms) and one frame of samples (2 ms) plus scheduling.
 TRIGGER_SLACK_S = 0.02
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = TIMEOUT_S) -> float:
-    start = time.monotonic()
-    while not predicate():
-        if time.monotonic() - start > timeout_s:
-            pytest.fail(f"condition not met within {timeout_s} s")
-        time.sleep(0.002)
-    return time.monotonic() - start
 
 
 def _drive(seed: int = 1) -> SubjectDrive:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -13,6 +12,7 @@ from devices.emulators.razor import RazorEmulator
 from devices.fusion import ITG3200_NOISE_RAD_S
 from devices.interfaces import AngleSource, DeviceState, DeviceTimeout
 from devices.sensors import FramedAngleEncoder, FusedAngleSource, RazorImu, parse_gyro_axis
+from tests.waiting import wait_until
 
 START_TIMEOUT_S = 2.0
 DETECT_BOUND_S = 1.0
@@ -21,15 +21,6 @@ TICK_S = 0.036
 #: include the arrival latency (≤ one 5 ms emulator tick × 1.57 rad/s peak rate ≈ 8 mrad).
 THETA_RMS_BOUND_RAD = 0.02
 RATE_RMS_BOUND_RAD_S = 0.15
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float) -> float:
-    start = time.monotonic()
-    while not predicate():
-        if time.monotonic() - start > timeout_s:
-            pytest.fail(f"condition not met within {timeout_s} s")
-        time.sleep(0.002)
-    return time.monotonic() - start
 
 
 def test_encoder_streams_the_angle_at_200_hz() -> None:

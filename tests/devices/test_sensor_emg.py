@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -13,21 +13,13 @@ from control_core.signals import EMG_FRAME_SAMPLES
 from devices.emulators.emg import DEFAULT_M_WAVE_PEAK_V, EmgEmulator, MWaveSource
 from devices.interfaces import DeviceFault, DeviceState, DeviceTimeout, EmgAmplifier, EmgFrames
 from devices.sensors import FramedEmgAmplifier
+from tests.waiting import wait_until
 
 START_TIMEOUT_S = 2.0
 DETECT_BOUND_S = 1.0
 #: One stimulation period (36 ms) plus scheduling slack: a frame must arrive within it.
 FRAME_TIMEOUT_S = 0.3
 NOISE_RMS_V = 5e-6
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float) -> float:
-    start = time.monotonic()
-    while not predicate():
-        if time.monotonic() - start > timeout_s:
-            pytest.fail(f"condition not met within {timeout_s} s")
-        time.sleep(0.002)
-    return time.monotonic() - start
 
 
 @pytest.fixture

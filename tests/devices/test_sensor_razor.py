@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -16,20 +16,11 @@ from devices.interfaces import DeviceAbsent, DeviceState, WrongDevice
 from devices.razor import RazorOutput
 from devices.sensors import RazorImu
 from devices.sensors.razor import SENSOR_OUTPUT, RazorMode
+from tests.waiting import wait_until
 
 START_TIMEOUT_S = 2.0
 #: Bound on detecting a fault: the stall timeout (0.1 s) plus generous scheduling slack.
 DETECT_BOUND_S = 1.0
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float) -> float:
-    """Seconds until ``predicate`` held; fails the test at the deadline."""
-    start = time.monotonic()
-    while not predicate():
-        if time.monotonic() - start > timeout_s:
-            pytest.fail(f"condition not met within {timeout_s} s")
-        time.sleep(0.002)
-    return time.monotonic() - start
 
 
 @pytest.fixture

@@ -11,7 +11,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
 
@@ -32,20 +32,11 @@ from devices.interfaces import (
 from devices.stimulators import CommandCancelled, CommandRejected, RehaStim1Session
 from devices.stimulators._session import MAX_ATTEMPTS
 from devices.stimulators.sciencemode1 import ACK_DEADLINE_S, host_tick_bytes, host_tick_time_s
+from tests.waiting import holds_within, wait_until
 
 TIMEOUT_S = 2.0
 PERIOD_S = 0.036
 PULSES = {1: PulseCommand(200, 20), 2: PulseCommand(250, 16)}
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = TIMEOUT_S) -> bool:
-    """Poll ``predicate`` until true or the deadline; returns its last value."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.002)
-    return predicate()
 
 
 @pytest.fixture
@@ -81,7 +72,7 @@ def test_end_to_end_connect_init_update_stop() -> None:
             assert (init.channels, init.main_time_ms, init.group_time_ms) == ((1, 2), 35.5, 3.0)
             session.update(PULSES, TIMEOUT_S)
             assert session.state is DeviceState.STIMULATING
-            assert wait_until(lambda: set(emu.last_pulse) == {1, 2})
+            wait_until(lambda: set(emu.last_pulse) == {1, 2})
             assert (emu.last_pulse[2].pulse_width_us, emu.last_pulse[2].current_mA) == (250, 16)
             assert applied
             session.stop(TIMEOUT_S)
@@ -185,7 +176,7 @@ def test_persistently_dropped_acks_time_out_and_stop(
     assert time.monotonic() - start < MAX_ATTEMPTS * ACK_DEADLINE_S + 0.2
     assert emu.stop_received.wait(TIMEOUT_S)
     assert not emu.stimulating
-    assert wait_until(lambda: session.state is DeviceState.READY)
+    wait_until(lambda: session.state is DeviceState.READY)
 
 
 def test_stall_is_stalled_and_the_device_got_stop(
@@ -208,7 +199,7 @@ def test_disconnect_faults_and_says_the_device_may_still_stimulate(
     session.update(PULSES, TIMEOUT_S)
     start = time.monotonic()
     emu.disconnect()
-    assert wait_until(lambda: session.state is DeviceState.FAULTED)
+    wait_until(lambda: session.state is DeviceState.FAULTED)
     assert time.monotonic() - start < 0.1
     (event,) = session.events()
     assert "may still be stimulating" in event.message
@@ -240,7 +231,7 @@ def test_emergency_stop_jumps_a_backlog_of_queued_updates(
     workers = [threading.Thread(target=update, args=(40 + 2 * i,)) for i in range(10)]
     for worker in workers:
         worker.start()
-    assert wait_until(lambda: len(session._queue) >= 8)  # the backlog
+    wait_until(lambda: len(session._queue) >= 8)  # the backlog
     start = time.monotonic()
     session.emergency_stop()
     emergency = next(c for c in emu.received("stop") if c.t_s >= start)  # not the probe
@@ -293,7 +284,7 @@ def test_interpreter_exit_without_close_still_sends_stop() -> None:
             check=False,
         )
         assert result.returncode == 3, result.stderr
-        assert wait_until(lambda: len(emu.received("stop")) == 2)  # probe, then the finalizer
+        wait_until(lambda: len(emu.received("stop")) == 2)  # probe, then the finalizer
         assert emu.received("update")
         assert not emu.stimulating
 
@@ -349,7 +340,7 @@ def test_host_trigger_delivers_one_pulse_per_channel_per_update(
         assert session.state is DeviceState.STIMULATING
     assert emu.received("update") == emu.received("init") == []
     # One stimulus per update for the subject (on_period), with both channels' pulses.
-    assert wait_until(lambda: len(periods) == 5)
+    wait_until(lambda: len(periods) == 5)
     assert [[(p.channel, p.pulse_width_us, p.current_mA) for p in s.pulses] for s in periods] == [
         expected[2 * k : 2 * k + 2] for k in range(5)
     ]
@@ -375,8 +366,8 @@ def test_host_trigger_stimulation_ends_when_updates_stop_device_mode_keeps_going
     delivered = emu.pulse_count
     assert delivered == 6
     # The host goes silent (no Stop): within 5 periods the device delivers nothing more.
-    assert not wait_until(lambda: emu.pulse_count > delivered, timeout_s=5 * PERIOD_S)
-    assert wait_until(lambda: not emu.stimulating)
+    assert not holds_within(lambda: emu.pulse_count > delivered, timeout_s=5 * PERIOD_S)
+    wait_until(lambda: not emu.stimulating)
     assert not emu.stop_received.is_set()
 
     # Contrast, channel-list mode: one update and the device keeps stimulating by itself.
@@ -384,7 +375,7 @@ def test_host_trigger_stimulation_ends_when_updates_stop_device_mode_keeps_going
         device.connect(TIMEOUT_S)
         device.init([1, 2], PERIOD_S, TIMEOUT_S)
         device.update(PULSES, TIMEOUT_S)
-        assert wait_until(lambda: device_emu.pulse_count >= 2 * 5)  # ≥ 5 periods, 1 update
+        wait_until(lambda: device_emu.pulse_count >= 2 * 5)  # ≥ 5 periods, 1 update
         assert device_emu.stimulating
         assert len(device_emu.received("update")) == 1
 
@@ -438,7 +429,7 @@ def test_host_trigger_emergency_stop_jumps_the_queued_pulses(
 
     worker = threading.Thread(target=update)
     worker.start()
-    assert wait_until(lambda: len(session._inflight) == 1 and len(session._queue) == 1)
+    wait_until(lambda: len(session._inflight) == 1 and len(session._queue) == 1)
     session.emergency_stop()
     worker.join(TIMEOUT_S)
     assert isinstance(outcome[0], CommandCancelled)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
 
@@ -28,20 +28,11 @@ from devices.interfaces import (
 from devices.stimulators import CommandCancelled, CommandRejected, RehaStim2Session
 from devices.stimulators._session import MAX_ATTEMPTS
 from devices.stimulators.sciencemode2 import ACK_DEADLINE_S
+from tests.waiting import wait_until
 
 TIMEOUT_S = 2.0
 PERIOD_S = 0.036  # Ta, DESIGN.md §3
 PULSES = {1: PulseCommand(200, 20), 2: PulseCommand(250, 15)}
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float = TIMEOUT_S) -> bool:
-    """Poll ``predicate`` until true or the deadline; returns its last value."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.002)
-    return predicate()
 
 
 @pytest.fixture
@@ -82,13 +73,13 @@ def test_end_to_end_connect_init_update_stop() -> None:
 
             session.update(PULSES, TIMEOUT_S)
             assert session.state is DeviceState.STIMULATING
-            assert wait_until(lambda: set(emu.last_pulse) == {1, 2})
+            wait_until(lambda: set(emu.last_pulse) == {1, 2})
             assert (emu.last_pulse[1].pulse_width_us, emu.last_pulse[1].current_mA) == (200, 20)
             assert (emu.last_pulse[2].pulse_width_us, emu.last_pulse[2].current_mA) == (250, 15)
             assert applied  # the callback sees every delivered pulse
 
             session.update({1: PulseCommand(300, 30), 2: PulseCommand(0, 0)}, TIMEOUT_S)
-            assert wait_until(lambda: emu.last_pulse[1].current_mA == 30)
+            wait_until(lambda: emu.last_pulse[1].current_mA == 30)
 
             session.stop(TIMEOUT_S)
             assert session.state is DeviceState.READY
@@ -136,7 +127,7 @@ def test_wrong_protocol_version_is_wrong_device() -> None:
         with pytest.raises(WrongDevice, match="version 2"):
             session.connect(TIMEOUT_S)
         assert session.state is DeviceState.WRONG_DEVICE
-        assert wait_until(lambda: bool(emu.received("init_ack")))
+        wait_until(lambda: bool(emu.received("init_ack")))
         assert emu.received("init_ack")[0].detail is sm2.Result.INCOMPATIBLE_VERSION
         assert not emu.connected
 
@@ -225,7 +216,7 @@ def test_persistently_dropped_acks_time_out_stop_and_disarm(
     assert detect_s < MAX_ATTEMPTS * ACK_DEADLINE_S + 0.2
     assert emu.stop_received.wait(TIMEOUT_S)
     assert not emu.stimulating
-    assert wait_until(lambda: session.state is DeviceState.READY)  # the Stop was acknowledged
+    wait_until(lambda: session.state is DeviceState.READY)  # the Stop was acknowledged
     assert any(event.kind == "stalled" for event in session.events())
     with pytest.raises(CommandCancelled):
         session.update(PULSES, TIMEOUT_S)
@@ -241,7 +232,7 @@ def test_corrupted_acks_are_counted_resynced_and_never_accepted(
     assert session.counters.decode_errors >= 20
     assert session.counters.retries == 20
     assert session.counters.unmatched_acks == 0
-    assert wait_until(lambda: emu.last_pulse[1].current_mA == 29)
+    wait_until(lambda: emu.last_pulse[1].current_mA == 29)
 
 
 def test_an_ack_with_another_packet_number_is_not_accepted(
@@ -258,9 +249,9 @@ def test_an_ack_with_another_packet_number_is_not_accepted(
 
     worker = threading.Thread(target=update)
     worker.start()
-    assert wait_until(lambda: len(emu.received("update")) == 1)
+    wait_until(lambda: len(emu.received("update")) == 1)
     emu.send(spoof)  # a valid ack for a command that was never sent
-    assert wait_until(lambda: session.counters.unmatched_acks == 1)
+    wait_until(lambda: session.counters.unmatched_acks == 1)
     assert done.wait(TIMEOUT_S)  # completed by the ack of the resend, not the spoof
     worker.join(TIMEOUT_S)
     assert session.counters.retries == 1
@@ -319,10 +310,10 @@ def test_idle_stall_is_detected_by_the_keepalive(
     emu, session = rig
     emu.stall()
     start = time.monotonic()
-    assert wait_until(lambda: session.state is DeviceState.STALLED)
+    wait_until(lambda: session.state is DeviceState.STALLED)
     assert time.monotonic() - start < 0.4 + ACK_DEADLINE_S + 0.1
     emu.stall(False)
-    assert wait_until(lambda: session.state is DeviceState.READY)  # next keep-alive answered
+    wait_until(lambda: session.state is DeviceState.READY)  # next keep-alive answered
 
 
 def test_disconnect_faults_and_the_device_watchdog_stops_stimulation(
@@ -332,7 +323,7 @@ def test_disconnect_faults_and_the_device_watchdog_stops_stimulation(
     session.update(PULSES, TIMEOUT_S)
     start = time.monotonic()
     emu.disconnect()
-    assert wait_until(lambda: session.state is DeviceState.FAULTED)
+    wait_until(lambda: session.state is DeviceState.FAULTED)
     detect_s = time.monotonic() - start
     assert detect_s < 0.1
     with pytest.raises(DeviceFault, match="USB cable"):
@@ -364,7 +355,7 @@ def test_stimulation_error_latches_faulted_with_the_event(
         session.update(PULSES, TIMEOUT_S)
         now[0] = 123.0
         emu.inject_stimulation_error(error)
-        assert wait_until(lambda: session.state is DeviceState.FAULTED)
+        wait_until(lambda: session.state is DeviceState.FAULTED)
         (event,) = session.events()
         assert event.kind == f"stimulation_error:{error.name.lower()}"
         assert hint in event.message
@@ -418,7 +409,7 @@ def test_emergency_stop_jumps_a_backlog_of_queued_updates(
     workers = [threading.Thread(target=update, args=(40 + i,)) for i in range(10)]
     for worker in workers:
         worker.start()
-    assert wait_until(lambda: len(session._queue) >= 8)  # the backlog
+    wait_until(lambda: len(session._queue) >= 8)  # the backlog
     start = time.monotonic()
     session.emergency_stop()
     latency_s = emu.received("stop")[0].t_s - start

@@ -32,7 +32,8 @@ from server.db.recording import read_recording
 from server.db.repository import interrupt_open_sessions, transition_session
 from server.recording.recorder import DEFAULT_FLUSH_INTERVAL_S, MAX_CHUNK_TICKS
 from server.simulation import run_session
-from tests.server.test_recording_recorder import open_session, wait_until
+from tests.server.test_recording_recorder import open_session
+from tests.waiting import wait_until
 
 SEED = 11
 DURATION_S = 20.0
@@ -107,13 +108,13 @@ def test_a_killed_station_loses_at_most_a_second_and_is_marked_interrupted_on_re
                 _saved_chunks(session_factory, session_id) >= CHUNKS_BEFORE_KILL
                 or child.poll() is not None
             ),
-            f"the child to commit {CHUNKS_BEFORE_KILL} chunks",
-            timeout_s=30.0,
+            30.0,
+            what=f"the child to commit {CHUNKS_BEFORE_KILL} chunks",
         )
         assert child.poll() is None, child.stderr.read()
         # Kill late in the flush interval, the worst moment: most ticks are waiting then.
         committed = _committed_ticks(session_factory, session_id)
-        wait_until(lambda: len(produced) >= committed + KILL_TICKS_AFTER_COMMIT, "more ticks")
+        wait_until(lambda: len(produced) >= committed + KILL_TICKS_AFTER_COMMIT, what="more ticks")
         os.kill(child.pid, signal.SIGKILL)
     finally:
         child.kill()

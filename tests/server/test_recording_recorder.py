@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +32,7 @@ from server.recording import (
 from server.recording.recorder import EVENT_KIND_LENGTH, MAX_CHUNK_TICKS
 from server.runtime.ring_buffer import RingBuffer
 from tests.server.postgres import _free_port
+from tests.waiting import wait_until
 
 FIELDS = ("t", "tick", "theta", "lambda_hat1")
 FAST = RecorderConfig(
@@ -67,15 +68,6 @@ def synthetic_rows(first: int, count: int) -> np.ndarray:
 def append_rows(ring: RingBuffer, rows: np.ndarray) -> None:
     for row in rows:
         ring.append(dict(zip(ring.fields, row, strict=True)))
-
-
-def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = DEADLINE_S) -> None:
-    """Poll ``condition`` until it holds; fail with ``what`` after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.005)
 
 
 def saved(factory: sessionmaker[Session], session_id: int) -> Recording:
@@ -233,7 +225,7 @@ def test_a_database_outage_within_the_buffer_loses_nothing(
     recorder.flush()
     switchable.outage = True
     append_rows(ring, synthetic_rows(30, 100))
-    wait_until(lambda: recorder.stats().db_errors >= 3, "three failed attempts")
+    wait_until(lambda: recorder.stats().db_errors >= 3, what="three failed attempts")
     assert recorder.stats().rows_pending == 100  # buffered, the ring never overran
     switchable.outage = False
     recorder.flush()
@@ -258,14 +250,14 @@ def test_an_outage_beyond_the_buffer_is_a_fault_with_the_lost_ticks_named(
     recorder.flush()
     switchable.outage = True
     append_rows(ring, synthetic_rows(30, 10))
-    wait_until(lambda: recorder.stats().db_errors >= 1, "a failed attempt")
+    wait_until(lambda: recorder.stats().db_errors >= 1, what="a failed attempt")
     append_rows(ring, synthetic_rows(40, 90))
-    wait_until(lambda: recorder.stats().rows_read == 130, "the reader to read every row")
+    wait_until(lambda: recorder.stats().rows_read == 130, what="the reader to read every row")
     fault = recorder.stats().fault  # visible at once, before the database is back
     assert fault is not None
     assert "OperationalError" in fault
     switchable.outage = False
-    wait_until(lambda: recorder.stats().rows_pending == 0, "the backlog to be saved")
+    wait_until(lambda: recorder.stats().rows_pending == 0, what="the backlog to be saved")
     append_rows(ring, synthetic_rows(130, 10))
     recorder.flush()
     stats = recorder.stop()
@@ -318,7 +310,7 @@ def test_supervisor_events_are_persisted_and_made_saveable(
     ring = RingBuffer(FIELDS, capacity=64)
     recorder = Recorder(ring, session_id, session_factory, event_source=drain, config=FAST)
     recorder.start()
-    wait_until(lambda: calls >= 3, "the source to be drained three times")
+    wait_until(lambda: calls >= 3, what="the source to be drained three times")
     stats = recorder.stop()
 
     events = sorted(session_events(session_factory, session_id), key=lambda event: event.id)

@@ -1,0 +1,43 @@
+"""Waiting on a condition with a deadline: how tests meet threads, ptys and subprocesses.
+
+No test sleeps and hopes; it polls a condition briefly and fails with a clear message at the
+deadline, so a slow machine makes a test slower, never wrong.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import pytest
+
+DEFAULT_TIMEOUT_S = 10.0
+"""Generous: a condition that holds returns at once; only a failing test waits this long."""
+
+POLL_S = 0.002
+
+
+def wait_until(
+    predicate: Callable[[], bool],
+    timeout_s: float = DEFAULT_TIMEOUT_S,
+    *,
+    what: str = "the condition",
+) -> float:
+    """Seconds until ``predicate`` held; fails the test at the deadline."""
+    start = time.monotonic()
+    while not predicate():
+        if time.monotonic() - start > timeout_s:
+            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(POLL_S)
+    return time.monotonic() - start
+
+
+def holds_within(predicate: Callable[[], bool], timeout_s: float) -> bool:
+    """Whether ``predicate`` becomes true within ``timeout_s`` (to show that something does
+    *not* happen: the whole time is waited)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(POLL_S)
+    return predicate()
