@@ -114,7 +114,7 @@ class SubjectRead(ResponseModel):
 
 
 # The largest limit a request may set, by unit: those of the stimulators the station may drive.
-_LARGEST_LIMIT = {"mA": MAX_CURRENT_MA, "us": MAX_PULSE_WIDTH_US, "nC": MAX_CHARGE_NC}
+LARGEST_LIMIT = {"mA": MAX_CURRENT_MA, "us": MAX_PULSE_WIDTH_US, "nC": MAX_CHARGE_NC}
 
 
 class _ChannelIn(RequestModel):
@@ -144,7 +144,7 @@ ChannelLimitsIn = create_model(  # type: ignore[call-overload]
     per stimulation period (every pulse of a doublet or triplet counted), the rest per pulse.""",
     **{
         limit.name: (
-            Annotated[float, Field(gt=0.0, le=_LARGEST_LIMIT[limit.metadata[UNIT]])],
+            Annotated[float, Field(gt=0.0, le=LARGEST_LIMIT[limit.metadata[UNIT]])],
             ...,
         )
         for limit in fields(ChannelLimits)

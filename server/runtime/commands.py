@@ -24,6 +24,21 @@ class SetSetpoints:
 
 
 @dataclass(frozen=True, slots=True)
+class HoldSetpoints:
+    """Hold the running angle control at a target angle and co-contraction (None: keep the
+    current one), reached along the nominal response (``SetpointOverride``); the protocol
+    waits where it is. Refused (``SetpointsRefused``) unless angle control runs."""
+
+    theta_ref: float | None
+    Tcc_d: float | None
+
+
+@dataclass(frozen=True, slots=True)
+class ReturnToProtocol:
+    """Release :class:`HoldSetpoints`: the protocol continues where it waited, bumplessly."""
+
+
+@dataclass(frozen=True, slots=True)
 class LoadProtocol:
     """Play ``protocol`` from its start (replaces manual setpoints or another protocol)."""
 
@@ -71,5 +86,16 @@ class SetLimits:
     confirm_raise: bool = False
 
 
-Command = SetSetpoints | LoadProtocol | Pause | Resume | Arm | Disarm | Reconfigure | SetLimits
+Command = (
+    SetSetpoints
+    | HoldSetpoints
+    | ReturnToProtocol
+    | LoadProtocol
+    | Pause
+    | Resume
+    | Arm
+    | Disarm
+    | Reconfigure
+    | SetLimits
+)
 """Everything :meth:`ControlRuntime.submit` accepts."""

@@ -49,8 +49,11 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
-from control_core.pipeline import PipelineConfig, PipelineResults, Setpoints
+from control_core.errors import ParameterError
+from control_core.joint_angle import design_angle_controller
+from control_core.pipeline import PipelineConfig, PipelinePhase, PipelineResults, Setpoints
 from control_core.protocol import Protocol, ProtocolPlayer
+from control_core.reference_shaping import SetpointOverride
 from control_core.signals import SAMPLE_PERIOD_S, Measurement
 from devices.interfaces import DeviceError
 from server.runtime.clock import Clock, MonotonicClock
@@ -58,10 +61,12 @@ from server.runtime.commands import (
     Arm,
     Command,
     Disarm,
+    HoldSetpoints,
     LoadProtocol,
     Pause,
     Reconfigure,
     Resume,
+    ReturnToProtocol,
     SetLimits,
     SetSetpoints,
 )
@@ -112,6 +117,10 @@ REST = Setpoints()
 RECORDING_RAMP_DOWN_S = 2.0
 """The longest a stalled recording's pause ramps stimulation down before it disarms: the
 pipeline's rest ramp takes 1.8 s from full recruitment (0.02 of v per tick)."""
+
+
+class SetpointsRefused(Exception):
+    """Manual setpoints asked for while the pipeline does not run angle control."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -180,6 +189,11 @@ class ControlRuntime:
         self.protocol_failure: str | None = None
         """Why the last protocol failed (None: it completed, or none ended yet)."""
         self._manual = REST
+        parameters = tick.pipeline.config.parameters
+        self._override = SetpointOverride(
+            design_angle_controller(parameters.plant, parameters.controller)
+        )
+        """Live manual setpoints over the protocol (:class:`HoldSetpoints`)."""
         self._paused = False
         self._last_record: dict[str, float] | None = None
         self._ticks = 0
@@ -268,6 +282,17 @@ class ControlRuntime:
 
     def set_setpoints(self, setpoints: Setpoints) -> Future[None]:
         return self.submit(SetSetpoints(setpoints))
+
+    def hold_setpoints(self, theta_ref: float | None, Tcc_d: float | None) -> Future[None]:
+        return self.submit(HoldSetpoints(theta_ref, Tcc_d))
+
+    def return_to_protocol(self) -> Future[None]:
+        return self.submit(ReturnToProtocol())
+
+    @property
+    def setpoint_override(self) -> SetpointOverride:
+        """The live manual setpoints (read-only outside the control thread)."""
+        return self._override
 
     def load_protocol(self, protocol: Protocol) -> Future[None]:
         return self.submit(LoadProtocol(protocol))
@@ -506,10 +531,13 @@ class ControlRuntime:
         """This tick's setpoints; None when the protocol just ended (then disarmed)."""
         if self._paused:
             return REST
+        override = self._override
+        if override.holding:  # the protocol waits where it is
+            return override.step(None)
         player = self._player
         if player is None:
-            return self._manual
-        setpoints = player.step(self._last_record)
+            return override.step(self._manual)
+        setpoints = override.step(player.step(self._last_record))
         if setpoints is None:
             self._player = None
             failure = self.protocol_failure = player.failure
@@ -560,6 +588,16 @@ class ControlRuntime:
                         EventKind.SETPOINTS_MANUAL, "Protocol replaced by manual setpoints.", {}
                     )
                 self._manual = setpoints
+            case HoldSetpoints(theta_ref, Tcc_d):
+                self._hold(theta_ref, Tcc_d)
+            case ReturnToProtocol():
+                if self._override.holding:
+                    self._override.release()
+                    self._emit(
+                        EventKind.SETPOINTS_PROTOCOL,
+                        "Manual setpoints released: the protocol continues.",
+                        {},
+                    )
             case LoadProtocol(protocol):
                 self._player = ProtocolPlayer(protocol)
                 self._emit(
@@ -580,6 +618,29 @@ class ControlRuntime:
                 )
             case SetLimits(channels, clinician, confirm_raise):
                 supervisor.set_limits(channels, clinician, confirm_raise=confirm_raise)
+
+    def _hold(self, theta_ref: float | None, Tcc_d: float | None) -> None:
+        """Apply :class:`HoldSetpoints`: only over a running angle control, the target
+        strictly inside the safe angle range (the checks of the request, again here, where
+        the state cannot change under them)."""
+        override = self._override
+        phase = self.tick.pipeline.phase
+        if not override.holding and (self._paused or phase is not PipelinePhase.ANGLE_CONTROL):
+            state = "paused" if self._paused else f"in {phase.value}"
+            raise SetpointsRefused(
+                f"manual setpoints need a running angle control; the pipeline is {state}"
+            )
+        low, high = self.supervisor.config.angle_range_rad
+        if theta_ref is not None and not low < theta_ref < high:
+            raise ParameterError(
+                "theta_ref_rad", f"must lie strictly within {low:g} .. {high:g} rad"
+            )
+        override.hold(theta_ref, Tcc_d)
+        self._emit(
+            EventKind.SETPOINTS_MANUAL,
+            "Manual setpoints: the protocol waits.",
+            {"theta_ref_rad": override.theta_target, "Tcc_d": override.Tcc_target},
+        )
 
     def _check_recording(self, wake_ns: int) -> None:
         """See :meth:`watch_recording`; after the commands, so a fresh arming is checked too."""

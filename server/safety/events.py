@@ -43,6 +43,8 @@ class EventKind(StrEnum):
     PROTOCOL_LOADED = "protocol_loaded"
     PROTOCOL_ENDED = "protocol_ended"
     SETPOINTS_MANUAL = "setpoints_manual"
+    SETPOINTS_PROTOCOL = "setpoints_protocol"
+    """Manual setpoints released: the protocol continues where it waited."""
     PAUSED = "paused"
     RESUMED = "resumed"
     RUNTIME_STARTED = "runtime_started"

@@ -53,6 +53,7 @@ from server.db.models import (
 )
 from server.json_values import json_ready
 from server.recording import RecorderConfig
+from server.runtime.runtime import SetpointsRefused
 from server.safety.events import EventKind, SafetyEvent
 from server.safety.supervisor import ArmRefused, LimitsRefused, SupervisorState
 from server.services.actor import Actor, user_row
@@ -262,23 +263,23 @@ class SessionService:
             if run is None or run.session_id != session_id:
                 run = self._begin(row)
         with run.acting():
-            self._command(run.runtime.arm(user.username), refused="arming refused")
+            self.command(run.runtime.arm(user.username), refused="arming refused")
             return self._transition(session_id, SessionState.ARMED, user)
 
     def start(self, session_id: int, user: Actor) -> SessionView:
         """Start the protocol of an armed session."""
-        run = self._run_of(session_id, SessionState.ARMED)
+        run = self.run_of(session_id, SessionState.ARMED)
         _, protocol = session_plan(self._row(session_id).parameter_snapshot)
         with run.acting():
-            self._command(run.runtime.load_protocol(protocol), refused="start refused")
+            self.command(run.runtime.load_protocol(protocol), refused="start refused")
             return self._transition(session_id, SessionState.RUNNING, user)
 
     def pause(self, session_id: int, user: Actor) -> SessionView:
         """Hold the protocol and disarm: stimulation stops until a clinician resumes."""
-        run = self._run_of(session_id, SessionState.RUNNING)
+        run = self.run_of(session_id, SessionState.RUNNING)
         with run.acting():
-            self._command(run.runtime.pause(), refused="pause refused")
-            self._command(
+            self.command(run.runtime.pause(), refused="pause refused")
+            self.command(
                 run.runtime.disarm("session paused", by=user.username), refused="pause refused"
             )
             return self._transition(session_id, SessionState.PAUSED, user)
@@ -286,11 +287,11 @@ class SessionService:
     def resume(self, session_id: int, user: Actor) -> SessionView:
         """Re-arm (clinician) and continue the protocol where it was paused (``armed`` if it
         had not started: the runtime paused it for the recording; start it next)."""
-        run = self._run_of(session_id, SessionState.PAUSED)
+        run = self.run_of(session_id, SessionState.PAUSED)
         with run.acting():
-            self._command(run.runtime.arm(user.username), refused="re-arming refused")
+            self.command(run.runtime.arm(user.username), refused="re-arming refused")
             armed = self._transition(session_id, SessionState.ARMED, user)
-            self._command(run.runtime.resume(), refused="resume refused")
+            self.command(run.runtime.resume(), refused="resume refused")
             if not run.runtime.protocol_active:
                 return armed
             return self._transition(session_id, SessionState.RUNNING, user)
@@ -519,8 +520,10 @@ class SessionService:
             )
         return row
 
-    def _run_of(self, session_id: int, state: SessionState) -> SessionRun:
-        self._open_row(session_id, state)
+    def run_of(self, session_id: int, *states: SessionState) -> SessionRun:
+        """The run of ``session_id`` if it is in one of ``states`` (409 naming its state, or
+        that it has no runtime here)."""
+        self._open_row(session_id, *states)
         run = self._run
         if run is None or run.session_id != session_id or run.ended.is_set():
             raise StateConflictError(
@@ -550,10 +553,11 @@ class SessionService:
         self._run = run
         return run
 
-    def _command(self, future: Future[None], *, refused: str) -> None:
+    def command(self, future: Future[None], *, refused: str) -> None:
+        """Wait until ``future``'s command applied; a refusal is a 409 starting ``refused``."""
         try:
             self.station.apply(future)
-        except (ArmRefused, LimitsRefused) as error:
+        except (ArmRefused, LimitsRefused, SetpointsRefused) as error:
             raise StateConflictError(f"{refused}: {error}") from None
         except (TimeoutError, RuntimeError) as error:
             # The control thread stopped or hangs: the session cannot go on (a fault ends it).
