@@ -62,12 +62,18 @@ def _protocol(theta_ref: float, Tcc_d: float = 0.05) -> Setpoints:
     return Setpoints(phase=ANGLE, theta_ref=theta_ref, Tcc_d=Tcc_d)
 
 
+def _step(override: SetpointOverride, base: Setpoints | None) -> Setpoints:
+    setpoints = override.step(base)
+    assert setpoints is not None
+    return setpoints
+
+
 def test_a_hold_starts_where_the_protocol_was_and_keeps_an_absent_value() -> None:
     override = SetpointOverride(DESIGN)
     assert override.step(_protocol(0.02)) == _protocol(0.02)  # passes through
     override.hold(theta_ref=0.12, Tcc_d=None)
     assert override.holding
-    held = [override.step(None) for _ in range(300)]
+    held = [_step(override, None) for _ in range(300)]
     thetas = np.array([s.theta_ref for s in held])
     assert all(s.phase is ANGLE and s.Tcc_d == pytest.approx(0.05) for s in held)
     assert thetas[0] - 0.02 == pytest.approx((1 - DESIGN.e1) * (1 - DESIGN.e2) * 0.1)
@@ -75,7 +81,7 @@ def test_a_hold_starts_where_the_protocol_was_and_keeps_an_absent_value() -> Non
     assert thetas[-1] == pytest.approx(0.12, abs=1e-6)
     # A new target while holding continues from where the reference is (no restart).
     override.hold(theta_ref=None, Tcc_d=0.2)
-    nxt = override.step(None)
+    nxt = _step(override, None)
     assert nxt.theta_ref == pytest.approx(0.12, abs=1e-6)
     assert 0.05 < nxt.Tcc_d < 0.05 + LARGEST * 0.15 + 1e-9
 
@@ -85,7 +91,7 @@ def test_the_return_to_the_protocol_is_bumpless_and_then_exact() -> None:
     override.step(_protocol(0.0))
     override.hold(theta_ref=0.1, Tcc_d=0.1)
     for _ in range(300):
-        last = override.step(None)
+        last = _step(override, None)
     override.release()
     assert override.mode is OverrideMode.RETURNING
     # The protocol's reference moves meanwhile (a ramp): the output follows it plus an offset
@@ -93,11 +99,11 @@ def test_the_return_to_the_protocol_is_bumpless_and_then_exact() -> None:
     out = []
     for k in range(400):
         base = _protocol(0.001 * k, 0.0)
-        out.append((base, override.step(base)))
+        out.append((base, _step(override, base)))
     offsets = np.array([s.theta_ref - b.theta_ref for b, s in out])
     assert offsets[0] == pytest.approx(last.theta_ref - 0.0, rel=0.02)
     assert np.all(np.diff(offsets) <= 0.0)
-    changes = np.diff([last.theta_ref] + [s.theta_ref for _, s in out])
+    changes = np.diff(np.array([last.theta_ref] + [s.theta_ref for _, s in out]))
     assert np.abs(changes).max() <= LARGEST * 0.1 + 0.001 + 1e-9
     assert override.mode is OverrideMode.PROTOCOL
     assert out[-1][1] == out[-1][0]  # exactly the protocol's once settled
@@ -107,7 +113,7 @@ def test_a_return_into_another_phase_leaves_the_switch_to_the_pipeline() -> None
     override = SetpointOverride(DESIGN)
     override.step(_protocol(0.0))
     override.hold(theta_ref=0.1, Tcc_d=None)
-    override.step(None)
+    _step(override, None)
     override.release()
     rest = Setpoints()
     assert override.step(rest) == rest
