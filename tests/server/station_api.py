@@ -121,6 +121,9 @@ class StationApi:
     def post(self, path: str, role: Role, body: Any = None) -> httpx2.Response:
         return self.client.post(f"/api/v1{path}", headers=self.auth(role), json=body)
 
+    def put(self, path: str, role: Role, body: Any = None) -> httpx2.Response:
+        return self.client.put(f"/api/v1{path}", headers=self.auth(role), json=body)
+
     def ok(self, response: httpx2.Response, status: int = 200) -> Any:
         assert response.status_code == status, response.text
         return response.json()
