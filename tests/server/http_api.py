@@ -36,6 +36,9 @@ class HttpApi:
     def post(self, path: str, role: Role, body: Any = None) -> httpx.Response:
         return self.http.post(f"/api/v1{path}", headers=self.headers(role), json=body)
 
+    def put(self, path: str, role: Role, body: Any = None) -> httpx.Response:
+        return self.http.put(f"/api/v1{path}", headers=self.headers(role), json=body)
+
     def get(self, path: str, role: Role = Role.VIEWER) -> httpx.Response:
         return self.http.get(f"/api/v1{path}", headers=self.headers(role))
 

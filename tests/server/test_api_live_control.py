@@ -1,5 +1,6 @@
 """Live control of a running session through the real app on a simulated station (virtual
-clock): manual setpoints, λ-gain re-design and channel limits (``server.services.live_control``).
+clock): manual setpoints, λ-gain re-design and channel limits (``server.services.live_control``);
+in process on SQLite and PostgreSQL, and once through a real uvicorn server on loopback.
 
 Each PUT applies at the next tick boundary: on the virtual clock the request runs that one tick
 itself (``Station.apply``), the test runs the others with ``Station.run_virtual``.
@@ -8,9 +9,11 @@ itself (``Station.apply``), the test runs the others with ``Station.run_virtual`
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
+from sqlalchemy.engine import URL
 
 from control_core.gain_tuning import design_gain_from_curve
 from control_core.joint_angle import design_angle_controller
@@ -20,7 +23,9 @@ from control_core.reference_shaping import NominalResponseShaper, OverrideMode
 from server.runtime.runtime import ControlRuntime
 from server.security import Role
 from server.services.live import FIELDS
-from tests.server.station_api import PROTOCOL, StationApi
+from tests.server.station_api import PROTOCOL, StationApi, new_subject
+from tests.server.test_emergency_stop import live_station
+from tests.waiting import wait_until
 
 CALIBRATE = {"phases": PROTOCOL["phases"][:2]}
 """λ-range calibration and λ-gain tuning of both muscles: the subject's calibrations."""
@@ -347,3 +352,47 @@ def test_a_researcher_steers_only_sessions_they_created_and_a_viewer_none(
     )
     api.ok(api.put(f"/sessions/{own}/tuning", Role.RESEARCHER, tuning))
     api.ok(api.post(f"/sessions/{own}/stop", Role.CLINICIAN))
+
+
+def test_live_control_over_real_http(tmp_path: Path) -> None:
+    url = URL.create("sqlite", database=str(tmp_path / "fes.sqlite3"))
+    with live_station(url, tmp_path / "data") as live:
+        api = live.api
+        code = new_subject(api)
+        body = {"subject_code": code, "protocol": CALIBRATE}
+        calibration = api.ok(api.post("/sessions", Role.RESEARCHER, body), 201)["id"]
+        api.ok(api.post(f"/sessions/{calibration}/arm", Role.CLINICIAN))
+        api.ok(api.post(f"/sessions/{calibration}/start", Role.RESEARCHER))
+        live.station.run_virtual()
+        wait_until(
+            lambda: api.ok(api.get(f"/sessions/{calibration}"))["ended_at"] is not None,
+            what="the calibration session to end",
+        )
+        body = {"subject_code": code, "protocol": HOLD}
+        session_id = api.ok(api.post("/sessions", Role.RESEARCHER, body), 201)["id"]
+        api.ok(api.post(f"/sessions/{session_id}/arm", Role.CLINICIAN))
+        api.ok(api.post(f"/sessions/{session_id}/start", Role.RESEARCHER))
+        live.station.run_virtual(max_ticks=CHANGE_AT)
+
+        manual = {"mode": "manual", "theta_ref_rad": TARGET, "Tcc_d": 0.08}
+        assert api.put(f"/sessions/{session_id}/setpoints", Role.VIEWER, manual).status_code == 403
+        held = api.ok(api.put(f"/sessions/{session_id}/setpoints", Role.RESEARCHER, manual))
+        assert (held["mode"], held["theta_ref_rad"], held["Tcc_d"]) == ("manual", TARGET, 0.08)
+        live.station.run_virtual(max_ticks=SETTLE)
+        latest = live.runtime.ring.latest()
+        assert latest is not None
+        assert latest["theta_ref"] == pytest.approx(TARGET, abs=1e-4)
+        assert latest["Tcc_d"] == pytest.approx(0.08, abs=1e-4)
+
+        lower = {"channel": 2, "max_current_mA": 15.0}
+        assert api.put(f"/sessions/{session_id}/limits", Role.RESEARCHER, lower).status_code == 403
+        lowered = api.ok(api.put(f"/sessions/{session_id}/limits", Role.CLINICIAN, lower))
+        assert lowered["limits"]["max_current_mA"] == 15.0
+        assert live.runtime.supervisor.guard.channels[2].max_current_mA == 15.0
+        tuned = api.ok(
+            api.put(f"/sessions/{session_id}/tuning", Role.CLINICIAN, {"muscle": 1, "pole": 0.7})
+        )
+        assert live.runtime.tick.pipeline.config.muscle(1).lambda_gain == tuned["gain"]
+        api.ok(api.post(f"/sessions/{session_id}/stop", Role.CLINICIAN))
+        actions = [entry["actor"] for entry in live.audit("session.setpoints")]
+        assert actions == ["res"]
