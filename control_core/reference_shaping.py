@@ -139,18 +139,19 @@ class SetpointOverride:
         The shaped references start at the last tick's setpoints, at rest, so the first tick
         moves them by the response's first increment only.
         """
+        theta = None if theta_ref is None else finite("theta_ref_rad", theta_ref)
+        tcc = None if Tcc_d is None else finite("Tcc_d", Tcc_d)
+        if tcc is not None and tcc < 0.0:
+            raise ParameterError("Tcc_d", f"co-contraction must be >= 0, got {tcc:g}")
         if self.mode is not OverrideMode.MANUAL:
             start = self._last or Setpoints()
             self._theta.reset(start.theta_ref)
             self._tcc.reset(start.Tcc_d)
             self.theta_target, self.Tcc_target = start.theta_ref, start.Tcc_d
             self.mode = OverrideMode.MANUAL
-        if theta_ref is not None:
-            self.theta_target = finite("theta_ref_rad", theta_ref)
-        if Tcc_d is not None:
-            tcc = finite("Tcc_d", Tcc_d)
-            if tcc < 0.0:
-                raise ParameterError("Tcc_d", f"co-contraction must be >= 0, got {tcc:g}")
+        if theta is not None:
+            self.theta_target = theta
+        if tcc is not None:
             self.Tcc_target = tcc
 
     def release(self) -> None:

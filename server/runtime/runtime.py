@@ -10,7 +10,8 @@ at its absolute deadline (``t_next += period``, never ``sleep(period)``):
 3. measure (a failed read is a fault and the pipeline gets an invalid measurement); the
    sensor reads and the stimulator update of step 6 share one device budget from the
    tick's deadline (:data:`~server.runtime.tick.DEVICE_BUDGET_NS`);
-4. ``ControlPipeline.step`` with the setpoints of the protocol (or the manual ones); a fit
+4. ``ControlPipeline.step`` with the setpoints of the protocol (or the manual ones, or a live
+   hold reached along the nominal response: ``control_core.reference_shaping``); a fit
    request it issued goes to the fit worker, never computed here; a calibration or tuning
    result it applied is an event (``RESULTS_APPLIED``), so the session layer stores it at
    once, not at the session's end;
@@ -633,7 +634,9 @@ class ControlRuntime:
         low, high = self.supervisor.config.angle_range_rad
         if theta_ref is not None and not low < theta_ref < high:
             raise ParameterError(
-                "theta_ref_rad", f"must lie strictly within {low:g} .. {high:g} rad"
+                "theta_ref_rad",
+                f"must lie strictly within the safe angle range {low:g} .. {high:g} rad, "
+                f"got {theta_ref:g}",
             )
         override.hold(theta_ref, Tcc_d)
         self._emit(

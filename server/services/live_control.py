@@ -104,7 +104,10 @@ class LiveControlService:
         theta_ref_rad: float | None = None,
         Tcc_d: float | None = None,
     ) -> SetpointsView:
-        """Hold manual targets (``manual``; None keeps a value) or return to the protocol."""
+        """Hold manual targets (``manual``; None keeps a value) or return to the protocol.
+
+        The runtime checks the target at the tick boundary (``HoldSetpoints``): strictly
+        inside the safe angle range, a finite co-contraction >= 0 (422 naming the field)."""
         run = self.sessions.run_of(session_id, SessionState.RUNNING)
         _authorise(run, user, role, "set the setpoints of")
         runtime = run.runtime
@@ -112,14 +115,6 @@ class LiveControlService:
         if not manual and (theta_ref_rad is not None or Tcc_d is not None):
             field = "theta_ref_rad" if theta_ref_rad is not None else "Tcc_d"
             raise ParameterError(field, 'only with "mode": "manual"')
-        if theta_ref_rad is not None and not low < theta_ref_rad < high:
-            raise ParameterError(
-                "theta_ref_rad",
-                f"must lie strictly within the safe angle range {low:g} .. {high:g} rad, "
-                f"got {theta_ref_rad:g}",
-            )
-        if Tcc_d is not None and not Tcc_d >= 0.0:
-            raise ParameterError("Tcc_d", f"co-contraction must be >= 0, got {Tcc_d:g}")
         with run.acting():
             if manual:
                 future = runtime.hold_setpoints(theta_ref_rad, Tcc_d)

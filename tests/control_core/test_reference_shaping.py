@@ -125,7 +125,10 @@ def test_a_return_into_another_phase_leaves_the_switch_to_the_pipeline() -> None
 )
 def test_a_bad_target_changes_nothing(theta: float | None, tcc: float | None, field: str) -> None:
     override = SetpointOverride(DESIGN)
-    override.step(_protocol(0.0))
+    _step(override, _protocol(0.0))
+    with pytest.raises(ParameterError, match=field):
+        override.hold(theta_ref=theta, Tcc_d=tcc)
+    assert override.mode is OverrideMode.PROTOCOL  # not even the hold began
     override.hold(theta_ref=0.1, Tcc_d=None)
     with pytest.raises(ParameterError, match=field):
         override.hold(theta_ref=theta, Tcc_d=tcc)
