@@ -27,7 +27,7 @@ class SetSetpoints:
 class HoldSetpoints:
     """Hold the running angle control at a target angle and co-contraction (None: keep the
     current one), reached along the nominal response (``SetpointOverride``); the protocol
-    waits where it is. Refused (``SetpointsRefused``) unless angle control runs."""
+    waits where it is. Refused (``CommandRefused``) unless angle control runs."""
 
     theta_ref: float | None
     Tcc_d: float | None
@@ -72,9 +72,15 @@ class Disarm:
 
 @dataclass(frozen=True, slots=True)
 class Reconfigure:
-    """Use ``config`` from this tick on (``ControlPipeline.reconfigure``: bumpless)."""
+    """Use ``config`` from this tick on (``ControlPipeline.reconfigure``: bumpless).
+
+    With ``based_on``, only if the pipeline's configuration is still that one (the one
+    ``config`` was derived from), else refused (``CommandRefused``): a result applied in the
+    meantime is never overwritten.
+    """
 
     config: PipelineConfig
+    based_on: PipelineConfig | None = None
 
 
 @dataclass(frozen=True, slots=True)

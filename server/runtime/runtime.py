@@ -120,8 +120,10 @@ RECORDING_RAMP_DOWN_S = 2.0
 pipeline's rest ramp takes 1.8 s from full recruitment (0.02 of v per tick)."""
 
 
-class SetpointsRefused(Exception):
-    """Manual setpoints asked for while the pipeline does not run angle control."""
+class CommandRefused(Exception):
+    """A command the runtime's state refuses at its tick boundary (nothing changed): manual
+    setpoints while no angle control runs, a reconfiguration of a configuration that changed
+    since it was read."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -304,8 +306,10 @@ class ControlRuntime:
     def resume(self) -> Future[None]:
         return self.submit(Resume())
 
-    def reconfigure(self, config: PipelineConfig) -> Future[None]:
-        return self.submit(Reconfigure(config))
+    def reconfigure(
+        self, config: PipelineConfig, *, based_on: PipelineConfig | None = None
+    ) -> Future[None]:
+        return self.submit(Reconfigure(config, based_on))
 
     def set_limits(
         self, channels: Mapping[int, ChannelLimits], clinician: str, *, confirm_raise: bool = False
@@ -612,8 +616,14 @@ class ControlRuntime:
             case Resume():
                 self._paused = False
                 self._emit(EventKind.RESUMED, "Resumed.", {})
-            case Reconfigure(config):
-                self.tick.pipeline.reconfigure(config)
+            case Reconfigure(config, based_on):
+                pipeline = self.tick.pipeline
+                if based_on is not None and pipeline.config is not based_on:
+                    raise CommandRefused(
+                        "the pipeline's configuration changed since it was read (a "
+                        "calibration or tuning result was applied): read it again"
+                    )
+                pipeline.reconfigure(config)
                 self._emit(
                     EventKind.PARAMETERS_CHANGED, "Pipeline reconfigured.", {"config": repr(config)}
                 )
@@ -628,7 +638,7 @@ class ControlRuntime:
         phase = self.tick.pipeline.phase
         if not override.holding and (self._paused or phase is not PipelinePhase.ANGLE_CONTROL):
             state = "paused" if self._paused else f"in {phase.value}"
-            raise SetpointsRefused(
+            raise CommandRefused(
                 f"manual setpoints need a running angle control; the pipeline is {state}"
             )
         low, high = self.supervisor.config.angle_range_rad

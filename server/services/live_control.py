@@ -174,7 +174,8 @@ class LiveControlService:
         )
         tuned = config.with_lambda_gain(muscle, design.gain)
         with run.acting():
-            self.sessions.command(run.runtime.reconfigure(tuned), refused="tuning refused")
+            future = run.runtime.reconfigure(tuned, based_on=config)
+            self.sessions.command(future, refused="tuning refused")
         version = self._save_gain(run, muscle, tuned, design, user) if save else None
         view = TuningView(
             session_id=session_id,

@@ -53,7 +53,7 @@ from server.db.models import (
 )
 from server.json_values import json_ready
 from server.recording import RecorderConfig
-from server.runtime.runtime import SetpointsRefused
+from server.runtime.runtime import CommandRefused
 from server.safety.events import EventKind, SafetyEvent
 from server.safety.supervisor import ArmRefused, LimitsRefused, SupervisorState
 from server.services.actor import Actor, user_row
@@ -557,7 +557,7 @@ class SessionService:
         """Wait until ``future``'s command applied; a refusal is a 409 starting ``refused``."""
         try:
             self.station.apply(future)
-        except (ArmRefused, LimitsRefused, SetpointsRefused) as error:
+        except (ArmRefused, LimitsRefused, CommandRefused) as error:
             raise StateConflictError(f"{refused}: {error}") from None
         except (TimeoutError, RuntimeError) as error:
             # The control thread stopped or hangs: the session cannot go on (a fault ends it).
