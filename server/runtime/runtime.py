@@ -632,8 +632,8 @@ class ControlRuntime:
 
     def _hold(self, theta_ref: float | None, Tcc_d: float | None) -> None:
         """Apply :class:`HoldSetpoints`: only over a running angle control, the target
-        strictly inside the safe angle range (the checks of the request, again here, where
-        the state cannot change under them)."""
+        strictly inside the safe angle range (checked here, at the tick boundary, where the
+        state cannot change under the check; a refusal changes nothing)."""
         override = self._override
         phase = self.tick.pipeline.phase
         if not override.holding and (self._paused or phase is not PipelinePhase.ANGLE_CONTROL):
