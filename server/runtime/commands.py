@@ -24,6 +24,21 @@ class SetSetpoints:
 
 
 @dataclass(frozen=True, slots=True)
+class HoldSetpoints:
+    """Hold the running angle control at a target angle and co-contraction (None: keep the
+    current one), reached along the nominal response (``SetpointOverride``); the protocol
+    waits where it is. Refused (``CommandRefused``) unless angle control runs."""
+
+    theta_ref: float | None
+    Tcc_d: float | None
+
+
+@dataclass(frozen=True, slots=True)
+class ReturnToProtocol:
+    """Release :class:`HoldSetpoints`: the protocol continues where it waited, bumplessly."""
+
+
+@dataclass(frozen=True, slots=True)
 class LoadProtocol:
     """Play ``protocol`` from its start (replaces manual setpoints or another protocol)."""
 
@@ -57,9 +72,15 @@ class Disarm:
 
 @dataclass(frozen=True, slots=True)
 class Reconfigure:
-    """Use ``config`` from this tick on (``ControlPipeline.reconfigure``: bumpless)."""
+    """Use ``config`` from this tick on (``ControlPipeline.reconfigure``: bumpless).
+
+    With ``based_on``, only if the pipeline's configuration is still that one (the one
+    ``config`` was derived from), else refused (``CommandRefused``): a result applied in the
+    meantime is never overwritten.
+    """
 
     config: PipelineConfig
+    based_on: PipelineConfig | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,5 +92,16 @@ class SetLimits:
     confirm_raise: bool = False
 
 
-Command = SetSetpoints | LoadProtocol | Pause | Resume | Arm | Disarm | Reconfigure | SetLimits
+Command = (
+    SetSetpoints
+    | HoldSetpoints
+    | ReturnToProtocol
+    | LoadProtocol
+    | Pause
+    | Resume
+    | Arm
+    | Disarm
+    | Reconfigure
+    | SetLimits
+)
 """Everything :meth:`ControlRuntime.submit` accepts."""

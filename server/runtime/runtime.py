@@ -10,7 +10,8 @@ at its absolute deadline (``t_next += period``, never ``sleep(period)``):
 3. measure (a failed read is a fault and the pipeline gets an invalid measurement); the
    sensor reads and the stimulator update of step 6 share one device budget from the
    tick's deadline (:data:`~server.runtime.tick.DEVICE_BUDGET_NS`);
-4. ``ControlPipeline.step`` with the setpoints of the protocol (or the manual ones); a fit
+4. ``ControlPipeline.step`` with the setpoints of the protocol (or the manual ones, or a live
+   hold reached along the nominal response: ``control_core.reference_shaping``); a fit
    request it issued goes to the fit worker, never computed here; a calibration or tuning
    result it applied is an event (``RESULTS_APPLIED``), so the session layer stores it at
    once, not at the session's end;
@@ -49,8 +50,11 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
-from control_core.pipeline import PipelineConfig, PipelineResults, Setpoints
+from control_core.errors import ParameterError
+from control_core.joint_angle import design_angle_controller
+from control_core.pipeline import PipelineConfig, PipelinePhase, PipelineResults, Setpoints
 from control_core.protocol import Protocol, ProtocolPlayer
+from control_core.reference_shaping import SetpointOverride
 from control_core.signals import SAMPLE_PERIOD_S, Measurement
 from devices.interfaces import DeviceError
 from server.runtime.clock import Clock, MonotonicClock
@@ -58,10 +62,12 @@ from server.runtime.commands import (
     Arm,
     Command,
     Disarm,
+    HoldSetpoints,
     LoadProtocol,
     Pause,
     Reconfigure,
     Resume,
+    ReturnToProtocol,
     SetLimits,
     SetSetpoints,
 )
@@ -112,6 +118,12 @@ REST = Setpoints()
 RECORDING_RAMP_DOWN_S = 2.0
 """The longest a stalled recording's pause ramps stimulation down before it disarms: the
 pipeline's rest ramp takes 1.8 s from full recruitment (0.02 of v per tick)."""
+
+
+class CommandRefused(Exception):
+    """A command the runtime's state refuses at its tick boundary (nothing changed): manual
+    setpoints while no angle control runs, a reconfiguration of a configuration that changed
+    since it was read."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -180,6 +192,11 @@ class ControlRuntime:
         self.protocol_failure: str | None = None
         """Why the last protocol failed (None: it completed, or none ended yet)."""
         self._manual = REST
+        parameters = tick.pipeline.config.parameters
+        self._override = SetpointOverride(
+            design_angle_controller(parameters.plant, parameters.controller)
+        )
+        """Live manual setpoints over the protocol (:class:`HoldSetpoints`)."""
         self._paused = False
         self._last_record: dict[str, float] | None = None
         self._ticks = 0
@@ -269,6 +286,17 @@ class ControlRuntime:
     def set_setpoints(self, setpoints: Setpoints) -> Future[None]:
         return self.submit(SetSetpoints(setpoints))
 
+    def hold_setpoints(self, theta_ref: float | None, Tcc_d: float | None) -> Future[None]:
+        return self.submit(HoldSetpoints(theta_ref, Tcc_d))
+
+    def return_to_protocol(self) -> Future[None]:
+        return self.submit(ReturnToProtocol())
+
+    @property
+    def setpoint_override(self) -> SetpointOverride:
+        """The live manual setpoints (read-only outside the control thread)."""
+        return self._override
+
     def load_protocol(self, protocol: Protocol) -> Future[None]:
         return self.submit(LoadProtocol(protocol))
 
@@ -278,8 +306,10 @@ class ControlRuntime:
     def resume(self) -> Future[None]:
         return self.submit(Resume())
 
-    def reconfigure(self, config: PipelineConfig) -> Future[None]:
-        return self.submit(Reconfigure(config))
+    def reconfigure(
+        self, config: PipelineConfig, *, based_on: PipelineConfig | None = None
+    ) -> Future[None]:
+        return self.submit(Reconfigure(config, based_on))
 
     def set_limits(
         self, channels: Mapping[int, ChannelLimits], clinician: str, *, confirm_raise: bool = False
@@ -506,10 +536,13 @@ class ControlRuntime:
         """This tick's setpoints; None when the protocol just ended (then disarmed)."""
         if self._paused:
             return REST
+        override = self._override
+        if override.holding:  # the protocol waits where it is
+            return override.step(None)
         player = self._player
         if player is None:
-            return self._manual
-        setpoints = player.step(self._last_record)
+            return override.step(self._manual)
+        setpoints = override.step(player.step(self._last_record))
         if setpoints is None:
             self._player = None
             failure = self.protocol_failure = player.failure
@@ -560,6 +593,16 @@ class ControlRuntime:
                         EventKind.SETPOINTS_MANUAL, "Protocol replaced by manual setpoints.", {}
                     )
                 self._manual = setpoints
+            case HoldSetpoints(theta_ref, Tcc_d):
+                self._hold(theta_ref, Tcc_d)
+            case ReturnToProtocol():
+                if self._override.holding:
+                    self._override.release()
+                    self._emit(
+                        EventKind.SETPOINTS_PROTOCOL,
+                        "Manual setpoints released: the protocol continues.",
+                        {},
+                    )
             case LoadProtocol(protocol):
                 self._player = ProtocolPlayer(protocol)
                 self._emit(
@@ -573,13 +616,44 @@ class ControlRuntime:
             case Resume():
                 self._paused = False
                 self._emit(EventKind.RESUMED, "Resumed.", {})
-            case Reconfigure(config):
-                self.tick.pipeline.reconfigure(config)
+            case Reconfigure(config, based_on):
+                pipeline = self.tick.pipeline
+                if based_on is not None and pipeline.config is not based_on:
+                    raise CommandRefused(
+                        "the pipeline's configuration changed since it was read (a "
+                        "calibration or tuning result was applied): read it again"
+                    )
+                pipeline.reconfigure(config)
                 self._emit(
                     EventKind.PARAMETERS_CHANGED, "Pipeline reconfigured.", {"config": repr(config)}
                 )
             case SetLimits(channels, clinician, confirm_raise):
                 supervisor.set_limits(channels, clinician, confirm_raise=confirm_raise)
+
+    def _hold(self, theta_ref: float | None, Tcc_d: float | None) -> None:
+        """Apply :class:`HoldSetpoints`: only over a running angle control, the target
+        strictly inside the safe angle range (checked here, at the tick boundary, where the
+        state cannot change under the check; a refusal changes nothing)."""
+        override = self._override
+        phase = self.tick.pipeline.phase
+        if not override.holding and (self._paused or phase is not PipelinePhase.ANGLE_CONTROL):
+            state = "paused" if self._paused else f"in {phase.value}"
+            raise CommandRefused(
+                f"manual setpoints need a running angle control; the pipeline is {state}"
+            )
+        low, high = self.supervisor.config.angle_range_rad
+        if theta_ref is not None and not low < theta_ref < high:
+            raise ParameterError(
+                "theta_ref_rad",
+                f"must lie strictly within the safe angle range {low:g} .. {high:g} rad, "
+                f"got {theta_ref:g}",
+            )
+        override.hold(theta_ref, Tcc_d)
+        self._emit(
+            EventKind.SETPOINTS_MANUAL,
+            "Manual setpoints: the protocol waits.",
+            {"theta_ref_rad": override.theta_target, "Tcc_d": override.Tcc_target},
+        )
 
     def _check_recording(self, wake_ns: int) -> None:
         """See :meth:`watch_recording`; after the commands, so a fresh arming is checked too."""
