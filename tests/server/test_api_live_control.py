@@ -23,8 +23,8 @@ from control_core.reference_shaping import NominalResponseShaper, OverrideMode
 from server.runtime.runtime import ControlRuntime
 from server.security import Role
 from server.services.live import FIELDS
+from tests.server.live_station import live_station
 from tests.server.station_api import PROTOCOL, StationApi, new_subject
-from tests.server.test_emergency_stop import live_station
 from tests.waiting import wait_until
 
 CALIBRATE = {"phases": PROTOCOL["phases"][:2]}
