@@ -38,6 +38,10 @@ V_NON_CONTRACTIVE = 0.05
 """``v_NonContractive``: pulses that evoke a measurable artefact floor but no contraction."""
 
 
+DEFAULT_MIN_RESPONSE_SNR = 5.0
+"""The fitted recruitment amplitude must exceed this many baseline noise SDs by default."""
+
+
 @dataclass(frozen=True, slots=True)
 class LambdaRangeParams:
     """The open-loop sequence and the acceptance criteria of the λ-range calibration.
@@ -55,7 +59,7 @@ class LambdaRangeParams:
     """Leading baseline samples left out of λ_base (Klauer skips one: filter start-up)."""
     shape: RecruitmentShape | None = None
     """Shape to fit; None fits every shape and keeps the one with the smallest RMSE."""
-    min_response_snr: float = 5.0
+    min_response_snr: float = DEFAULT_MIN_RESPONSE_SNR
     """The fitted recruitment amplitude must exceed this many baseline noise SDs."""
     min_plateau_samples: int = 5
     """Up-ramp samples required at or above the fitted saturation (≈ 0.2 s: saturation reached)."""

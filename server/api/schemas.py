@@ -22,6 +22,12 @@ from pydantic import (
     field_validator,
 )
 
+from control_core.errors import ParameterError
+from control_core.plausible_ranges import (
+    LAMBDA_FEATURE_MAX,
+    MAX_JOINT_ANGLE_RAD,
+    MAX_LAMBDA_GAIN,
+)
 from control_core.recruitment import RecruitmentShape
 from server.db.models import MUSCLE_LENGTH, USERNAME_LENGTH, ReferenceProfile, SessionState
 from server.db.repository import SUBJECT_CODE_PATTERN, ChannelSetup
@@ -159,16 +165,35 @@ ChannelLimitsRead = create_model(  # type: ignore[call-overload]
 
 
 class SetupCreate(RequestModel):
-    """A new set-up version; it becomes the active one."""
+    """A new set-up version; it becomes the active one.
+
+    ``angle_min_rad`` and ``angle_max_rad`` (both or neither): the clinician's range of motion
+    around the rest angle 0. A session's safe range is the model's intersected with it: a
+    model can narrow the clinician's range, never widen it (docs/physiological-bounds.md).
+    """
 
     channel_limits: list[ChannelLimitsIn] = Field(min_length=1, max_length=MAX_CHANNEL)
     notes: Notes = ""
+    angle_min_rad: Annotated[float, Field(ge=-MAX_JOINT_ANGLE_RAD, lt=0.0)] | None = None
+    angle_max_rad: Annotated[float, Field(gt=0.0, le=MAX_JOINT_ANGLE_RAD)] | None = None
+
+    def range_of_motion_rad(self) -> tuple[float, float] | None:
+        """(angle_min_rad, angle_max_rad), None if neither is set; one alone is an error."""
+        if self.angle_min_rad is None and self.angle_max_rad is None:
+            return None
+        if self.angle_min_rad is None:
+            raise ParameterError("angle_min_rad", "needed with angle_max_rad (both or neither)")
+        if self.angle_max_rad is None:
+            raise ParameterError("angle_max_rad", "needed with angle_min_rad (both or neither)")
+        return (self.angle_min_rad, self.angle_max_rad)
 
 
 class SetupRead(ResponseModel):
     version: int
     notes: str
     channel_limits: list[ChannelLimitsRead]
+    angle_min_rad: float | None
+    angle_max_rad: float | None
     created_by_id: int
     created_at: datetime
 
@@ -181,30 +206,39 @@ class SetupVersions(ResponseModel):
 # --- λ-calibrations ------------------------------------------------------------------------------
 
 
+# The plausible ranges of control_core.plausible_ranges (docs/physiological-bounds.md); the
+# service checks the rules between fields (threshold < saturation, the λ-loop's stability).
+LambdaLevel = Annotated[float, Field(ge=0.0, le=LAMBDA_FEATURE_MAX)]
+Intensity = Annotated[float, Field(ge=0.0, le=1.0)]
+
+
 class RecruitmentCurveIn(RequestModel):
-    """rc(v) in normalised units (``control_core.recruitment.RecruitmentCurve``)."""
+    """rc(v) in normalised units (``control_core.recruitment.RecruitmentCurve``):
+    0 ≤ threshold < saturation ≤ 1."""
 
     shape: RecruitmentShape
-    threshold: float
-    saturation: float
-    lambda_max: Annotated[float, Field(gt=0.0)] = 1.0
+    threshold: Intensity
+    saturation: Intensity
+    lambda_max: Annotated[float, Field(gt=0.0, le=LAMBDA_FEATURE_MAX)] = 1.0
 
 
 class LambdaControllerIn(RequestModel):
-    """The λ-controller of the muscle (``control_core.lambda_control.LambdaControllerParams``)."""
+    """The λ-controller of the muscle (``control_core.lambda_control.LambdaControllerParams``);
+    with a curve, gain · max rc′ < 2 keeps the λ-loop's pole inside the unit circle."""
 
-    gain: Annotated[float, Field(gt=0.0)]
+    gain: Annotated[float, Field(gt=0.0, le=MAX_LAMBDA_GAIN)]
     v_min: Annotated[float, Field(ge=0.0, lt=1.0)]
     v_max: Annotated[float, Field(gt=0.0, le=1.0)]
 
 
 class CalibrationValues(RequestModel):
-    """What the runtime needs of a calibration: the levels that normalise λ̂, optionally the
-    recruitment curve and the controller designed on it (docs/control-core.md)."""
+    """What the runtime needs of a calibration: the levels that normalise λ̂
+    (0 ≤ lambda_base < lambda_max), optionally the baseline noise (at most a fifth of that
+    range), the recruitment curve and the controller designed on it (docs/control-core.md)."""
 
-    lambda_base: float
-    lambda_max: float
-    noise_std: Annotated[float, Field(ge=0.0)] | None = None
+    lambda_base: LambdaLevel
+    lambda_max: LambdaLevel
+    noise_std: Annotated[float, Field(ge=0.0, le=LAMBDA_FEATURE_MAX)] | None = None
     curve: RecruitmentCurveIn | None = None
     controller: LambdaControllerIn | None = None
 
@@ -246,7 +280,13 @@ class Provenance(RequestModel):
 
 
 class IdentificationCreate(RequestModel):
-    """A Table-I parameter set (checked by ``control_core.parameters``) with its fit."""
+    """A Table-I parameter set with its fit, checked by ``control_core.plausible_ranges``:
+    Ta equal to the station's period (0.036 s), Km_J, Rm_J, ks1_J, ks2_J within a decade of the
+    paper's Table I, 0.1 ≤ theta_max1 ≤ π, −π ≤ theta_max2 ≤ −0.1 rad, a and b1, b2 from
+    physiological time constants, Rm_J > Ta·Km_J, and a safe range (]theta_max2, theta_max1[
+    shrunk by 10 %) containing the rest angle 0 (docs/physiological-bounds.md). A refusal is
+    a 422 naming ``parameters.<field>`` and the allowed range.
+    """
 
     parameters: JsonDocument
     fit_metrics: dict[Annotated[Text, Field(min_length=1, max_length=64)], float] = {}

@@ -157,12 +157,21 @@ class Subject(Base):
     __table_args__ = (CheckConstraint("code <> ''", name="code_not_empty"),)
 
 
+RANGE_OF_MOTION_RULE = (
+    "(angle_min_rad IS NULL AND angle_max_rad IS NULL) OR (angle_min_rad < 0 AND angle_max_rad > 0)"
+)
+"""A set-up's range of motion is absent, or contains the rest angle 0 rad."""
+
+
 class StimulationSetup(SubjectRecord, Base):
     """A versioned electrode/channel set-up of one subject with the clinician's limits."""
 
     __tablename__ = "stimulation_setups"
 
     notes: Mapped[str] = mapped_column(Text, default="")
+    # The clinician's range of motion [rad], both or neither: the safe range never exceeds it.
+    angle_min_rad: Mapped[float | None]
+    angle_max_rad: Mapped[float | None]
 
     channel_limits: Mapped[list[StimulationChannelLimit]] = relationship(
         order_by="StimulationChannelLimit.channel", lazy="selectin"
@@ -172,7 +181,15 @@ class StimulationSetup(SubjectRecord, Base):
         UniqueConstraint("subject_id", "version"),
         UniqueConstraint("subject_id", "id"),  # target of the active-pointer foreign key
         CheckConstraint("version >= 1", name="version_positive"),
+        CheckConstraint(RANGE_OF_MOTION_RULE, name="range_of_motion_contains_rest"),
     )
+
+    @property
+    def range_of_motion_rad(self) -> tuple[float, float] | None:
+        """The clinician's (angle_min_rad, angle_max_rad), or None when not set."""
+        if self.angle_min_rad is None or self.angle_max_rad is None:
+            return None
+        return (self.angle_min_rad, self.angle_max_rad)
 
 
 class StimulationChannelLimit(ImmutableRow, Base):

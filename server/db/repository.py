@@ -24,6 +24,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from control_core.errors import ParameterError
+from control_core.plausible_ranges import check_range_of_motion
 from server.db.base import utcnow
 from server.db.errors import (
     AlreadyExistsError,
@@ -491,8 +492,13 @@ def create_setup_version(
     channel_limits: Sequence[ChannelSetup],
     actor: User,
     notes: str = "",
+    range_of_motion_rad: tuple[float, float] | None = None,
 ) -> StimulationSetup:
-    """Save a new set-up (channels and their limits) of ``subject`` and make it active."""
+    """Save a new set-up (channels and their limits, optionally the clinician's range of motion
+    (angle_min_rad, angle_max_rad)) of ``subject`` and make it active."""
+    angle_min, angle_max = (None, None) if range_of_motion_rad is None else range_of_motion_rad
+    if range_of_motion_rad is not None:
+        angle_min, angle_max = check_range_of_motion(*range_of_motion_rad)
     if not channel_limits:
         raise ParameterError("channel_limits", "a set-up needs at least one channel")
     channels = [limits.channel for limits in channel_limits]
@@ -508,8 +514,17 @@ def create_setup_version(
         SETUPS.key(subject),
         subject,
         actor,
-        {"notes": notes, "channel_limits": rows},
-        audited={"channel_limits": [limits.as_record() for limits in channel_limits]},
+        {
+            "notes": notes,
+            "channel_limits": rows,
+            "angle_min_rad": angle_min,
+            "angle_max_rad": angle_max,
+        },
+        audited={
+            "channel_limits": [limits.as_record() for limits in channel_limits],
+            "angle_min_rad": angle_min,
+            "angle_max_rad": angle_max,
+        },
     )
 
 

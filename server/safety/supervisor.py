@@ -71,6 +71,10 @@ DEFAULT_ANGLE_MARGIN_FRACTION = 0.1
 """Default safe range: ]θmax2, θmax1[ shrunk by 10 % of its width at each end (our choice; the
 clinician sets the subject's range)."""
 
+REST_ANGLE_RAD = 0.0
+"""θ = 0 is the arm's rest position (the angle's definition): every safe range contains it, or
+a session could not even be armed with the arm at rest."""
+
 STOP_TIMEOUT_S = 0.1
 """Wait for the stimulator's Stop acknowledgement (SM2 MaxResponseTime)."""
 
@@ -191,22 +195,54 @@ class SupervisorConfig:
         cls,
         plant: PlantParameters,
         angle_range_rad: tuple[float, float] | None = None,
+        *,
+        clinician_range_rad: tuple[float, float] | None = None,
         **options: Any,
     ) -> SupervisorConfig:
-        """A config whose safe range lies strictly inside the plant's ]θmax2, θmax1[.
+        """A config whose safe range lies strictly inside the plant's ]θmax2, θmax1[, inside
+        the clinician's range of motion ``clinician_range_rad`` (if set) and contains the rest
+        angle :data:`REST_ANGLE_RAD`.
 
-        Without ``angle_range_rad``, the range is shrunk by :data:`DEFAULT_ANGLE_MARGIN_FRACTION`.
+        Without ``angle_range_rad``, the range is the model's shrunk by
+        :data:`DEFAULT_ANGLE_MARGIN_FRACTION`, intersected with the clinician's: a model can
+        narrow the clinician's range, never widen it. A model whose derived range leaves out
+        the rest angle is refused, naming the θmax whose end of the range does.
         """
         lower, upper = plant.theta_max2, plant.theta_max1
         if angle_range_rad is None:
             margin = DEFAULT_ANGLE_MARGIN_FRACTION * (upper - lower)
-            angle_range_rad = (lower + margin, upper - margin)
+            low, high = lower + margin, upper - margin
+            if not low < REST_ANGLE_RAD < high:
+                raise ParameterError(
+                    "theta_max2" if low >= REST_ANGLE_RAD else "theta_max1",
+                    f"the safe range derived from this model, {low:.4g} .. {high:.4g} rad "
+                    f"(]theta_max2, theta_max1[ = ]{lower:g}, {upper:g}[ shrunk by "
+                    f"{DEFAULT_ANGLE_MARGIN_FRACTION:.0%} of its width), must contain the rest "
+                    f"angle {REST_ANGLE_RAD:g} rad",
+                )
+            if clinician_range_rad is not None:
+                low = max(low, clinician_range_rad[0])
+                high = min(high, clinician_range_rad[1])
+            angle_range_rad = (low, high)
         low, high = angle_range_rad
         if not lower < low < high < upper:
             raise ParameterError(
                 "angle_range_rad",
                 f"must lie strictly within the model's range {lower:g} .. {upper:g} rad, "
                 f"got {low:g} .. {high:g}",
+            )
+        if clinician_range_rad is not None:
+            least, most = clinician_range_rad
+            if not least <= low < high <= most:
+                raise ParameterError(
+                    "angle_range_rad",
+                    f"must lie within the clinician's range of motion {least:g} .. {most:g} rad "
+                    f"(angle_min_rad .. angle_max_rad of the set-up), got {low:g} .. {high:g}",
+                )
+        if not low < REST_ANGLE_RAD < high:
+            raise ParameterError(
+                "angle_range_rad",
+                f"must contain the rest angle {REST_ANGLE_RAD:g} rad, got {low:g} .. {high:g}",
             )
         return cls(angle_range_rad=angle_range_rad, **options)
 

@@ -1,4 +1,9 @@
-"""Model identifications: Table-I parameter sets validated by the control core."""
+"""Model identifications: Table-I parameter sets validated by the control core.
+
+A saved or re-activated identification must be plausible for an arm
+(:mod:`control_core.plausible_ranges`, docs/physiological-bounds.md) and give a safe range that
+contains the rest angle inside the subject's range of motion (:meth:`SupervisorConfig.for_plant`).
+"""
 
 from __future__ import annotations
 
@@ -6,14 +11,31 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
+from control_core.errors import ParameterError
 from control_core.parameters import (
+    ParameterSet,
     PlantParameters,
     parameter_set_from_mapping,
     parameter_set_to_mapping,
 )
+from control_core.plausible_ranges import check_plausible_parameter_set
 from server.db import repository
 from server.db.models import ModelIdentification, Subject, User
+from server.safety.supervisor import SupervisorConfig
+from server.services.errors import StateConflictError
 from server.services.validation import field_prefix
+
+
+def plausible_parameter_set(db: Session, subject: Subject, parameters: Any) -> ParameterSet:
+    """The parameter set of ``parameters`` if it is plausible and its safe range fits the
+    subject's active set-up; else a ParameterError naming the field."""
+    parameter_set = check_plausible_parameter_set(parameter_set_from_mapping(parameters))
+    setup = repository.get_active_setup(db, subject)
+    SupervisorConfig.for_plant(
+        parameter_set.plant,
+        clinician_range_rad=None if setup is None else setup.range_of_motion_rad,
+    )
+    return parameter_set
 
 
 def create_identification(
@@ -27,12 +49,12 @@ def create_identification(
 ) -> ModelIdentification:
     """Save a new active identification of ``subject``.
 
-    ``parameters`` must pass :func:`parameter_set_from_mapping` (field names and ranges of
-    Table I); it is stored complete, with the defaults (Ta, controller) filled in, so that a
-    later change of a default cannot change what was saved.
+    ``parameters`` must pass :func:`plausible_parameter_set` (field names of Table I, the
+    plausible ranges); it is stored complete, with the defaults (Ta, controller) filled in, so
+    that a later change of a default cannot change what was saved.
     """
     with field_prefix("parameters"):
-        parameter_set = parameter_set_from_mapping(parameters)
+        parameter_set = plausible_parameter_set(db, subject, parameters)
     return repository.create_identification_version(
         db,
         subject=subject,
@@ -41,6 +63,27 @@ def create_identification(
         provenance=provenance,
         actor=actor,
     )
+
+
+def usable_plant(db: Session, subject: Subject, row: ModelIdentification) -> PlantParameters:
+    """The plant of a saved identification that may be activated or run; a StateConflictError
+    (409) names the field of one saved before these bounds existed that is implausible."""
+    try:
+        return plausible_parameter_set(db, subject, row.parameters).plant
+    except ParameterError as error:
+        raise StateConflictError(
+            f"identification v{row.version} of {subject.code!r} cannot be used: parameters."
+            f"{error.field}: {error.reason}; save a new identification"
+        ) from None
+
+
+def activate_identification(
+    db: Session, subject: Subject, row: ModelIdentification, actor: User
+) -> ModelIdentification:
+    """Make a saved identification the active one again, if it is still usable."""
+    usable_plant(db, subject, row)
+    repository.set_active_identification(db, row, actor)
+    return row
 
 
 def plant_of(identification: ModelIdentification) -> PlantParameters:

@@ -31,6 +31,7 @@ from server.safety.guard import why_limits_never_stimulate
 from server.safety.limits import ChannelLimits
 from server.safety.supervisor import SupervisorConfig
 from server.services.errors import StateConflictError
+from server.services.identification import usable_plant
 from server.services.validation import field_prefix
 from server.station_service import Station
 
@@ -85,6 +86,10 @@ def calibration_values(
     return json_ready(values)
 
 
+def _range_or_none(value: list[float] | None) -> tuple[float, float] | None:
+    return None if value is None else (value[0], value[1])
+
+
 def session_plan(snapshot: Mapping[str, Any]) -> tuple[RuntimePlan, Protocol]:
     """The runtime plan and the validated protocol of a session's snapshot."""
     parameters = parameter_set_from_mapping(snapshot["identification"]["parameters"])
@@ -103,6 +108,8 @@ def session_plan(snapshot: Mapping[str, Any]) -> tuple[RuntimePlan, Protocol]:
     supervisor = SupervisorConfig.for_plant(
         parameters.plant,
         angle_range_rad=tuple(snapshot["angle_range_rad"]),
+        # Absent from snapshots saved before set-ups had a range of motion: none.
+        clinician_range_rad=_range_or_none(snapshot.get("range_of_motion_rad")),
         # Absent from snapshots saved before the heartbeat existed: off.
         heartbeat_timeout_s=snapshot.get("heartbeat_timeout_s"),
     )
@@ -122,8 +129,11 @@ def checked_model(
         raise StateConflictError(
             f"subject {subject.code!r} has no model identification: save one before a session"
         )
-    plant = parameter_set_from_mapping(identification.parameters).plant
-    supervisor = SupervisorConfig.for_plant(plant)
+    plant = usable_plant(db, subject, identification)
+    setup = repository.get_active_setup(db, subject)
+    supervisor = SupervisorConfig.for_plant(
+        plant, clinician_range_rad=None if setup is None else setup.range_of_motion_rad
+    )
     with field_prefix("protocol"):
         protocol_from_mapping(protocol, plant.Ta, angle_range_rad=supervisor.angle_range_rad)
     return identification, supervisor
@@ -152,6 +162,7 @@ def parameter_snapshot(
             f"{missing}: this station stimulates muscle 1 on channel {station.channels[0]} "
             f"and muscle 2 on channel {station.channels[1]}"
         )
+    range_of_motion = setup.range_of_motion_rad
     limits: dict[str, Any] = {}
     calibrations: dict[str, Any] = {}
     for muscle, channel in zip(MUSCLES, station.channels, strict=True):
@@ -179,6 +190,7 @@ def parameter_snapshot(
         "setup_version": setup.version,
         "limits": limits,
         "calibrations": calibrations,
+        "range_of_motion_rad": None if range_of_motion is None else list(range_of_motion),
         "angle_range_rad": list(supervisor.angle_range_rad),
         "heartbeat_timeout_s": heartbeat_timeout_s,
         "protocol": protocol,

@@ -84,5 +84,4 @@ def activate_calibration(
 ) -> LambdaCalibration:
     """Make an older calibration version (e.g. last session's) the active one again."""
     row = repository.get_calibration_version(db, subject, muscle, version)
-    repository.set_active_calibration(db, row, user)
-    return row
+    return calibration.activate_calibration(db, subject, row, user)

@@ -70,5 +70,4 @@ def activate_identification(
 ) -> ModelIdentification:
     """Make an older identification version the active one again."""
     row = repository.get_identification_version(db, subject, version)
-    repository.set_active_identification(db, row, user)
-    return row
+    return identification.activate_identification(db, subject, row, user)

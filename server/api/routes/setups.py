@@ -24,6 +24,7 @@ def create_setup(
         channel_limits=[limits.channel_setup() for limits in body.channel_limits],
         actor=clinician,
         notes=body.notes,
+        range_of_motion_rad=body.range_of_motion_rad(),
     )
 
 
