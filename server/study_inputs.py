@@ -19,12 +19,14 @@ import numpy as np
 
 from control_core.errors import ParameterError
 from control_core.parameters import PRESETS, ParameterSet, parameter_set_from_mapping
+from control_core.plausible_ranges import check_plausible_parameter_set
 from devices.simulated import SubjectConfig, list_presets, load_subject_config
 from server.input_error import InputError
 
 
 def load_parameter_set(name_or_path: str) -> ParameterSet:
-    """A named preset (``table-1a``, ``table-1b``) or a JSON file of named fields."""
+    """A named preset (``table-1a``, ``table-1b``) or a JSON file of named fields, within the
+    plausible ranges of an arm (control_core.plausible_ranges, as the station's API checks)."""
     if name_or_path in PRESETS:
         return PRESETS[name_or_path]
     path = Path(name_or_path)
@@ -37,7 +39,7 @@ def load_parameter_set(name_or_path: str) -> ParameterSet:
     except json.JSONDecodeError as error:
         raise InputError(path, f"not valid JSON: {error.msg}", line=error.lineno) from None
     try:
-        return parameter_set_from_mapping(data)
+        return check_plausible_parameter_set(parameter_set_from_mapping(data))
     except ParameterError as error:
         raise InputError(
             path, error.reason, line=_line_of_key(text, error.field), field=error.field
