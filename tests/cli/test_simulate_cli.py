@@ -165,6 +165,8 @@ BAD_PARAMETERS = {
     "wrong sign": ({"theta_max2": 0.5}, "theta_max2"),
     "unknown": ({"Jm": 1.0}, "Jm"),
     "controller": ({"Tr": -0.3}, "Tr"),
+    "implausible": ({"Km_J": 1e308}, "Km_J"),
+    "another period": ({"Ta": 0.01}, "Ta"),
 }
 
 
