@@ -26,15 +26,20 @@ from server.services.errors import StateConflictError
 from server.services.validation import field_prefix
 
 
-def plausible_parameter_set(db: Session, subject: Subject, parameters: Any) -> ParameterSet:
-    """The parameter set of ``parameters`` if it is plausible and its safe range fits the
-    subject's active set-up; else a ParameterError naming the field."""
-    parameter_set = check_plausible_parameter_set(parameter_set_from_mapping(parameters))
+def subject_safe_range(db: Session, subject: Subject, plant: PlantParameters) -> SupervisorConfig:
+    """The supervisor config whose ``angle_range_rad`` is ``subject``'s safe range with model
+    ``plant``: the model's range within the active set-up's range of motion (if it has one)."""
     setup = repository.get_active_setup(db, subject)
-    SupervisorConfig.for_plant(
-        parameter_set.plant,
-        clinician_range_rad=None if setup is None else setup.range_of_motion_rad,
+    return SupervisorConfig.for_plant(
+        plant, clinician_range_rad=None if setup is None else setup.range_of_motion_rad
     )
+
+
+def plausible_parameter_set(db: Session, subject: Subject, parameters: Any) -> ParameterSet:
+    """The parameter set of ``parameters`` if it is plausible and gives the subject a safe range
+    (:func:`subject_safe_range`); else a ParameterError naming the field."""
+    parameter_set = check_plausible_parameter_set(parameter_set_from_mapping(parameters))
+    subject_safe_range(db, subject, parameter_set.plant)
     return parameter_set
 
 

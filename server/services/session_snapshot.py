@@ -31,7 +31,7 @@ from server.safety.guard import why_limits_never_stimulate
 from server.safety.limits import ChannelLimits
 from server.safety.supervisor import SupervisorConfig
 from server.services.errors import StateConflictError
-from server.services.identification import usable_plant
+from server.services.identification import subject_safe_range, usable_plant
 from server.services.validation import field_prefix
 from server.station_service import Station
 
@@ -130,10 +130,7 @@ def checked_model(
             f"subject {subject.code!r} has no model identification: save one before a session"
         )
     plant = usable_plant(db, subject, identification)
-    setup = repository.get_active_setup(db, subject)
-    supervisor = SupervisorConfig.for_plant(
-        plant, clinician_range_rad=None if setup is None else setup.range_of_motion_rad
-    )
+    supervisor = subject_safe_range(db, subject, plant)
     with field_prefix("protocol"):
         protocol_from_mapping(protocol, plant.Ta, angle_range_rad=supervisor.angle_range_rad)
     return identification, supervisor
