@@ -4,11 +4,13 @@ cannot be activated or run (409); the set-up's range of motion narrows the sessi
 
 from __future__ import annotations
 
+import math
 import uuid
 from typing import Any
 
 import pytest
 
+from control_core.plausible_ranges import PLANT_RANGES, calcium_pole_range, lambda_pole_range
 from server.db import repository
 from server.security import Role
 from tests.server.station_api import NOMINAL, PROTOCOL, SETUP, StationApi
@@ -62,6 +64,47 @@ def test_an_implausible_identification_is_refused_naming_the_field_and_range(
     assert error["loc"] == ["body", "parameters", field]
     assert allowed in error["msg"]
     assert api.ok(api.get(path))["versions"] == []
+
+
+# Each bound's edge with the rest of the model adjusted so that no other rule decides: a small
+# Km_J for the smallest Rm_J (Rm_J > Ta·Km_J), a θmax on the other side that keeps rest inside
+# the safe range.
+EDGE_CONTEXT = {
+    "Rm_J": {"Km_J": 0.5},
+    "theta_max1": {"theta_max2": -0.5},
+    "theta_max2": {"theta_max1": 0.5},
+}
+
+
+def _edges() -> list[tuple[str, float, float]]:
+    bounds = {
+        **PLANT_RANGES,
+        "a": calcium_pole_range(),
+        "b1": lambda_pole_range(),
+        "b2": lambda_pole_range(),
+    }
+    return [
+        (name, edge, beyond)
+        for name, bound in bounds.items()
+        for edge, beyond in (
+            (bound.low, math.nextafter(bound.low, -math.inf)),
+            (bound.high, math.nextafter(bound.high, math.inf)),
+        )
+        if beyond >= 0.0 or name not in ("a", "b1", "b2")  # a negative pole: a 422 anyway
+    ]
+
+
+@pytest.mark.parametrize(("name", "edge", "beyond"), _edges(), ids=str)
+def test_each_identification_bound_is_inclusive_and_the_next_value_refused(
+    api: StationApi, name: str, edge: float, beyond: float
+) -> None:
+    code = _subject(api)
+    path = f"/subjects/{code}/identifications"
+    parameters = {**NOMINAL, **EDGE_CONTEXT.get(name, {})}
+    [error] = _refusal(api, path, {**IDENTIFICATION, "parameters": {**parameters, name: beyond}})
+    assert error["loc"] == ["body", "parameters", name]
+    body = {**IDENTIFICATION, "parameters": {**parameters, name: edge}}
+    assert api.ok(api.post(path, Role.RESEARCHER, body), 201)["parameters"][name] == edge
 
 
 def test_an_identification_saved_before_the_bounds_cannot_be_activated_or_run(
