@@ -1,8 +1,9 @@
 """Request and response bodies of the REST API (pydantic v2).
 
 Every request model forbids unknown fields and non-finite numbers, so a misspelt or invented
-field is a 422 that names it, never silently dropped. Response models read the
-ORM rows directly (``from_attributes``).
+field is a 422 that names it, never silently dropped, and is strict about types: a number is a
+JSON number (an integer where a float is due too), never ``"25"`` or ``true``. Response models
+read the ORM rows directly (``from_attributes``).
 """
 
 from __future__ import annotations
@@ -14,9 +15,11 @@ from typing import Annotated, Any, Literal
 from pydantic import (
     AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     SecretStr,
+    Strict,
     ValidationInfo,
     create_model,
     field_validator,
@@ -54,13 +57,31 @@ ProfileName = Annotated[
     str,
     Field(pattern=rf"^[A-Za-z0-9][A-Za-z0-9 ._-]{{0,{PROFILE_NAME_LENGTH - 1}}}$"),
 ]
-Version = Annotated[int, Field(ge=1, le=MAX_INT32)]
+
+
+def _decimal_digits(value: object) -> object:
+    """A path parameter's integer as plain decimal digits: ``"7"``, not ``"7.0"``, ``"+7"``,
+    ``" 7"`` or ``"1_0"``, which pydantic's parsing of text would also read as a number."""
+    if isinstance(value, str) and not (value.isascii() and value.isdigit()):
+        raise ValueError("must be an integer written in decimal digits, e.g. 7")
+    return value
+
+
+# An integer that may come from a URL path as text: decimal digits only (in a body, a JSON number).
+DecimalInteger = Annotated[int, BeforeValidator(_decimal_digits)]
+Version = Annotated[DecimalInteger, Field(ge=1, le=MAX_INT32)]
+
+
+# A field whose JSON form is a string of another type (an enum's value, a datetime) opts out of
+# the request models' strict mode, which would want an instance of that type.
+FromJsonString = Strict(False)
 
 
 class RequestModel(BaseModel):
-    """Base of every request body: unknown fields and NaN/Infinity are errors."""
+    """Base of every request body: unknown fields, NaN/Infinity and a value of the wrong JSON
+    type (``"25"`` or ``true`` for a number, ``1`` for a boolean) are errors."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
 
 class ResponseModel(BaseModel):
@@ -84,7 +105,7 @@ class UserCreate(RequestModel):
 
     username: Annotated[Text, Field(min_length=1, max_length=USERNAME_LENGTH)]
     password: SecretStr
-    role: Role
+    role: Annotated[Role, FromJsonString]
 
 
 class UserRead(ResponseModel):
@@ -184,7 +205,7 @@ class SetupVersions(ResponseModel):
 class RecruitmentCurveIn(RequestModel):
     """rc(v) in normalised units (``control_core.recruitment.RecruitmentCurve``)."""
 
-    shape: RecruitmentShape
+    shape: Annotated[RecruitmentShape, FromJsonString]
     threshold: float
     saturation: float
     lambda_max: Annotated[float, Field(gt=0.0)] = 1.0

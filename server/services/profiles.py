@@ -47,7 +47,8 @@ Angle = Annotated[float, Field(ge=-math.tau, le=math.tau)]
 
 
 class _Definition(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    # Strict, as the API's request models: "25" or true is no number.
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
 
     def spec(self) -> dict[str, object]:
         """The same profile in control_core.references.profile's terms (one implementation)."""

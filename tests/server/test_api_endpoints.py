@@ -501,7 +501,7 @@ def test_a_subject_without_identification_cannot_check_angles(api: Api) -> None:
     assert "no model identification" in response.json()["detail"]
 
 
-def test_every_request_schema_forbids_unknown_fields() -> None:
+def test_every_request_schema_forbids_unknown_fields_and_is_strict() -> None:
     models = [
         value
         for module in (schemas, profiles)
@@ -513,6 +513,7 @@ def test_every_request_schema_forbids_unknown_fields() -> None:
     for model in models:
         assert model.model_config.get("extra") == "forbid", model
         assert model.model_config.get("allow_inf_nan") is False, model
+        assert model.model_config.get("strict") is True, model  # "25" is no number
 
 
 # --- bad input -----------------------------------------------------------------------------------

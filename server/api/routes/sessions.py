@@ -28,6 +28,7 @@ from server.api.deps import (
 from server.api.schemas import (
     MAX_INT32,
     AnnotationCreate,
+    DecimalInteger,
     EmergencyStopRead,
     EventRead,
     HeartbeatRead,
@@ -48,7 +49,7 @@ from server.services.sessions import EmergencyStopView, HeartbeatView, SessionSe
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
 Armer = Annotated[User, require_permission(Permission.ARM_STIMULATION)]
-SessionId = Annotated[int, Path(ge=1, le=MAX_INT32)]
+SessionId = Annotated[DecimalInteger, Path(ge=1, le=MAX_INT32)]
 
 _MEDIA_TYPES = {
     ExportFormat.CSV: "application/zip",  # the CSV and its JSON sidecar
