@@ -29,6 +29,13 @@ MIN_SECRET_KEY_LENGTH = 32
 DEFAULT_RECORDING_GRACE_S = 5.0
 # One clinic shift; the clinician logs in again for the next one.
 DEFAULT_ACCESS_TOKEN_LIFETIME_S = 8 * 3600
+# A request body: far above any set-up, calibration or protocol a clinic writes (a few KiB).
+DEFAULT_MAX_BODY_BYTES = 1024 * 1024
+# An upload (a reference profile's CSV table, at most 2 000 000 characters): room for the
+# table and the JSON escapes of its line breaks.
+DEFAULT_MAX_UPLOAD_BYTES = 4 * 1024 * 1024
+# No setting may let one request hold more than this in memory.
+MAX_BODY_LIMIT_BYTES = 64 * 1024 * 1024
 
 # The drivers that ship with the project (see pyproject.toml); a bare "postgresql://" URL
 # means psycopg 3, because psycopg2 (SQLAlchemy's default for that scheme) is not installed.
@@ -111,6 +118,19 @@ class Settings(BaseSettings):
         description="Armed stimulation pauses once nothing was recorded for this long.",
     )
 
+    max_body_bytes: int = Field(
+        DEFAULT_MAX_BODY_BYTES,
+        ge=1024,
+        le=MAX_BODY_LIMIT_BYTES,
+        description="Largest request body in bytes; a larger one is refused with 413.",
+    )
+    max_upload_bytes: int = Field(
+        DEFAULT_MAX_UPLOAD_BYTES,
+        ge=1024,
+        le=MAX_BODY_LIMIT_BYTES,
+        description="Largest body of an upload (POST /reference-profiles with a CSV table).",
+    )
+
     @field_validator("data_dir", mode="after")
     @classmethod
     def _absolute_data_dir(cls, data_dir: Path) -> Path:
@@ -145,6 +165,15 @@ class Settings(BaseSettings):
     def _distinct_ports(self) -> Settings:
         if self.http_port == self.viser_port:
             raise ValueError(f"http_port and viser_port must differ (both {self.http_port})")
+        return self
+
+    @model_validator(mode="after")
+    def _uploads_at_least_bodies(self) -> Settings:
+        if self.max_upload_bytes < self.max_body_bytes:
+            raise ValueError(
+                f"max_upload_bytes ({self.max_upload_bytes}) must be at least max_body_bytes "
+                f"({self.max_body_bytes}): an upload route takes every body another one does"
+            )
         return self
 
     @property

@@ -23,6 +23,7 @@ from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import API_V1_PREFIX
 from server.api.errors import register_exception_handlers
+from server.api.request_limits import add_request_limits
 from server.api.routes import api_router
 from server.db import make_engine, make_session_factory, migrate
 from server.db.repository import interrupt_open_sessions
@@ -112,5 +113,6 @@ def create_app(
     app.state.station = station
     app.state.runtime = runtime if runtime is not None else station
     register_exception_handlers(app)
+    add_request_limits(app, settings)
     app.include_router(api_router, prefix=API_V1_PREFIX)
     return app

@@ -47,7 +47,8 @@ def _printable(value: object) -> str | int:
     return str(value).encode("utf-8", "backslashreplace").decode("utf-8")
 
 
-def _validation_response(errors: Sequence[dict[str, Any]]) -> JSONResponse:
+def validation_response(errors: Sequence[dict[str, Any]]) -> JSONResponse:
+    """A 422 in FastAPI's shape, for ``errors`` of pydantic's (``type``, ``loc``, ``msg``)."""
     detail = [
         {
             "type": _printable(error["type"]),
@@ -62,14 +63,14 @@ def _validation_response(errors: Sequence[dict[str, Any]]) -> JSONResponse:
 async def _request_validation_error(
     _request: Request, error: RequestValidationError
 ) -> JSONResponse:
-    return _validation_response(error.errors())
+    return validation_response(error.errors())
 
 
 async def _parameter_error(_request: Request, error: ParameterError) -> JSONResponse:
     # The services name nested fields with dots ("parameters.Km_J", "channel_limits.0");
     # every ParameterError they let through concerns the request body.
     parts = [int(part) if part.isdigit() else part for part in error.field.split(".")]
-    return _validation_response(
+    return validation_response(
         [{"type": "value_error", "loc": ["body", *parts], "msg": error.reason}]
     )
 
