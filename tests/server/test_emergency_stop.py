@@ -30,7 +30,6 @@ import anyio.to_thread
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 from fastapi import FastAPI
 from sqlalchemy.engine import URL
 from websockets.sync.client import connect
@@ -49,7 +48,7 @@ from tests import budgets
 from tests.server.api_settings import settings_for
 from tests.server.database_faults import postgres_stopped, sqlite_locked
 from tests.server.http_api import HttpApi, create_users
-from tests.server.loopback import free_port
+from tests.server.loopback import served_on_loopback
 from tests.server.postgres import TemporaryPostgres
 from tests.server.station_api import USERS, Wiring
 from tests.waiting import wait_until
@@ -121,25 +120,12 @@ def live_station(url: URL, data_dir: Path) -> Iterator[LiveStation]:
     settings = settings_for(data_dir, url).model_copy(update={"station_id": STATION})
     station = Station.from_config(STATION, virtual=True, wrap_devices=wiring.wrap)
     app = create_app(settings, station=station)
-    port = free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on")
-    )
-    loop = asyncio.new_event_loop()
-    thread = threading.Thread(target=loop.run_until_complete, args=(server.serve(),))
-    thread.start()
-    try:
-        wait_until(lambda: server.started or not thread.is_alive(), what="uvicorn to start")
-        assert server.started, "uvicorn did not start"
+    with served_on_loopback(app) as served:
         create_users(app.state.session_factory)
-        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30.0) as http:
+        with httpx.Client(base_url=served.url, timeout=30.0) as http:
             api = HttpApi(http)
             api.log_in(USERS)
-            yield LiveStation(app, loop, api, wiring, url, port)
-    finally:
-        server.should_exit = True
-        thread.join(60.0)
-        loop.close()
+            yield LiveStation(app, served.loop, api, wiring, url, served.port)
 
 
 # --- the faults ----------------------------------------------------------------------------------
