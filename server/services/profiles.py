@@ -33,7 +33,10 @@ from server.study_inputs import ColumnRule, InputError, read_reference_csv
 
 # The longest profile: a long session. Bounds the samples saved per profile (50 000 at Ta).
 MAX_DURATION_S = 1800.0
+# An upload: a table of the longest profile's samples (50 000) twice over, as short rows; the
+# request carrying it is held to the server's max_upload_bytes (server.api.request_limits).
 MAX_CSV_CHARACTERS = 2_000_000
+MAX_CSV_ROWS = 100_000
 MAX_LEVELS = 1000
 MAX_REPETITIONS = 1000
 
@@ -259,7 +262,14 @@ def _check_duration(field: str, duration_s: float, Ta: float) -> float:
 
 
 def _sample_csv(text: str, Ta: float) -> SampledProfile:
-    header = text.splitlines()[0] if text.strip() else ""
+    lines = text.splitlines()
+    # Counted before parsing, so that the rows parsed (each a few Python floats) stay bounded.
+    if len(lines) > MAX_CSV_ROWS + 1:
+        raise ParameterError(
+            "definition.csv",
+            f"has {len(lines) - 1} rows after the header; at most {MAX_CSV_ROWS} are taken",
+        )
+    header = lines[0] if text.strip() else ""
     torque = any(name.strip() in TORQUE_SIGNALS for name in header.split(","))
     # Tcc_d is a co-contraction: never negative (as in `fes-station simulate torque-study`).
     rules = (
