@@ -24,6 +24,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from control_core.errors import ParameterError
+from server.audit_documents import audited_document
 from server.db.base import utcnow
 from server.db.errors import (
     AlreadyExistsError,
@@ -562,7 +563,7 @@ def create_reference_profile(
         actor=actor,
         action="profile.create",
         target=f"profile:{name}",
-        after={**_version_ref(profile), "kind": kind, "parameters": parameters},
+        after={**_version_ref(profile), "kind": kind, "parameters": audited_document(parameters)},
     )
     return profile
 
@@ -616,7 +617,7 @@ def create_session(
         actor=clinician,
         action="session.create",
         target=f"session:{stim_session.id}",
-        after={"subject": subject.code, "protocol": protocol},
+        after={"subject": subject.code, "protocol": audited_document(protocol)},
         station_id=station_id,
     )
     return stim_session
