@@ -17,6 +17,7 @@ from typing import Any
 import httpx
 import httpx2
 import pytest
+from pydantic import ValidationError
 from sqlalchemy.engine import URL
 
 from server.api import create_app
@@ -26,6 +27,7 @@ from server.security import Role
 from server.services import profiles
 from server.services import users as user_service
 from server.services.validation import MAX_JSON_DEPTH
+from server.settings import Settings
 from tests.server.api_settings import PASSWORD, settings_for
 from tests.server.loopback import served_on_loopback
 from tests.server.station_api import StationApi, limits
@@ -253,6 +255,23 @@ def test_a_path_number_must_be_decimal_digits(api: StationApi, text: str) -> Non
     assert _refused_fields(api.get(f"/subjects/{code}/setups/{text}")) == [["path", "version"]]
     assert api.get("/sessions/999").status_code == 404
     assert api.get(f"/subjects/{code}/setups/1").status_code == 200
+
+
+# --- the settings --------------------------------------------------------------------------------
+
+
+def test_the_body_limits_are_settings_with_sane_defaults(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    defaults = Settings(data_dir=tmp_path)
+    assert (defaults.max_body_bytes, defaults.max_upload_bytes) == (1024 * 1024, 4 * 1024 * 1024)
+    monkeypatch.setenv("FES_MAX_BODY_BYTES", "65536")
+    assert Settings(data_dir=tmp_path).max_body_bytes == 65536
+    refused = r"max_upload_bytes \(32768\) must be at least max_body_bytes \(65536\)"
+    with pytest.raises(ValidationError, match=refused):
+        Settings(data_dir=tmp_path, max_upload_bytes=32768)
+    with pytest.raises(ValidationError, match="max_body_bytes"):
+        Settings(data_dir=tmp_path, max_body_bytes=10**9)
 
 
 # --- the body-size limit, on a real server -------------------------------------------------------
