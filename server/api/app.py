@@ -71,7 +71,11 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.live = (
         None
         if station is None
-        else LivePublisher(station, recording_problem=app.state.sessions.recording_problem).start()
+        else LivePublisher(
+            station,
+            recording_problem=app.state.sessions.recording_problem,
+            session_clock=app.state.sessions.session_clock,
+        ).start()
     )
     app.state.users.start()
     try:

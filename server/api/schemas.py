@@ -426,7 +426,12 @@ class EventRead(ResponseModel):
     """One entry of a session's event log (supervisor, recorder and users' notes)."""
 
     id: int
-    t_s: float
+    t_s: float = Field(
+        description="session time [s]: since the session's runtime started (its first arming)"
+    )
+    occurred_at: datetime | None = Field(
+        description="UTC wall time it happened (session start + t_s); null if not recorded"
+    )
     kind: str
     message: str
     data: dict[str, Any] | None

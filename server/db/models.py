@@ -407,7 +407,9 @@ class EmgChunk(ImmutableRow, Base):
 
 
 class Event(ImmutableRow, Base):
-    """Something that happened during a session at session time ``t_s`` (fault, mark, stop)."""
+    """Something that happened during a session (fault, mark, stop): at session time ``t_s``
+    (seconds since the session's runtime started, :mod:`server.session_clock`) and UTC wall
+    time ``occurred_at`` (None for events saved before it was recorded)."""
 
     __tablename__ = "events"
 
@@ -417,6 +419,7 @@ class Event(ImmutableRow, Base):
     kind: Mapped[str] = mapped_column(String(32))
     message: Mapped[str] = mapped_column(Text, default="")
     data: Mapped[dict[str, Any] | None]
+    occurred_at: Mapped[datetime | None]
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
     __table_args__ = (

@@ -731,9 +731,17 @@ def add_event(
     kind: str,
     message: str = "",
     data: dict[str, Any] | None = None,
+    occurred_at: datetime | None = None,
 ) -> Event:
-    """Record that ``kind`` happened at session time ``t_s``."""
-    event = Event(session_id=session_id, t_s=t_s, kind=kind, message=message, data=data)
+    """Record that ``kind`` happened at session time ``t_s`` (UTC wall time ``occurred_at``)."""
+    event = Event(
+        session_id=session_id,
+        t_s=t_s,
+        kind=kind,
+        message=message,
+        data=data,
+        occurred_at=occurred_at,
+    )
     db.add(event)
     db.flush()
     return event

@@ -1,7 +1,8 @@
 """CSV export: one row per tick, a header of field names, and a JSON sidecar.
 
 The sidecar (same name, ``.json``) holds what a CSV cannot: the session, the parameter
-snapshot, the protocol and the event log (CSV alone has no metadata).
+snapshot, the protocol, the legends of the coded columns (``legends``: code -> name and
+meaning, :mod:`server.code_legends`) and the event log (CSV alone has no metadata).
 Values are written with Python's shortest round-trip representation, so reading them back
 gives the recorded float64 exactly (lost ticks read back as ``nan``).
 """

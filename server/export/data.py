@@ -15,6 +15,7 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from server.code_legends import legends_document
 from server.db.errors import NotFoundError
 from server.db.models import Event, StimulationSession, Subject
 from server.db.recording import read_recording
@@ -55,15 +56,20 @@ class SessionMetadata:
 
 @dataclass(frozen=True, slots=True)
 class ExportEvent:
-    """One entry of the session's event log."""
+    """One entry of the session's event log: at session time ``t_s`` (seconds since the
+    session's runtime started) and UTC wall time ``occurred_at`` (None if not recorded)."""
 
     t_s: float
     kind: str
     message: str = ""
     data: dict[str, Any] | None = None
+    occurred_at: datetime | None = None
 
     def to_json(self) -> dict[str, Any]:
-        return asdict(self)
+        """JSON-ready (``occurred_at`` as ISO 8601)."""
+        document = asdict(self)
+        document["occurred_at"] = None if self.occurred_at is None else self.occurred_at.isoformat()
+        return document
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,10 +84,12 @@ class SessionData:
 def metadata_document(
     metadata: SessionMetadata, column_names: Sequence[str], events: Sequence[ExportEvent]
 ) -> dict[str, Any]:
-    """The metadata every format carries: session, parameter snapshot, columns and events."""
+    """The metadata every format carries: session, parameter snapshot, columns, the legends
+    of the coded columns and events."""
     return {
         "session": metadata.to_json(),
         "columns": list(column_names),
+        "legends": legends_document(),
         "events": [event.to_json() for event in events],
     }
 
@@ -110,7 +118,9 @@ def load_session(db: Session, session_id: int) -> SessionData:
         first_tick=recording.first_tick,
     )
     columns = {name: recording.column(name) for name in recording.column_names}
-    events = [ExportEvent(row.t_s, row.kind, row.message, row.data) for row in rows]
+    events = [
+        ExportEvent(row.t_s, row.kind, row.message, row.data, row.occurred_at) for row in rows
+    ]
     return SessionData(metadata, columns, events)
 
 

@@ -221,11 +221,13 @@ def _annotations(
 ) -> list[tuple[float, str]]:
     """(onset from the first tick, text) of every event, phase change and the data end."""
     found: list[tuple[float, str]] = []
-    start_s = 0.0  # the session time of row 0, from the first tick with a time
-    times = np.asarray(columns.get("t", []), dtype=np.float64)
-    if np.isfinite(times).any():
-        first = int(np.flatnonzero(np.isfinite(times))[0])
-        start_s = float(times[first]) - first * tick_period_s
+    # Events are at session time, on which tick k runs at (k + 1) × Ta (server.session_clock):
+    # the session time of row 0, from the first row with a tick number.
+    start_s = tick_period_s
+    numbers = np.asarray(columns.get("tick", []), dtype=np.float64)
+    if np.isfinite(numbers).any():
+        first = int(np.flatnonzero(np.isfinite(numbers))[0])
+        start_s = (float(numbers[first]) - first + 1) * tick_period_s
     if "phase" in columns:
         names = {code: phase.value for phase, code in PHASE_CODES.items()}
         phase = np.asarray(columns["phase"])

@@ -26,6 +26,7 @@ from server.recording.recorder import (
     SessionFactory,
 )
 from server.runtime.emg_ring import EmgRing
+from server.session_clock import SessionClock
 
 logger = logging.getLogger(__name__)
 
@@ -43,8 +44,16 @@ class EmgRecorder(Recorder):
         session_factory: SessionFactory,
         *,
         config: RecorderConfig | None = None,
+        session_clock: SessionClock | None = None,
     ) -> None:
-        super().__init__(ring, session_id, session_factory, config=config, start_tick=0)
+        super().__init__(
+            ring,
+            session_id,
+            session_factory,
+            config=config,
+            start_tick=0,
+            session_clock=session_clock,
+        )
         self.emg_ring = ring
 
     def _resume(self, db: Session) -> tuple[int, int]:

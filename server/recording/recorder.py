@@ -59,6 +59,7 @@ from server.db.write_errors import STORAGE, TRANSIENT, describe_error, write_err
 from server.json_values import json_ready
 from server.runtime.emg_ring import EmgRing
 from server.runtime.ring_buffer import RingBuffer
+from server.session_clock import SessionClock
 
 logger = logging.getLogger(__name__)
 
@@ -103,6 +104,10 @@ DROP_BUFFER_FULL = "buffer_full"
 """``reason`` of a drop: the database was unreachable until the pending buffer filled."""
 
 
+RUNTIME_CLOCK_FIELD = "wake_s"
+"""The tick record's time on the runtime's clock (its wake-up): what a session clock converts."""
+
+
 class SourceEvent(Protocol):
     """What an event source yields (``server.safety.events.SafetyEvent`` is one)."""
 
@@ -140,8 +145,9 @@ class RecorderConfig:
     retry_max_s: float = DEFAULT_RETRY_MAX_S
     stop_timeout_s: float = DEFAULT_STOP_TIMEOUT_S
     time_field: str = "t"
-    """The column holding the session time of a tick (used to time the recorder's events);
-    a ring without it times them as ``sequence × Ta``."""
+    """The column holding the time of a tick (used to time the recorder's events); a ring
+    without it times them as ``sequence × Ta``. With a :class:`SessionClock` it must be a
+    time on the runtime's clock (:data:`RUNTIME_CLOCK_FIELD`), made session time by it."""
 
     def __post_init__(self) -> None:
         for name in ("chunk_ticks", "buffer_ticks"):
@@ -208,6 +214,9 @@ class Recorder:
     ``start_tick`` is the ring sequence number of the first tick to record; by default the
     recording continues where the session's saved recording ends (tick 0 for a new one).
     ``now_s`` stamps the commits (the runtime's clock, so that a virtual run is deterministic).
+    With ``session_clock`` every event is saved at session time with its UTC wall time
+    (``occurred_at``); the events handed in and the ring's ``time_field`` are then on the
+    runtime's clock. Without it, times are saved as given and ``occurred_at`` is None.
     """
 
     def __init__(
@@ -219,9 +228,11 @@ class Recorder:
         config: RecorderConfig | None = None,
         start_tick: int | None = None,
         now_s: Callable[[], float] = time.monotonic,
+        session_clock: SessionClock | None = None,
     ) -> None:
         self.ring = ring
         self.session_id = session_id
+        self.session_clock = session_clock
         self.config = config or RecorderConfig()
         self._factory = session_factory
         self._now_s = now_s
@@ -322,7 +333,7 @@ class Recorder:
         Never blocks on the database: while writes fail they wait here (see
         :meth:`take_unsaved_events` for those a stopped recorder could not save).
         """
-        saveable = [_session_event(event) for event in events]
+        saveable = [self._session_time(_session_event(event)) for event in events]
         if saveable:
             with self._changed:
                 self._events.extend(saveable)
@@ -454,7 +465,15 @@ class Recorder:
         if self._time_column is None:
             return sequence * SAMPLE_PERIOD_S
         value = float(row[self._time_column])
-        return value if math.isfinite(value) else self._last_t_s
+        if not math.isfinite(value):
+            return self._last_t_s
+        clock = self.session_clock
+        return value if clock is None else clock.session_time_s(value)
+
+    def _session_time(self, event: SessionEvent) -> SessionEvent:
+        """``event`` (timed on the runtime's clock) at session time, with the session clock."""
+        clock = self.session_clock
+        return event if clock is None else event._replace(t_s=clock.session_time_s(event.t_s))
 
     # --- writer ----------------------------------------------------------------------------------
 
@@ -566,7 +585,7 @@ class Recorder:
     def _commit(self, work: _Work) -> None:
         """One transaction: the chunk (if any) and the pending events."""
         with self._factory() as db, db.begin():
-            save_events(db, self.session_id, work.events)
+            save_events(db, self.session_id, work.events, self.session_clock)
             if work.rows is not None:
                 self._append_chunk(db, self._next_sequence, work.first, work.rows)
 
@@ -734,8 +753,14 @@ class Recorder:
         return run
 
 
-def save_events(db: Session, session_id: int, events: Iterable[SessionEvent]) -> None:
-    """Add ``events`` to the session's event log in ``db``'s transaction, in this order."""
+def save_events(
+    db: Session,
+    session_id: int,
+    events: Iterable[SessionEvent],
+    session_clock: SessionClock | None = None,
+) -> None:
+    """Add ``events`` (at session time) to the session's event log in ``db``'s transaction, in
+    this order; with ``session_clock`` each with its UTC wall time."""
     for event in events:
         add_event(
             db,
@@ -744,20 +769,20 @@ def save_events(db: Session, session_id: int, events: Iterable[SessionEvent]) ->
             kind=event.kind,
             message=event.message,
             data=event.data,
+            occurred_at=None if session_clock is None else session_clock.utc(event.t_s),
         )
 
 
 def _session_event(event: SourceEvent) -> SessionEvent:
     """What the event log can store: a ``kind`` that fits its column and JSON-ready data.
 
-    A source event that also carries the runtime's ``tick`` and ``wall_time_s`` (the safety
-    event log's do) keeps them in ``data``, so that an export can place it on the tick axis.
+    A source event that also carries the runtime's ``tick`` (the safety event log's do) keeps
+    it in ``data``, so that an export can place it on the tick axis.
     """
     data: dict[str, Any] = dict(event.data or {})
-    for name in ("tick", "wall_time_s"):
-        value = getattr(event, name, None)
-        if value is not None:
-            data.setdefault(name, value)
+    tick = getattr(event, "tick", None)
+    if tick is not None:
+        data.setdefault("tick", tick)
     data = json_ready(data)
     t_s = float(event.t_s)
     return SessionEvent(

@@ -1,25 +1,19 @@
-"""The live view: decimated tick records from the ring buffer to any number of WebSocket clients.
+"""The live view: decimated tick records and events from the runtime to any number of clients.
 
-docs/architecture.md and docs/decisions.md: the control thread only writes the ring; one
-publisher thread reads it every :data:`POLL_INTERVAL_S`, keeps every :data:`DECIMATION`-th
+docs/architecture.md and docs/decisions.md: the control thread only writes the ring (and hands
+each event to the log's subscribers, which only append it to a bounded deque here); one
+publisher thread reads them every :data:`POLL_INTERVAL_S`, keeps every :data:`DECIMATION`-th
 tick (by sequence number, so a row is always the same tick of the session's recording) and
 hands each message to every client's bounded asyncio queue with
 ``loop.call_soon_threadsafe``; a full queue drops its oldest message. A slow client therefore
 loses stale live data, never the recording (the recorder reads the ring on its own) and never
 slows the control thread or the other clients.
 
-Wire format (JSON text messages; the field names are sent once, then rows):
-
-* ``{"type": "schema", "fields": ["seq", <RUNTIME_RECORD_FIELDS>...], "decimation": 3,
-  "period_s": 0.036}`` — first, on every connection;
-* ``{"type": "ticks", "session_id": 5, "rows": [[seq, value, ...], ...]}`` — ``seq`` is the
-  tick's number in the session's recording (row ``seq`` of its export); a value that is not a
-  finite number is ``null``;
-* ``{"type": "status", "session_id": 5, "running": true, "supervisor": "armed",
-  "phase": "angle_control", "recording": null}`` — whenever one of these changes. ``running``
-  false means the session's runtime stopped: every tick it wrote was sent (or dropped) before
-  this message. ``recording`` names what is not being stored (a failing write, a stopped
-  recorder, a state change the database refused), null while everything is.
+The wire format (JSON text messages ``schema``, ``ticks``, ``events``, ``status``) is described
+field by field in docs/live-stream.md and, as JSON Schemas, by ``GET /api/v1/live/schema``
+(:mod:`server.api.live_messages`). Each poll sends, in this order: the new rows (one ``ticks``
+message), the new events (one ``events`` message), then the status if it changed. Event times
+are session time and UTC wall time (:mod:`server.session_clock`), never the runtime's clock.
 """
 
 from __future__ import annotations
@@ -28,11 +22,17 @@ import asyncio
 import json
 import math
 import threading
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from control_core.signals import SAMPLE_PERIOD_S
+from server.code_legends import legends_document
+from server.json_values import json_ready
 from server.runtime.runtime import RUNTIME_RECORD_FIELDS
+from server.safety.events import EventLog, SafetyEvent
+from server.session_clock import SessionClock
 from server.station_service import Station
 
 DECIMATION = 3
@@ -43,6 +43,9 @@ POLL_INTERVAL_S = 0.1
 
 CLIENT_QUEUE_MESSAGES = 64
 """Messages a client may fall behind (≈ 6 s) before its oldest are dropped."""
+
+EVENT_BACKLOG = 1024
+"""Events kept for the next poll (far more than a poll brings): the oldest go beyond it."""
 
 FIELDS = ("seq", *RUNTIME_RECORD_FIELDS)
 
@@ -69,6 +72,19 @@ def _number(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
+def event_message(event: SafetyEvent, clock: SessionClock) -> dict[str, Any]:
+    """One entry of an ``events`` message: session time and UTC, never the runtime's clock."""
+    t_s = clock.session_time_s(event.t_s)
+    return {
+        "t_s": t_s,
+        "occurred_at": clock.utc(t_s).isoformat(),
+        "tick": event.tick,
+        "kind": event.kind.value,
+        "message": event.message,
+        "data": json_ready(dict(event.data)),
+    }
+
+
 class LivePublisher:
     """The publisher thread between the station's ring and the WebSocket clients."""
 
@@ -79,9 +95,12 @@ class LivePublisher:
         decimation: int = DECIMATION,
         poll_interval_s: float = POLL_INTERVAL_S,
         recording_problem: Callable[[], str | None] = lambda: None,
+        session_clock: Callable[[int], SessionClock | None] = lambda _: None,
     ) -> None:
         self.station = station
         self.recording_problem = recording_problem
+        self.session_clock = session_clock
+        """The session's clock by session id (None until its run has one: events wait)."""
         self.decimation = decimation
         self.poll_interval_s = poll_interval_s
         self.schema = json.dumps(
@@ -90,6 +109,7 @@ class LivePublisher:
                 "fields": list(FIELDS),
                 "decimation": decimation,
                 "period_s": SAMPLE_PERIOD_S,
+                "legends": legends_document(),
             }
         )
         self._lock = threading.Lock()
@@ -98,6 +118,8 @@ class LivePublisher:
         self._thread: threading.Thread | None = None
         self._ring: object | None = None
         self._next = 0
+        self._events: deque[SafetyEvent] = deque(maxlen=EVENT_BACKLOG)
+        self._unsubscribe_events: Callable[[], None] = lambda: None
         self._status: dict[str, object] | None = None
         self.status_text: str | None = None
         """The last status message (a new client gets it after the schema)."""
@@ -125,6 +147,13 @@ class LivePublisher:
         self._stopping.set()
         if self._thread is not None:
             self._thread.join()
+        self._unsubscribe_events()
+
+    def _follow(self, log: EventLog) -> None:
+        """Take the events of ``log`` from now on (the control thread only appends them)."""
+        self._unsubscribe_events()
+        self._events.clear()
+        self._unsubscribe_events = log.subscribe(self._events.append)
 
     def _run(self) -> None:
         while not self._stopping.wait(self.poll_interval_s):
@@ -140,6 +169,7 @@ class LivePublisher:
             return  # a session began in between: its view next time
         if view.ring is not self._ring:
             self._ring, self._next = view.ring, 0  # a new session: its ticks from 0
+            self._follow(view.runtime.events)
         batch = view.ring.read(self._next)
         self._next = batch.next
         rows = [
@@ -149,6 +179,12 @@ class LivePublisher:
         ]
         if rows:
             self._send({"type": "ticks", "session_id": view.session_id, "rows": rows})
+        clock = self.session_clock(view.session_id)
+        if clock is not None and self._events:
+            events = [
+                event_message(self._events.popleft(), clock) for _ in range(len(self._events))
+            ]
+            self._send({"type": "events", "session_id": view.session_id, "events": events})
         current = {
             "type": "status",
             "session_id": status.session_id,

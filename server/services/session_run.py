@@ -29,6 +29,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 from sqlalchemy.orm import Session
@@ -44,12 +45,14 @@ from server.db.models import (
 )
 from server.db.write_errors import describe_error, write_error_kind
 from server.recording import EmgRecorder, Recorder, SessionEvent, save_events
+from server.recording.recorder import RUNTIME_CLOCK_FIELD, RecorderConfig
 from server.runtime.runtime import AppliedResults, ControlRuntime
 from server.safety.events import EventKind, SafetyEvent
 from server.safety.supervisor import FaultKind
 from server.services.actor import Actor, user_row
 from server.services.errors import StateConflictError
 from server.services.session_snapshot import MUSCLES, calibration_values
+from server.session_clock import SessionClock
 
 if TYPE_CHECKING:
     from server.services.sessions import SessionService
@@ -88,6 +91,8 @@ class SessionRun:
         self.session_id = session_id
         self.clinician = clinician
         self.runtime = runtime
+        self.session_clock = SessionClock.read(runtime.clock)
+        """Session time 0: read once, as the run begins (the control thread never does)."""
         self.muscles = muscles
         self.calibrations = calibrations
         self._stored: dict[int, dict[str, Any]] = {}
@@ -116,14 +121,18 @@ class SessionRun:
             runtime.ring,
             session_id,
             service.session_factory,
-            config=service.recorder_config,
+            config=replace(
+                service.recorder_config or RecorderConfig(), time_field=RUNTIME_CLOCK_FIELD
+            ),
             now_s=lambda: runtime.clock.now_ns() / 1e9,
+            session_clock=self.session_clock,
         )
         self.emg_recorder = EmgRecorder(
             runtime.emg_ring,
             session_id,
             service.session_factory,
             config=service.recorder_config,
+            session_clock=self.session_clock,
         )
         runtime.watch_recording(self.recorder.unrecorded_since_s, service.recording_grace_s)
         self.monitor = threading.Thread(
@@ -268,7 +277,7 @@ class SessionRun:
     ) -> None:
         """The events the recorder could not save and the end state (the results are stored
         before, on their own: see :meth:`store_results`)."""
-        save_events(db, self.session_id, unsaved)
+        save_events(db, self.session_id, unsaved, self.session_clock)
         row = db.get_one(StimulationSession, self.session_id)
         if row.state not in TERMINAL_SESSION_STATES:
             repository.transition_session(

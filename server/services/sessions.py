@@ -66,6 +66,7 @@ from server.services.session_snapshot import (
     parameter_snapshot,
     session_plan,
 )
+from server.session_clock import SessionClock
 from server.settings import DEFAULT_RECORDING_GRACE_S
 from server.station_service import Station, StationBusy
 
@@ -448,13 +449,15 @@ class SessionService:
     def annotate(
         self, db: Session, session_id: int, note: str, data: dict[str, Any] | None, user: Actor
     ) -> Event:
-        """Add a user's note to the session's event log, at the session's current time."""
+        """Add a user's note to the session's event log, now: at the session time and UTC of
+        its run's clock, or (a session that never ran here) at session time 0 and now."""
         get_session(db, session_id)
-        t_s = 0.0
-        view = None if self._station is None else self._station.view
-        if view is not None and view.session_id == session_id:
-            latest = view.ring.latest()
-            t_s = 0.0 if latest is None else latest["t"]
+        t_s, occurred_at = 0.0, datetime.now(UTC)
+        clock = self.session_clock(session_id)
+        run = self._run
+        if clock is not None and run is not None:
+            t_s = clock.session_time_s(run.runtime.clock.now_ns() / 1e9)
+            occurred_at = clock.utc(t_s)
         return repository.add_event(
             db,
             session_id=session_id,
@@ -462,7 +465,13 @@ class SessionService:
             kind=ANNOTATION,
             message=note,
             data={"by": user.username, **(data or {})},
+            occurred_at=occurred_at,
         )
+
+    def session_clock(self, session_id: int) -> SessionClock | None:
+        """The clock of session ``session_id``'s run on this server (None if it has none)."""
+        run = self._run
+        return run.session_clock if run is not None and run.session_id == session_id else None
 
     def recording_problem(self) -> str | None:
         """What of the current run is not being stored now (health, live feed); None: all."""

@@ -235,7 +235,15 @@ def test_a_saved_session_exports_in_every_format(
                 column_names=names,
                 values=table[first : first + 27],
             )
-        add_event(db, session_id=session_id, t_s=1.0, kind="armed", data={"tick": 27})
+        armed_at = datetime(2026, 3, 2, 9, 1, 31, 250000, tzinfo=UTC)
+        add_event(
+            db,
+            session_id=session_id,
+            t_s=1.0,
+            kind="armed",
+            data={"tick": 27},
+            occurred_at=armed_at,
+        )
         frames = np.sin(np.arange(len(table) * 2 * 144, dtype=np.float32) / 7.0) * 1e-3
         frames = frames.reshape(len(table), 2, 144)
         for sequence, first in enumerate(range(0, len(table), 27)):
@@ -257,11 +265,19 @@ def test_a_saved_session_exports_in_every_format(
     assert document["session"]["state"] == "finished"
     assert document["session"]["parameter_snapshot"] == {"Ta_s": 0.036}
     assert document["events"] == [
-        {"t_s": 1.0, "kind": "armed", "message": "", "data": {"tick": 27}}
+        {
+            "t_s": 1.0,
+            "kind": "armed",
+            "message": "",
+            "data": {"tick": 27},
+            "occurred_at": "2026-03-02T09:01:31.250000+00:00",
+        }
     ]
     with h5py.File(tmp_path / "s.h5", "r") as handle:
         assert handle.attrs["session_id"] == session_id
         np.testing.assert_array_equal(handle["ticks"]["theta"][()], columns["theta"])
+        [event] = handle["events"][()]
+        assert (event["t_s"], event["occurred_at"].decode()) == (1.0, armed_at.isoformat())
     for fmt, sample_bytes in ((ExportFormat.EDF, 2), (ExportFormat.BDF, 3)):
         parsed = parse_edf((tmp_path / f"s.{fmt}").read_bytes(), sample_bytes)
         assert field_text(parsed["header"]["patient"]).startswith(subject_code)
