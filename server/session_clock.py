@@ -6,8 +6,9 @@ that clock and the UTC wall clock once, together (:meth:`SessionClock.read`); ev
 streamed or exported is then given as session time (``t_s``: runtime clock − the origin) and
 UTC wall time (``occurred_at``: the UTC origin + session time). The control thread never reads
 the wall clock for this. Session time 0 is when the runtime began, at the session's first
-arming; its first tick waits one period, so tick k of the recording runs at about (k + 1) × Ta
-(later only by the periods overruns skipped).
+arming; its first tick follows once the devices have started (on the virtual clock: one period
+later), and tick k of the recording runs at its ``wake_s`` − the origin, about k × Ta after
+the first (later by the periods overruns skipped).
 On the virtual clock a run goes faster than real time, so its UTC times are the times the
 events would have had at real speed, counted from the real start.
 """

@@ -21,9 +21,10 @@ from __future__ import annotations
 
 import contextlib
 import threading
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from control_core.pipeline import PHASE_CODES
@@ -35,7 +36,9 @@ from server.runtime.clock import MonotonicClock, VirtualClock
 from server.runtime.ring_buffer import RingBuffer
 from server.runtime.runtime import ControlRuntime, RuntimeOptions
 from server.runtime.tick import StationDevices
+from server.safety.events import SafetyEvent
 from server.safety.supervisor import SupervisorState
+from server.session_clock import SessionClock
 
 COMMAND_TIMEOUT_S = 2.0
 """Wall clock: how long a caller waits for a command to apply: at the next tick boundary
@@ -48,6 +51,10 @@ class StationBusy(RuntimeError):
     """A runtime of another session still runs on this station, or it is shutting down."""
 
 
+LIVE_EVENT_BACKLOG = 1024
+"""Events a live view keeps until the publisher takes them (a poll brings a handful)."""
+
+
 @dataclass(frozen=True, slots=True)
 class LiveView:
     """The ring of the current (or last) runtime and the session it belongs to."""
@@ -55,6 +62,11 @@ class LiveView:
     session_id: int
     ring: RingBuffer
     runtime: ControlRuntime
+    session_clock: SessionClock
+    """Session time 0: read on the runtime's clock and the wall clock just before it starts."""
+    events: deque[SafetyEvent] = field(default_factory=lambda: deque(maxlen=LIVE_EVENT_BACKLOG))
+    """The runtime's events from its start, for the live view to take (oldest first; the
+    control thread only appends, the oldest go once the backlog is full)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,7 +175,10 @@ class Station:
                 clock=VirtualClock() if self.virtual else MonotonicClock(),
                 options=self.options,
             )
-            self._view = LiveView(session_id, runtime.ring, runtime)
+            self._view = LiveView(
+                session_id, runtime.ring, runtime, SessionClock.read(runtime.clock)
+            )
+            runtime.events.subscribe(self._view.events.append)
             self._active = True
         if not self.virtual:
             runtime.start()

@@ -23,6 +23,7 @@ from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import API_V1_PREFIX
 from server.api.errors import register_exception_handlers
+from server.api.live_messages import LIVE_STREAM_DESCRIPTION
 from server.api.routes import api_router
 from server.db import make_engine, make_session_factory, migrate
 from server.db.repository import interrupt_open_sessions
@@ -71,11 +72,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.live = (
         None
         if station is None
-        else LivePublisher(
-            station,
-            recording_problem=app.state.sessions.recording_problem,
-            session_clock=app.state.sessions.session_clock,
-        ).start()
+        else LivePublisher(station, recording_problem=app.state.sessions.recording_problem).start()
     )
     app.state.users.start()
     try:
@@ -108,6 +105,7 @@ def create_app(
     app = FastAPI(
         title="FES Station",
         summary="Clinician control station for closed-loop functional electrical stimulation",
+        description=LIVE_STREAM_DESCRIPTION,
         version=package_version(),
         openapi_url="/openapi.json",
         lifespan=_lifespan,

@@ -221,8 +221,9 @@ def _annotations(
 ) -> list[tuple[float, str]]:
     """(onset from the first tick, text) of every event, phase change and the data end."""
     found: list[tuple[float, str]] = []
-    # Events are at session time, on which tick k runs at (k + 1) × Ta (server.session_clock):
-    # the session time of row 0, from the first row with a tick number.
+    # Events are at session time (server.session_clock); one without a tick of its own is
+    # placed taking tick k at (k + 1) × Ta, as on the virtual clock (on the wall clock the
+    # ticks start later by the devices' start-up): row 0's time, from its tick number.
     start_s = tick_period_s
     numbers = np.asarray(columns.get("tick", []), dtype=np.float64)
     if np.isfinite(numbers).any():

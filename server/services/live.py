@@ -1,7 +1,7 @@
 """The live view: decimated tick records and events from the runtime to any number of clients.
 
-docs/architecture.md and docs/decisions.md: the control thread only writes the ring (and hands
-each event to the log's subscribers, which only append it to a bounded deque here); one
+docs/architecture.md and docs/decisions.md: the control thread only writes the ring (and
+appends each event to the live view's bounded deque, ``LiveView.events``); one
 publisher thread reads them every :data:`POLL_INTERVAL_S`, keeps every :data:`DECIMATION`-th
 tick (by sequence number, so a row is always the same tick of the session's recording) and
 hands each message to every client's bounded asyncio queue with
@@ -22,7 +22,6 @@ import asyncio
 import json
 import math
 import threading
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -31,7 +30,7 @@ from control_core.signals import SAMPLE_PERIOD_S
 from server.code_legends import legends_document
 from server.json_values import json_ready
 from server.runtime.runtime import RUNTIME_RECORD_FIELDS
-from server.safety.events import EventLog, SafetyEvent
+from server.safety.events import SafetyEvent
 from server.session_clock import SessionClock
 from server.station_service import Station
 
@@ -43,9 +42,6 @@ POLL_INTERVAL_S = 0.1
 
 CLIENT_QUEUE_MESSAGES = 64
 """Messages a client may fall behind (≈ 6 s) before its oldest are dropped."""
-
-EVENT_BACKLOG = 1024
-"""Events kept for the next poll (far more than a poll brings): the oldest go beyond it."""
 
 FIELDS = ("seq", *RUNTIME_RECORD_FIELDS)
 
@@ -95,12 +91,9 @@ class LivePublisher:
         decimation: int = DECIMATION,
         poll_interval_s: float = POLL_INTERVAL_S,
         recording_problem: Callable[[], str | None] = lambda: None,
-        session_clock: Callable[[int], SessionClock | None] = lambda _: None,
     ) -> None:
         self.station = station
         self.recording_problem = recording_problem
-        self.session_clock = session_clock
-        """The session's clock by session id (None until its run has one: events wait)."""
         self.decimation = decimation
         self.poll_interval_s = poll_interval_s
         self.schema = json.dumps(
@@ -118,8 +111,6 @@ class LivePublisher:
         self._thread: threading.Thread | None = None
         self._ring: object | None = None
         self._next = 0
-        self._events: deque[SafetyEvent] = deque(maxlen=EVENT_BACKLOG)
-        self._unsubscribe_events: Callable[[], None] = lambda: None
         self._status: dict[str, object] | None = None
         self.status_text: str | None = None
         """The last status message (a new client gets it after the schema)."""
@@ -147,13 +138,6 @@ class LivePublisher:
         self._stopping.set()
         if self._thread is not None:
             self._thread.join()
-        self._unsubscribe_events()
-
-    def _follow(self, log: EventLog) -> None:
-        """Take the events of ``log`` from now on (the control thread only appends them)."""
-        self._unsubscribe_events()
-        self._events.clear()
-        self._unsubscribe_events = log.subscribe(self._events.append)
 
     def _run(self) -> None:
         while not self._stopping.wait(self.poll_interval_s):
@@ -169,7 +153,6 @@ class LivePublisher:
             return  # a session began in between: its view next time
         if view.ring is not self._ring:
             self._ring, self._next = view.ring, 0  # a new session: its ticks from 0
-            self._follow(view.runtime.events)
         batch = view.ring.read(self._next)
         self._next = batch.next
         rows = [
@@ -179,10 +162,10 @@ class LivePublisher:
         ]
         if rows:
             self._send({"type": "ticks", "session_id": view.session_id, "rows": rows})
-        clock = self.session_clock(view.session_id)
-        if clock is not None and self._events:
+        if view.events:
             events = [
-                event_message(self._events.popleft(), clock) for _ in range(len(self._events))
+                event_message(view.events.popleft(), view.session_clock)
+                for _ in range(len(view.events))
             ]
             self._send({"type": "events", "session_id": view.session_id, "events": events})
         current = {

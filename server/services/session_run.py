@@ -86,13 +86,14 @@ class SessionRun:
         runtime: ControlRuntime,
         muscles: dict[int, str],
         calibrations: dict[int, dict[str, Any] | None],
+        session_clock: SessionClock,
     ) -> None:
         self.service = service
         self.session_id = session_id
         self.clinician = clinician
         self.runtime = runtime
-        self.session_clock = SessionClock.read(runtime.clock)
-        """Session time 0: read once, as the run begins (the control thread never does)."""
+        self.session_clock = session_clock
+        """Session time 0 (read once as the runtime began; the control thread never does)."""
         self.muscles = muscles
         self.calibrations = calibrations
         self._stored: dict[int, dict[str, Any]] = {}

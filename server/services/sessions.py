@@ -66,7 +66,6 @@ from server.services.session_snapshot import (
     parameter_snapshot,
     session_plan,
 )
-from server.session_clock import SessionClock
 from server.settings import DEFAULT_RECORDING_GRACE_S
 from server.station_service import Station, StationBusy
 
@@ -453,9 +452,9 @@ class SessionService:
         its run's clock, or (a session that never ran here) at session time 0 and now."""
         get_session(db, session_id)
         t_s, occurred_at = 0.0, datetime.now(UTC)
-        clock = self.session_clock(session_id)
         run = self._run
-        if clock is not None and run is not None:
+        if run is not None and run.session_id == session_id:
+            clock = run.session_clock
             t_s = clock.session_time_s(run.runtime.clock.now_ns() / 1e9)
             occurred_at = clock.utc(t_s)
         return repository.add_event(
@@ -467,11 +466,6 @@ class SessionService:
             data={"by": user.username, **(data or {})},
             occurred_at=occurred_at,
         )
-
-    def session_clock(self, session_id: int) -> SessionClock | None:
-        """The clock of session ``session_id``'s run on this server (None if it has none)."""
-        run = self._run
-        return run.session_clock if run is not None and run.session_id == session_id else None
 
     def recording_problem(self) -> str | None:
         """What of the current run is not being stored now (health, live feed); None: all."""
@@ -544,6 +538,9 @@ class SessionService:
             runtime = self.station.begin(row.id, plan)
         except StationBusy as error:
             raise StateConflictError(str(error)) from None
+        view = self.station.view  # the runtime just begun: runs begin under the service's lock
+        assert view is not None
+        assert view.runtime is runtime
         calibrations = row.parameter_snapshot["calibrations"]
         with self.session_factory() as db:
             clinician = Actor.of(db.get_one(User, row.clinician_id))
@@ -554,6 +551,7 @@ class SessionService:
             runtime,
             muscles={m: calibrations[str(m)]["muscle"] for m in MUSCLES},
             calibrations={m: calibrations[str(m)]["values"] for m in MUSCLES},
+            session_clock=view.session_clock,
         )
         run.start()
         self._run = run

@@ -1,7 +1,8 @@
-"""A station's app in a real uvicorn server on a free loopback port, on the virtual clock.
+"""A station's app in a real uvicorn server on a free loopback port.
 
 The API runs on its own thread and event loop, so requests (and WebSocket clients) really run
-concurrently with the test, which drives the station's ticks itself.
+concurrently with the test, which drives the station's ticks itself (virtual clock) or lets
+them run on the wall clock.
 """
 
 from __future__ import annotations
@@ -87,11 +88,12 @@ class LiveStation:
 
 
 @contextmanager
-def live_station(url: URL, data_dir: Path) -> Iterator[LiveStation]:
-    """The app of a virtual-clock station served by uvicorn on a free loopback port."""
+def live_station(url: URL, data_dir: Path, *, virtual: bool = True) -> Iterator[LiveStation]:
+    """The app of a station served by uvicorn on a free loopback port: on the virtual clock
+    (the test runs the ticks), or ``virtual=False`` ticking on the wall clock by itself."""
     wiring = Wiring()
     settings = settings_for(data_dir, url).model_copy(update={"station_id": STATION})
-    station = Station.from_config(STATION, virtual=True, wrap_devices=wiring.wrap)
+    station = Station.from_config(STATION, virtual=virtual, wrap_devices=wiring.wrap)
     app = create_app(settings, station=station)
     port = free_port()
     server = uvicorn.Server(
