@@ -177,7 +177,7 @@ class SessionRun:
         """Audit ``event``, then act on it: a failing audit never keeps a fault from ending
         the session."""
         try:
-            self.service._audit_event(self.session_id, event)
+            self.service._audit_event(self.session_id, event, self.session_clock)
         except Exception:  # the cause is in the log; the event is in the session's table
             logger.exception("session %d: %s not audited", self.session_id, event.kind)
         try:

@@ -66,6 +66,7 @@ from server.services.session_snapshot import (
     parameter_snapshot,
     session_plan,
 )
+from server.session_clock import SessionClock
 from server.settings import DEFAULT_RECORDING_GRACE_S
 from server.station_service import Station, StationBusy
 
@@ -599,9 +600,10 @@ class SessionService:
                     db, row, state, actor=user_row(db, user), end_reason=reason
                 )
 
-    def _audit_event(self, session_id: int, event: SafetyEvent) -> None:
+    def _audit_event(self, session_id: int, event: SafetyEvent, clock: SessionClock) -> None:
         """An arming, limit, fault or stop event in the audit log (monitor thread), through the
-        outbox: queued at once, written when the database accepts it."""
+        outbox: queued at once, written when the database accepts it; at session time, as in
+        the session's event log."""
         if event.kind not in AUDITED_EVENTS:
             return
         names = (event.data.get(key) for key in ACTOR_KEYS)
@@ -612,7 +614,7 @@ class SessionService:
                 after={
                     "message": event.message,
                     "tick": event.tick,
-                    "t_s": event.t_s,
+                    "t_s": clock.session_time_s(event.t_s),
                     **event.data,
                 },
                 actor=next((name for name in names if isinstance(name, str)), None),

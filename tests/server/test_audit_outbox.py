@@ -16,6 +16,7 @@ from server.db.models import User
 from server.safety.events import EventKind, SafetyEvent
 from server.services.audit_outbox import AuditOutbox, AuditRecord
 from server.services.sessions import SessionService
+from server.session_clock import SessionClock
 from tests.server.database_faults import postgres_stopped, sqlite_locked
 from tests.server.postgres import TemporaryPostgres
 from tests.waiting import holds_within, wait_until
@@ -100,7 +101,7 @@ def test_safety_events_are_audited_through_the_outbox_while_the_database_is_away
 ) -> None:
     service = SessionService(session_factory, "station-x", None)
     fault = SafetyEvent(
-        12.5,
+        10012.5,  # on the runtime's clock; the session began at 10000 s of it
         EventKind.FAULT,
         "Emergency stop (therapist).",
         {"fault": "emergency_stop", "source": "therapist", "was_armed": True},
@@ -109,7 +110,8 @@ def test_safety_events_are_audited_through_the_outbox_while_the_database_is_away
     )
     try:
         with unavailable():
-            service._audit_event(7, fault)  # the monitor's call: it must not wait
+            clock = SessionClock(10000.0, datetime(2026, 1, 2, 3, 3, 52, 500000, tzinfo=UTC))
+            service._audit_event(7, fault, clock)  # the monitor's call: it must not wait
             assert service.audit.pending == 1
         wait_until(lambda: service.audit.pending == 0, 30.0, what="the fault to be audited")
     finally:
@@ -124,7 +126,7 @@ def test_safety_events_are_audited_through_the_outbox_while_the_database_is_away
     assert entry.after == {
         "message": "Emergency stop (therapist).",
         "tick": 347,
-        "t_s": 12.5,
+        "t_s": 12.5,  # session time
         "fault": "emergency_stop",
         "source": "therapist",
         "was_armed": True,
