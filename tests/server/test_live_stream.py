@@ -95,17 +95,24 @@ def test_the_token_is_accepted_as_a_bearer_header_a_query_or_the_first_message(
 
 TWO_HOURS_AGO = datetime.now(UTC) - timedelta(hours=2)
 BAD_TOKENS = {
-    "missing": ({}, None, "send the token first"),
-    "not text": ({}, b"\x00\x01", "first message must be"),
-    "no token field": ({}, json.dumps({"tok": 1}), "first message must be"),
-    "malformed header": ({"Authorization": "Basic dmlldzpwdw=="}, None, "malformed Authorization"),
-    "empty bearer": ({"Authorization": "Bearer "}, None, "malformed Authorization"),
-    "not a token": ({"Authorization": "Bearer not-a-jwt"}, None, "invalid access token"),
-    "long garbage": ({"Authorization": "Bearer " + "é" * 3000}, None, "invalid access token"),
-    "forged": (_bearer(f"{_token('view')[:-4]}AAAA"), None, "invalid access token"),
-    "expired": (_bearer(_token("view", issued=TWO_HOURS_AGO)), None, "expired"),
-    "deactivated user": (_bearer(_token(DEACTIVATED)), None, "deactivated"),
-    "deleted user": (_bearer(_token("nobody")), None, "no longer exists"),
+    "missing": ("", {}, None, "send the token first"),
+    "not text": ("", {}, b"\x00\x01", "first message must be"),
+    "no token field": ("", {}, json.dumps({"tok": 1}), "first message must be"),
+    "malformed header": (
+        "",
+        {"Authorization": "Basic dmlldzpwdw=="},
+        None,
+        "malformed Authorization",
+    ),
+    "empty bearer": ("", {"Authorization": "Bearer "}, None, "malformed Authorization"),
+    "not a token": ("", {"Authorization": "Bearer not-a-jwt"}, None, "invalid access token"),
+    "long garbage": ("", {"Authorization": "Bearer " + "é" * 3000}, None, "invalid access token"),
+    "forged": ("", _bearer(f"{_token('view')[:-4]}AAAA"), None, "invalid access token"),
+    "expired": ("", _bearer(_token("view", issued=TWO_HOURS_AGO)), None, "expired"),
+    "deactivated user": ("", _bearer(_token(DEACTIVATED)), None, "deactivated"),
+    "bad query token": ("?token=nope", {}, None, "invalid access token"),
+    "expired query token": (f"?token={_token('view', issued=TWO_HOURS_AGO)}", {}, None, "expired"),
+    "deleted user": ("", _bearer(_token("nobody")), None, "no longer exists"),
 }
 
 
@@ -113,9 +120,9 @@ BAD_TOKENS = {
 def test_a_bad_token_closes_with_1008_and_a_short_reason(
     live: LiveStation, case: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    headers, first, reason = BAD_TOKENS[case]
+    query, headers, first, reason = BAD_TOKENS[case]
     monkeypatch.setattr(live_route, "TOKEN_TIMEOUT_S", 0.3)  # "missing": nothing is sent
-    with connect(_url(live), additional_headers=headers, open_timeout=RECEIVE_S) as socket:
+    with connect(_url(live, query), additional_headers=headers, open_timeout=RECEIVE_S) as socket:
         if first is not None:
             socket.send(first)
         with pytest.raises(ConnectionClosed) as closed:
