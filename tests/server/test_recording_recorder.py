@@ -9,7 +9,8 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any, cast
 
@@ -37,6 +38,7 @@ from server.recording.recorder import (
     MAX_CHUNK_TICKS,
 )
 from server.runtime.ring_buffer import RingBuffer
+from server.session_clock import SessionClock
 from tests import budgets
 from tests.server.loopback import free_port
 from tests.server.recordings import FAST, open_session
@@ -409,6 +411,31 @@ def test_supervisor_events_are_persisted_and_made_saveable(
     assert "object" in events[1].data["obj"]
     assert stats.events_written == 3
     assert recorder.take_unsaved_events() == []
+
+
+def test_with_a_session_clock_every_event_is_saved_at_session_time_and_utc(
+    session_factory: sessionmaker[Session], session_id: int
+) -> None:
+    origin_s, utc_origin = 5000.0, datetime(2026, 5, 4, 10, 0, tzinfo=UTC)
+    clock = SessionClock(origin_s, utc_origin)  # session time 0 at 5000 s of the runtime's clock
+    ring = RingBuffer(FIELDS, capacity=16)
+    rows = synthetic_rows(0, 50)
+    rows[:, 0] += origin_s  # "t" on the runtime's clock, as wake_s is
+    append_rows(ring, rows)  # 34 rows are gone before the recorder reads
+    config = replace(FAST, time_field="t")
+    recorder = Recorder(
+        ring, session_id, session_factory, config=config, start_tick=0, session_clock=clock
+    ).start()
+    recorder.add_events([_SourceEvent(origin_s + 1.5, "armed", "armed by therapist", tick=41)])
+    recorder.stop()
+
+    events = sorted(session_events(session_factory, session_id), key=lambda event: event.t_s)
+    assert [(event.kind, event.t_s) for event in events] == [
+        (RECORDING_DROPPED, pytest.approx(34 * 0.036)),  # the first tick after the gap
+        ("armed", 1.5),
+    ]
+    for event in events:
+        assert event.occurred_at == utc_origin + timedelta(seconds=event.t_s)
 
 
 def test_recording_an_unknown_session_fails_at_start(
