@@ -18,7 +18,7 @@ import json
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 
-from server.api.deps import authenticate_token
+from server.api.deps import TokenUser, authenticate_token
 from server.api.live_messages import LiveStreamSchema, live_stream_schema
 from server.security import AuthenticationError
 from server.services.live import LivePublisher, Subscription
@@ -82,12 +82,13 @@ async def _receive_until_closed(websocket: WebSocket) -> None:
 
 
 @router.get(f"{LIVE_PATH}/schema")
-async def live_schema() -> LiveStreamSchema:
+async def live_schema(_user: TokenUser) -> LiveStreamSchema:
     """The ``/api/v1/live`` WebSocket: how to authenticate, the JSON Schema of each message
     (``schema``, ``ticks``, ``events``, ``status``) and the close codes. The WebSocket sends
     the schema message first, then the last status, then, about every 0.1 s, the new ticks
     (every 3rd tick, ≈ 9.3 Hz), the new events and the status when it changed. A client that
-    falls 64 messages behind loses its oldest ones (the recording loses nothing)."""
+    falls 64 messages behind loses its oldest ones (the recording loses nothing). Any role;
+    the token is checked without the database, like the stream's."""
     return live_stream_schema(f"/api/v1{LIVE_PATH}")
 
 
