@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from control_core.pipeline import PHASE_CODES
 from devices.simulated import load_subject_config
+from server.code_legends import legends_document
 from server.db.models import SessionState, StimulationSession, User
 from server.db.recording import append_emg_chunk, append_recording_chunk
 from server.db.repository import add_event, transition_session
@@ -80,6 +81,8 @@ def test_csv_reads_back_exactly_with_its_metadata(
     assert document["session"]["parameter_snapshot"] == SNAPSHOT
     assert document["session"]["started_at"] == "2026-03-02T09:01:30+00:00"
     assert document["events"] == [event.to_json() for event in EVENTS]
+    assert document["legends"] == legends_document()
+    assert document["legends"]["phase"]["codes"][3]["name"] == "angle_control"
 
 
 def test_hdf5_reads_back_exactly_with_its_metadata(
@@ -93,6 +96,11 @@ def test_hdf5_reads_back_exactly_with_its_metadata(
         assert handle.attrs["subject_code"] == "S-001"
         assert json.loads(handle.attrs["parameter_snapshot"]) == SNAPSHOT
         assert json.loads(handle.attrs["session"]) == METADATA.to_json()
+        assert json.loads(handle.attrs["legends"]) == legends_document()
+        phase = handle["ticks"]["phase"].attrs
+        assert (phase["legend"], list(phase["codes"])) == ("phase", [0.0, 1.0, 2.0, 3.0, 4.0])
+        assert list(phase["code_names"])[3] == "angle_control"
+        assert "legend" not in handle["ticks"]["theta"].attrs
         events = handle["events"][()]
     assert [
         (row["t_s"], row["kind"].decode(), row["message"].decode(), json.loads(row["data"]))
