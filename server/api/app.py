@@ -23,6 +23,7 @@ from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import API_V1_PREFIX
 from server.api.errors import register_exception_handlers
+from server.api.live_messages import LIVE_STREAM_DESCRIPTION
 from server.api.request_limits import add_request_limits
 from server.api.routes import api_router
 from server.db import make_engine, make_session_factory, migrate
@@ -105,6 +106,7 @@ def create_app(
     app = FastAPI(
         title="FES Station",
         summary="Clinician control station for closed-loop functional electrical stimulation",
+        description=LIVE_STREAM_DESCRIPTION,
         version=package_version(),
         openapi_url="/openapi.json",
         lifespan=_lifespan,

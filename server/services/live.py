@@ -1,25 +1,19 @@
-"""The live view: decimated tick records from the ring buffer to any number of WebSocket clients.
+"""The live view: decimated tick records and events from the runtime to any number of clients.
 
-docs/architecture.md and docs/decisions.md: the control thread only writes the ring; one
-publisher thread reads it every :data:`POLL_INTERVAL_S`, keeps every :data:`DECIMATION`-th
+docs/architecture.md and docs/decisions.md: the control thread only writes the ring (and
+appends each event to the live view's bounded deque, ``LiveView.events``); one
+publisher thread reads them every :data:`POLL_INTERVAL_S`, keeps every :data:`DECIMATION`-th
 tick (by sequence number, so a row is always the same tick of the session's recording) and
 hands each message to every client's bounded asyncio queue with
 ``loop.call_soon_threadsafe``; a full queue drops its oldest message. A slow client therefore
 loses stale live data, never the recording (the recorder reads the ring on its own) and never
 slows the control thread or the other clients.
 
-Wire format (JSON text messages; the field names are sent once, then rows):
-
-* ``{"type": "schema", "fields": ["seq", <RUNTIME_RECORD_FIELDS>...], "decimation": 3,
-  "period_s": 0.036}`` — first, on every connection;
-* ``{"type": "ticks", "session_id": 5, "rows": [[seq, value, ...], ...]}`` — ``seq`` is the
-  tick's number in the session's recording (row ``seq`` of its export); a value that is not a
-  finite number is ``null``;
-* ``{"type": "status", "session_id": 5, "running": true, "supervisor": "armed",
-  "phase": "angle_control", "recording": null}`` — whenever one of these changes. ``running``
-  false means the session's runtime stopped: every tick it wrote was sent (or dropped) before
-  this message. ``recording`` names what is not being stored (a failing write, a stopped
-  recorder, a state change the database refused), null while everything is.
+The wire format (JSON text messages ``schema``, ``ticks``, ``events``, ``status``) is described
+field by field in docs/live-stream.md and, as JSON Schemas, by ``GET /api/v1/live/schema``
+(:mod:`server.api.live_messages`). Each poll sends, in this order: the new rows (one ``ticks``
+message), the new events (one ``events`` message), then the status if it changed. Event times
+are session time and UTC wall time (:mod:`server.session_clock`), never the runtime's clock.
 """
 
 from __future__ import annotations
@@ -30,9 +24,14 @@ import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from control_core.signals import SAMPLE_PERIOD_S
+from server.code_legends import legends_document
+from server.json_values import json_ready
 from server.runtime.runtime import RUNTIME_RECORD_FIELDS
+from server.safety.events import SafetyEvent
+from server.session_clock import SessionClock
 from server.station_service import Station
 
 DECIMATION = 3
@@ -69,6 +68,19 @@ def _number(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
+def event_message(event: SafetyEvent, clock: SessionClock) -> dict[str, Any]:
+    """One entry of an ``events`` message: session time and UTC, never the runtime's clock."""
+    t_s = clock.session_time_s(event.t_s)
+    return {
+        "t_s": t_s,
+        "occurred_at": clock.utc(t_s).isoformat(),
+        "tick": event.tick,
+        "kind": event.kind.value,
+        "message": event.message,
+        "data": json_ready(dict(event.data)),
+    }
+
+
 class LivePublisher:
     """The publisher thread between the station's ring and the WebSocket clients."""
 
@@ -90,6 +102,7 @@ class LivePublisher:
                 "fields": list(FIELDS),
                 "decimation": decimation,
                 "period_s": SAMPLE_PERIOD_S,
+                "legends": legends_document(),
             }
         )
         self._lock = threading.Lock()
@@ -149,6 +162,12 @@ class LivePublisher:
         ]
         if rows:
             self._send({"type": "ticks", "session_id": view.session_id, "rows": rows})
+        if view.events:
+            events = [
+                event_message(view.events.popleft(), view.session_clock)
+                for _ in range(len(view.events))
+            ]
+            self._send({"type": "events", "session_id": view.session_id, "events": events})
         current = {
             "type": "status",
             "session_id": status.session_id,

@@ -67,6 +67,7 @@ from server.services.session_snapshot import (
     parameter_snapshot,
     session_plan,
 )
+from server.session_clock import SessionClock
 from server.settings import DEFAULT_RECORDING_GRACE_S
 from server.station_service import Station, StationBusy
 
@@ -449,13 +450,15 @@ class SessionService:
     def annotate(
         self, db: Session, session_id: int, note: str, data: dict[str, Any] | None, user: Actor
     ) -> Event:
-        """Add a user's note to the session's event log, at the session's current time."""
+        """Add a user's note to the session's event log, now: at the session time and UTC of
+        its run's clock, or (a session that never ran here) at session time 0 and now."""
         get_session(db, session_id)
-        t_s = 0.0
-        view = None if self._station is None else self._station.view
-        if view is not None and view.session_id == session_id:
-            latest = view.ring.latest()
-            t_s = 0.0 if latest is None else latest["t"]
+        t_s, occurred_at = 0.0, datetime.now(UTC)
+        run = self._run
+        if run is not None and run.session_id == session_id:
+            clock = run.session_clock
+            t_s = clock.session_time_s(run.runtime.clock.now_ns() / 1e9)
+            occurred_at = clock.utc(t_s)
         return repository.add_event(
             db,
             session_id=session_id,
@@ -463,6 +466,7 @@ class SessionService:
             kind=ANNOTATION,
             message=note,
             data={"by": user.username, **(data or {})},
+            occurred_at=occurred_at,
         )
 
     def recording_problem(self) -> str | None:
@@ -538,6 +542,9 @@ class SessionService:
             runtime = self.station.begin(row.id, plan)
         except StationBusy as error:
             raise StateConflictError(str(error)) from None
+        view = self.station.view  # the runtime just begun: runs begin under the service's lock
+        assert view is not None
+        assert view.runtime is runtime
         calibrations = row.parameter_snapshot["calibrations"]
         with self.session_factory() as db:
             clinician = Actor.of(db.get_one(User, row.clinician_id))
@@ -548,6 +555,7 @@ class SessionService:
             runtime,
             muscles={m: calibrations[str(m)]["muscle"] for m in MUSCLES},
             calibrations={m: calibrations[str(m)]["values"] for m in MUSCLES},
+            session_clock=view.session_clock,
         )
         run.start()
         self._run = run
@@ -596,9 +604,10 @@ class SessionService:
                     db, row, state, actor=user_row(db, user), end_reason=reason
                 )
 
-    def _audit_event(self, session_id: int, event: SafetyEvent) -> None:
+    def _audit_event(self, session_id: int, event: SafetyEvent, clock: SessionClock) -> None:
         """An arming, limit, fault or stop event in the audit log (monitor thread), through the
-        outbox: queued at once, written when the database accepts it."""
+        outbox: queued at once, written when the database accepts it; at session time, as in
+        the session's event log."""
         if event.kind not in AUDITED_EVENTS:
             return
         names = (event.data.get(key) for key in ACTOR_KEYS)
@@ -609,7 +618,7 @@ class SessionService:
                 after={
                     "message": event.message,
                     "tick": event.tick,
-                    "t_s": event.t_s,
+                    "t_s": clock.session_time_s(event.t_s),
                     **event.data,
                 },
                 actor=next((name for name in names if isinstance(name, str)), None),

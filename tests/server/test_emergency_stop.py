@@ -38,8 +38,8 @@ from server.safety.supervisor import SupervisorState
 from server.security import Role
 from tests import budgets
 from tests.server.database_faults import postgres_stopped, sqlite_locked
-from tests.server.live_station import STATION, LiveStation, live_station
 from tests.server.postgres import TemporaryPostgres
+from tests.server.uvicorn_station import STATION, LiveStation, live_station
 from tests.waiting import wait_until
 
 ARMED_TICKS = 100

@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from control_core.pipeline import PHASE_CODES
 from devices.simulated import load_subject_config
+from server.code_legends import legends_document
 from server.db.models import SessionState, StimulationSession, User
 from server.db.recording import append_emg_chunk, append_recording_chunk
 from server.db.repository import add_event, transition_session
@@ -80,6 +81,8 @@ def test_csv_reads_back_exactly_with_its_metadata(
     assert document["session"]["parameter_snapshot"] == SNAPSHOT
     assert document["session"]["started_at"] == "2026-03-02T09:01:30+00:00"
     assert document["events"] == [event.to_json() for event in EVENTS]
+    assert document["legends"] == legends_document()
+    assert document["legends"]["phase"]["codes"][3]["name"] == "angle_control"
 
 
 def test_hdf5_reads_back_exactly_with_its_metadata(
@@ -93,6 +96,11 @@ def test_hdf5_reads_back_exactly_with_its_metadata(
         assert handle.attrs["subject_code"] == "S-001"
         assert json.loads(handle.attrs["parameter_snapshot"]) == SNAPSHOT
         assert json.loads(handle.attrs["session"]) == METADATA.to_json()
+        assert json.loads(handle.attrs["legends"]) == legends_document()
+        phase = handle["ticks"]["phase"].attrs
+        assert (phase["legend"], list(phase["codes"])) == ("phase", [0.0, 1.0, 2.0, 3.0, 4.0])
+        assert list(phase["code_names"])[3] == "angle_control"
+        assert "legend" not in handle["ticks"]["theta"].attrs
         events = handle["events"][()]
     assert [
         (row["t_s"], row["kind"].decode(), row["message"].decode(), json.loads(row["data"]))
@@ -235,7 +243,15 @@ def test_a_saved_session_exports_in_every_format(
                 column_names=names,
                 values=table[first : first + 27],
             )
-        add_event(db, session_id=session_id, t_s=1.0, kind="armed", data={"tick": 27})
+        armed_at = datetime(2026, 3, 2, 9, 1, 31, 250000, tzinfo=UTC)
+        add_event(
+            db,
+            session_id=session_id,
+            t_s=1.0,
+            kind="armed",
+            data={"tick": 27},
+            occurred_at=armed_at,
+        )
         frames = np.sin(np.arange(len(table) * 2 * 144, dtype=np.float32) / 7.0) * 1e-3
         frames = frames.reshape(len(table), 2, 144)
         for sequence, first in enumerate(range(0, len(table), 27)):
@@ -257,11 +273,19 @@ def test_a_saved_session_exports_in_every_format(
     assert document["session"]["state"] == "finished"
     assert document["session"]["parameter_snapshot"] == {"Ta_s": 0.036}
     assert document["events"] == [
-        {"t_s": 1.0, "kind": "armed", "message": "", "data": {"tick": 27}}
+        {
+            "t_s": 1.0,
+            "kind": "armed",
+            "message": "",
+            "data": {"tick": 27},
+            "occurred_at": "2026-03-02T09:01:31.250000+00:00",
+        }
     ]
     with h5py.File(tmp_path / "s.h5", "r") as handle:
         assert handle.attrs["session_id"] == session_id
         np.testing.assert_array_equal(handle["ticks"]["theta"][()], columns["theta"])
+        [event] = handle["events"][()]
+        assert (event["t_s"], event["occurred_at"].decode()) == (1.0, armed_at.isoformat())
     for fmt, sample_bytes in ((ExportFormat.EDF, 2), (ExportFormat.BDF, 3)):
         parsed = parse_edf((tmp_path / f"s.{fmt}").read_bytes(), sample_bytes)
         assert field_text(parsed["header"]["patient"]).startswith(subject_code)

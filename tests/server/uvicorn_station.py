@@ -1,8 +1,8 @@
-"""A station's app in a real uvicorn server on a free loopback port, on the virtual clock.
+"""A station's app in a real uvicorn server on a free loopback port.
 
-The station runs on the virtual clock (a test runs its ticks, so they can be counted) and the
-API in a real uvicorn server on its own thread and event loop, so that requests really run
-concurrently with the ticks.
+The API runs on its own thread and event loop, so requests (and WebSocket clients) really run
+concurrently with the test, which drives the station's ticks itself (virtual clock) or lets
+them run on the wall clock.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from tests.server.http_api import HttpApi, create_users
 from tests.server.loopback import served_on_loopback
 from tests.server.station_api import USERS, Wiring
 
-STATION = "estop-station"
+STATION = "loopback-station"
 
 
 @dataclass
@@ -85,11 +85,12 @@ class LiveStation:
 
 
 @contextmanager
-def live_station(url: URL, data_dir: Path) -> Iterator[LiveStation]:
-    """The app of a virtual-clock station served by uvicorn on a free loopback port."""
+def live_station(url: URL, data_dir: Path, *, virtual: bool = True) -> Iterator[LiveStation]:
+    """The app of a station served by uvicorn on a free loopback port: on the virtual clock
+    (the test runs the ticks), or ``virtual=False`` ticking on the wall clock by itself."""
     wiring = Wiring()
     settings = settings_for(data_dir, url).model_copy(update={"station_id": STATION})
-    station = Station.from_config(STATION, virtual=True, wrap_devices=wiring.wrap)
+    station = Station.from_config(STATION, virtual=virtual, wrap_devices=wiring.wrap)
     app = create_app(settings, station=station)
     with served_on_loopback(app) as served:
         create_users(app.state.session_factory)
