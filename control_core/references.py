@@ -1,20 +1,26 @@
-"""Reference profiles for the simulation studies, and their resampling onto the Ta grid.
+"""Reference signals: the shapes a protocol plays, evaluated per tick, and the studies' profiles.
+
+A protocol's references (θ_ref of angle control, Td and Tcc_d of torque control) are the
+shapes below: pure functions of the time since the phase began, evaluated one tick at a time
+(``value_at(t)``), so nothing is allocated for a phase's whole duration. Each shape also knows the
+closed interval its values stay in (``bounds()``), which is how a protocol's angles are checked
+against the subject's safe range without sampling them. Their JSON form (field names, units,
+maxima) is defined once, in ``server.protocol_schemas``.
 
 The built-in profiles imitate the paper's studies: torques like Figs. 5-6 (fast reversals of
 Td, which activate the constraints, and a co-contraction step) and angle steps of growing size
-like Fig. 7.
+like Fig. 7; :func:`to_sample_grid` puts a study's table onto the Ta grid.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
-
-from control_core.errors import ParameterError
-from control_core.validation import at_least, finite, reject_unknown
 
 # A time stamp within this fraction of Ta of k*Ta counts as sample k ("up to rounding").
 ON_GRID_TOLERANCE = 1e-6
@@ -106,84 +112,135 @@ def to_sample_grid(t: np.ndarray, signals: dict[str, np.ndarray], Ta: float) -> 
     return Reference(t=grid, signals={k: v[index] for k, v in signals.items()})
 
 
-_SHAPE_FIELDS: dict[str, tuple[set[str], set[str]]] = {
-    # shape: (required fields, optional fields)
-    "constant": ({"value"}, set()),
-    "steps": ({"levels", "step_s"}, set()),
-    "sine": ({"amplitude", "frequency_hz"}, {"offset", "phase_rad", "start_s"}),
-    "ramp": ({"start", "end", "duration_s"}, {"start_s"}),
-    "trapezoid": ({"level", "rise_s", "hold_s", "fall_s"}, {"base", "start_s", "period_s"}),
-    "samples": ({"t", "values"}, set()),
-}
+class ReferenceShape(Protocol):
+    """A reference signal as a pure function of the time t [s] since its phase began."""
+
+    def value_at(self, t: float) -> float:
+        """The reference at time ``t`` >= 0."""
+        ...
+
+    def bounds(self) -> tuple[float, float]:
+        """(lowest, highest) value over all t >= 0, found without sampling."""
+        ...
 
 
-def profile(where: str, spec: object, t: np.ndarray) -> np.ndarray:
-    """A reference profile sampled at the times ``t`` (seconds from the phase's start).
+@dataclass(frozen=True, slots=True)
+class Constant:
+    """r(t) = value."""
 
-    Shapes and fields: ``constant`` (value); ``steps`` (levels, step_s: each level held for
-    step_s, the last one to the end); ``sine`` (amplitude, frequency_hz, offset, phase_rad,
-    start_s: offset before start_s); ``ramp`` (start, end, duration_s, start_s); ``trapezoid``
-    (level, rise_s, hold_s, fall_s, base, start_s, period_s to repeat); ``samples`` (t, values:
-    zero-order hold, t strictly increasing from 0). Errors name ``where.field``.
-    """
-    if not isinstance(spec, dict) or "shape" not in spec:
-        raise ParameterError(where, "a profile is a number or an object with a 'shape'")
-    shape = spec["shape"]
-    if shape not in _SHAPE_FIELDS:
-        raise ParameterError(
-            f"{where}.shape", f"unknown shape {shape!r}; use {', '.join(_SHAPE_FIELDS)}"
-        )
-    required, optional = _SHAPE_FIELDS[shape]
-    reject_unknown(required | optional | {"shape"}, spec, what=shape, prefix=f"{where}.")
-    for key in sorted(required):
-        if key not in spec:
-            raise ParameterError(f"{where}.{key}", "missing field")
+    value: float
 
-    def number(key: str, default: float | None = None, minimum: float = -math.inf) -> float:
-        return at_least(f"{where}.{key}", spec.get(key, default), minimum)
+    def value_at(self, t: float) -> float:  # noqa: ARG002  # the same at every t
+        return self.value
 
-    def numbers(key: str) -> np.ndarray:
-        values = spec[key]
-        if not isinstance(values, list) or not values:
-            raise ParameterError(f"{where}.{key}", "must be a non-empty list of numbers")
-        for i, value in enumerate(values):
-            finite(f"{where}.{key}[{i}]", value)
-        return np.asarray(values, dtype=float)
+    def bounds(self) -> tuple[float, float]:
+        return self.value, self.value
 
-    if shape == "constant":
-        return np.full(len(t), number("value"))
-    if shape == "steps":
-        levels = numbers("levels")
-        step_s = number("step_s", minimum=1e-9)
-        index = np.minimum((t / step_s + ON_GRID_TOLERANCE).astype(int), len(levels) - 1)
-        return levels[index]
-    if shape == "sine":
-        start_s = number("start_s", 0.0, minimum=0.0)
-        offset = number("offset", 0.0)
-        wave = number("amplitude") * np.sin(
-            2.0 * math.pi * number("frequency_hz", minimum=0.0) * (t - start_s)
-            + number("phase_rad", 0.0)
-        )
-        return np.where(t >= start_s, offset + wave, offset)
-    if shape == "ramp":
-        start_s = number("start_s", 0.0, minimum=0.0)
-        duration = number("duration_s", minimum=1e-9)
-        return _piecewise(t, [(start_s, number("start")), (start_s + duration, number("end"))])
-    if shape == "trapezoid":
-        rise, hold, fall = (number(k, minimum=0.0) for k in ("rise_s", "hold_s", "fall_s"))
-        base, level = number("base", 0.0), number("level")
-        start_s = number("start_s", 0.0, minimum=0.0)
-        width = rise + hold + fall
-        period = number("period_s", math.inf, minimum=width) if "period_s" in spec else math.inf
-        local = t - start_s
-        if math.isfinite(period):
-            local = np.where(local >= 0.0, np.mod(local, period), local)
-        knots = [(0.0, base), (rise, level), (rise + hold, level), (width, base)]
-        return _piecewise(local, knots)
-    times, values = numbers("t"), numbers("values")
-    if len(times) != len(values):
-        raise ParameterError(f"{where}.values", f"needs one value per time ({len(times)})")
-    if times[0] != 0.0 or np.any(np.diff(times) <= 0.0):
-        raise ParameterError(f"{where}.t", "must start at 0 and increase strictly")
-    index = np.searchsorted(times, t + ON_GRID_TOLERANCE, side="right") - 1
-    return values[index]
+
+@dataclass(frozen=True, slots=True)
+class Steps:
+    """Each level held for ``step_duration_s`` in turn, the last one to the phase's end
+    (the angle steps of the paper's Fig. 7)."""
+
+    levels: tuple[float, ...]
+    step_duration_s: float
+
+    def value_at(self, t: float) -> float:
+        index = int(t / self.step_duration_s + ON_GRID_TOLERANCE)
+        return self.levels[min(index, len(self.levels) - 1)]
+
+    def bounds(self) -> tuple[float, float]:
+        return min(self.levels), max(self.levels)
+
+
+@dataclass(frozen=True, slots=True)
+class Sine:
+    """r(t) = offset + amplitude · sin(2π f (t - start_s) + phase_rad) from ``start_s`` on;
+    ``offset`` before."""
+
+    amplitude: float
+    frequency_hz: float
+    offset: float = 0.0
+    phase_rad: float = 0.0
+    start_s: float = 0.0
+
+    def value_at(self, t: float) -> float:
+        if t < self.start_s:
+            return self.offset
+        angle = 2.0 * math.pi * self.frequency_hz * (t - self.start_s) + self.phase_rad
+        return self.offset + self.amplitude * math.sin(angle)
+
+    def bounds(self) -> tuple[float, float]:
+        swing = abs(self.amplitude)
+        return self.offset - swing, self.offset + swing
+
+
+@dataclass(frozen=True, slots=True)
+class Ramp:
+    """``start`` until ``start_s``, linearly to ``end`` in ``ramp_duration_s``, then ``end``."""
+
+    start: float
+    end: float
+    ramp_duration_s: float
+    start_s: float = 0.0
+
+    def value_at(self, t: float) -> float:
+        fraction = min(max((t - self.start_s) / self.ramp_duration_s, 0.0), 1.0)
+        return self.start + fraction * (self.end - self.start)
+
+    def bounds(self) -> tuple[float, float]:
+        return min(self.start, self.end), max(self.start, self.end)
+
+
+@dataclass(frozen=True, slots=True)
+class Trapezoid:
+    """From ``start_s`` on, ``repetitions`` times: rise from ``low`` to ``high`` in
+    ``rise_s``, hold ``hold_s``, fall back in ``fall_s``, rest at ``low`` for ``rest_s``;
+    ``low`` before and after."""
+
+    low: float
+    high: float
+    rise_s: float
+    hold_s: float
+    fall_s: float
+    rest_s: float = 0.0
+    repetitions: int = 1
+    start_s: float = 0.0
+
+    @property
+    def period_s(self) -> float:
+        return self.rise_s + self.hold_s + self.fall_s + self.rest_s
+
+    def value_at(self, t: float) -> float:
+        local = t - self.start_s
+        if local < 0.0 or local >= self.repetitions * self.period_s:
+            return self.low
+        local = math.fmod(local, self.period_s)
+        if local < self.rise_s:
+            fraction = local / self.rise_s
+        elif local <= self.rise_s + self.hold_s:
+            fraction = 1.0
+        elif local < self.rise_s + self.hold_s + self.fall_s:
+            fraction = 1.0 - (local - self.rise_s - self.hold_s) / self.fall_s
+        else:
+            fraction = 0.0
+        return self.low + fraction * (self.high - self.low)
+
+    def bounds(self) -> tuple[float, float]:
+        return min(self.low, self.high), max(self.low, self.high)
+
+
+@dataclass(frozen=True, slots=True)
+class Samples:
+    """(t_s, value) pairs, t_s strictly increasing from 0, each value held until the next
+    time (a zero-order hold), the last one to the phase's end."""
+
+    t_s: tuple[float, ...]
+    values: tuple[float, ...]
+
+    def value_at(self, t: float) -> float:
+        index = bisect.bisect_right(self.t_s, t + ON_GRID_TOLERANCE) - 1
+        return self.values[max(index, 0)]
+
+    def bounds(self) -> tuple[float, float]:
+        return min(self.values), max(self.values)

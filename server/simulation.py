@@ -25,10 +25,11 @@ from control_core.pipeline import (
     PipelinePhase,
     PipelineResults,
 )
-from control_core.protocol import Protocol, protocol_from_mapping
+from control_core.protocol import Protocol
 from control_core.signals import SAMPLE_PERIOD_S
 from devices.simulated import SubjectConfig, VirtualSubject
 from devices.simulated.rig import SimulatedRig
+from server.protocol_schemas import build_protocol
 from server.runtime.assembly import RuntimePlan, assemble_runtime, start_devices
 from server.runtime.clock import VirtualClock
 from server.runtime.runtime import RuntimeOptions
@@ -134,7 +135,7 @@ def default_protocol(plant: PlantParameters, duration_s: float) -> dict[str, Any
                     "start": 0.0,
                     "end": 0.1,
                     "start_s": steps_s,
-                    "duration_s": 1.0,
+                    "ramp_duration_s": 1.0,
                 },
             },
             {"kind": "rest", "duration_s": 2.0},
@@ -150,8 +151,8 @@ def _steps_then_sine(amplitude: float, step_s: float, steps_s: float) -> dict[st
     sine = amplitude * np.sin(2.0 * math.pi * 0.05 * (sine_t - steps_s))
     return {
         "shape": "samples",
-        "t": times + [float(x) for x in sine_t],
-        "values": levels + [float(x) for x in sine],
+        "t_s": times + [float(x) for x in sine_t],
+        "values_rad": levels + [float(x) for x in sine],
     }
 
 
@@ -170,12 +171,13 @@ class SessionResult:
 def session_protocol(
     subject: SubjectConfig, mapping: Mapping[str, Any] | None, duration_s: float
 ) -> Protocol:
-    """The validated protocol for ``subject``: ``mapping``, or :func:`default_protocol`."""
+    """The validated protocol for ``subject``: ``mapping``, or :func:`default_protocol`; its
+    angles strictly inside the supervisor's safe range for the model, as on the server."""
     plant = identified_parameters(subject).plant
     if mapping is None:
         mapping = default_protocol(plant, duration_s)
-    return protocol_from_mapping(
-        mapping, plant.Ta, angle_range_rad=(plant.theta_max2, plant.theta_max1)
+    return build_protocol(
+        mapping, plant.Ta, angle_range_rad=SupervisorConfig.for_plant(plant).angle_range_rad
     )
 
 

@@ -9,6 +9,7 @@ password.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from typing import Any
 
@@ -26,6 +27,7 @@ from server.db.errors import (
 )
 from server.security import AuthenticationError, PermissionDeniedError
 from server.services.errors import EndNotStored, StateConflictError
+from server.services.validation import error_location
 
 # Errors whose message is the whole answer: {"detail": "<message>"}.
 _STATUS_OF: dict[type[Exception], int] = {
@@ -51,7 +53,7 @@ def _validation_response(errors: Sequence[dict[str, Any]]) -> JSONResponse:
     detail = [
         {
             "type": _printable(error["type"]),
-            "loc": [_printable(part) for part in error["loc"]],
+            "loc": [_printable(part) for part in error_location(error)],
             "msg": _printable(error["msg"]),
         }
         for error in errors
@@ -66,9 +68,11 @@ async def _request_validation_error(
 
 
 async def _parameter_error(_request: Request, error: ParameterError) -> JSONResponse:
-    # The services name nested fields with dots ("parameters.Km_J", "channel_limits.0");
-    # every ParameterError they let through concerns the request body.
-    parts = [int(part) if part.isdigit() else part for part in error.field.split(".")]
+    # The services name nested fields with dots ("parameters.Km_J", "channel_limits.0") or
+    # indices ("protocol.phases[2].reference"); every ParameterError they let through
+    # concerns the request body.
+    names = re.split(r"\.|\[(\d+)\]\.?", error.field)
+    parts = [int(part) if part.isdigit() else part for part in names if part]
     return _validation_response(
         [{"type": "value_error", "loc": ["body", *parts], "msg": error.reason}]
     )

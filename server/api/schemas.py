@@ -25,6 +25,7 @@ from pydantic import (
 from control_core.recruitment import RecruitmentShape
 from server.db.models import MUSCLE_LENGTH, USERNAME_LENGTH, ReferenceProfile, SessionState
 from server.db.repository import SUBJECT_CODE_PATTERN, ChannelSetup
+from server.protocol_schemas import ProfileName, ProtocolBody
 from server.safety.limits import CHANNEL_LIMIT_NAMES, UNIT, ChannelLimits
 from server.security import Role
 from server.services import profiles
@@ -34,7 +35,6 @@ from server.services.validation import storable_json, storable_text
 # PostgreSQL INTEGER: the largest version number or id a row can hold.
 MAX_INT32 = 2**31 - 1
 MAX_NOTES_LENGTH = 10_000
-PROFILE_NAME_LENGTH = 128
 # Stimulator channels are numbered from 1, as on the devices; no supported device has more than 16.
 MAX_CHANNEL = 16
 # Upper bounds of the stimulators the station may drive (RehaMove3: 150 mA, 4 ms pulses).
@@ -50,10 +50,6 @@ MuscleName = Annotated[
     str, Field(pattern=rf"^[A-Za-z0-9][A-Za-z0-9 ._-]{{0,{MUSCLE_LENGTH - 1}}}$")
 ]
 SubjectCode = Annotated[str, Field(pattern=f"^{SUBJECT_CODE_PATTERN}$")]
-ProfileName = Annotated[
-    str,
-    Field(pattern=rf"^[A-Za-z0-9][A-Za-z0-9 ._-]{{0,{PROFILE_NAME_LENGTH - 1}}}$"),
-]
 Version = Annotated[int, Field(ge=1, le=MAX_INT32)]
 
 
@@ -273,8 +269,9 @@ class IdentificationVersions(ResponseModel):
 class ReferenceProfileCreate(RequestModel):
     """A new version of the profile ``name``.
 
-    With ``subject_code`` the angles are checked against that subject's model (the given
-    ``identification_version`` or the active one) and sampled at its Ta.
+    ``definition`` is a reference shape in the protocol's vocabulary (angles in rad) or a CSV
+    upload. With ``subject_code`` the angles are checked against that subject's safe range
+    (of the given ``identification_version`` or the active one), as a session's phases are.
     """
 
     name: ProfileName
@@ -300,26 +297,22 @@ class ReferenceProfileSummary(ResponseModel):
 
 
 class ReferenceProfileRead(ReferenceProfileSummary):
-    """A saved profile with its samples: signal k is at t0_s + k · Ta_s."""
+    """A saved profile: the shape of each of its signals (``theta_ref``, or ``Td`` and
+    ``Tcc_d``) in the protocol's vocabulary, as a phase naming it will play it."""
 
     parameters: dict[str, Any]
-    Ta_s: float
-    t0_s: float
-    signals: dict[str, list[float]]
+    signals: dict[str, dict[str, Any]]
 
     @classmethod
     def of(cls, profile: ReferenceProfile) -> ReferenceProfileRead:
         """The response for ``profile``."""
-        parameters = {k: v for k, v in profile.parameters.items() if k != "samples"}
         return cls(
             name=profile.name,
             version=profile.version,
             kind=profile.kind,
             created_by_id=profile.created_by_id,
             created_at=profile.created_at,
-            parameters=parameters,
-            Ta_s=parameters["Ta_s"],
-            t0_s=parameters["t0_s"],
+            parameters=profile.parameters,
             signals=profiles.profile_signals(profile),
         )
 
@@ -359,8 +352,8 @@ class HealthRead(ResponseModel):
 
 
 class SessionCreate(RequestModel):
-    """A new session of a subject on this station with its protocol (``control_core.protocol``:
-    ``{"phases": [...]}``), checked against the subject's model before it is saved.
+    """A new session of a subject on this station with its protocol (``{"phases": [...]}``,
+    see ``ProtocolBody``), checked against the subject's safe range before it is saved.
 
     ``heartbeat_timeout_s`` (null or absent: off): while armed, a heartbeat
     (``POST /sessions/{id}/heartbeat``) must arrive at least this often, else stimulation
@@ -368,7 +361,7 @@ class SessionCreate(RequestModel):
     """
 
     subject_code: SubjectCode
-    protocol: JsonDocument
+    protocol: ProtocolBody
     heartbeat_timeout_s: (
         Annotated[float, Field(ge=MIN_HEARTBEAT_TIMEOUT_S, le=MAX_HEARTBEAT_TIMEOUT_S, strict=True)]
         | None

@@ -1,263 +1,131 @@
-"""Reference profiles: θ_ref (or Td, Tcc_d) over time, defined by parameters or an uploaded CSV,
-sampled at Ta once when saved and validated on those samples.
+"""Reference profiles: a named, versioned reference a session's phases can use.
 
-Parametric kinds give a joint-angle reference θ_ref [rad]: ``steps`` (a sequence of levels, like
-the paper's Fig. 7), ``ramp``, ``sine`` and ``trapezoid``. A ``csv`` upload gives θ_ref
-(header ``t,theta_ref``) or the torques of the linearizer study (``t,Td,Tcc_d``, Figs. 5-6).
+A profile is defined in the same vocabulary as a phase's reference (``server.protocol_schemas``):
+an angle shape (``steps``, ``ramp``, ``sine``, ``trapezoid``, ``constant``, ``samples``, values
+in rad with ``_rad`` names), or an uploaded CSV table, ``t,theta_ref`` (an angle) or
+``t,Td,Tcc_d`` (the torques of the linearizer study, Figs. 5-6), kept as ``samples`` shapes.
 
-Storage: the definition and the sampling grid go to ``parameters``; θ_ref samples go to the
-model's ``samples`` column (one value per tick). The torque profiles' two signals do not fit
-that column and are kept in ``parameters["samples"]``.
+Storage (``parameters``): ``signals``, the shape of each signal the profile gives (``theta_ref``,
+or ``Td`` and ``Tcc_d``), and ``angle_range``, the subject's safe range it was checked against
+(None when saved without a subject). Nothing is sampled over time: a shape is evaluated per tick
+by the session that plays it, and its angles are checked on their closed-form bounds, against
+the same safe range as a session's phases (the supervisor's, derived for the subject's model).
 """
 
 from __future__ import annotations
 
-import math
 import tempfile
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, ValidationError
 from sqlalchemy.orm import Session
 
 from control_core.errors import ParameterError
-from control_core.references import profile, to_sample_grid
-from control_core.signals import SAMPLE_PERIOD_S
 from server.db import repository
+from server.db.errors import NotFoundError
 from server.db.models import ReferenceProfile, User
+from server.protocol_schemas import (
+    MAX_SAMPLES,
+    ConstantAngle,
+    RampAngle,
+    SamplesAngle,
+    SamplesShape,
+    ShapeModel,
+    SineAngle,
+    StepsAngle,
+    StoredProfile,
+    StrictModel,
+    TrapezoidAngle,
+    check_angle_range,
+)
+from server.safety.supervisor import SupervisorConfig
 from server.services.errors import StateConflictError
 from server.services.identification import plant_of
 from server.study_inputs import ColumnRule, InputError, read_reference_csv
 
-# The longest profile: a long session. Bounds the samples saved per profile (50 000 at Ta).
-MAX_DURATION_S = 1800.0
+# A CSV of MAX_SAMPLES rows of three short numbers.
 MAX_CSV_CHARACTERS = 2_000_000
-MAX_LEVELS = 1000
-MAX_REPETITIONS = 1000
 
 ANGLE_SIGNALS = ("theta_ref",)
 TORQUE_SIGNALS = ("Td", "Tcc_d")
 
-Duration = Annotated[float, Field(gt=0.0, le=MAX_DURATION_S)]
-OptionalDuration = Annotated[float, Field(ge=0.0, le=MAX_DURATION_S)]
-# Angles beyond a full turn are typing errors; the model's range is checked separately.
-Angle = Annotated[float, Field(ge=-math.tau, le=math.tau)]
 
+class CsvUpload(StrictModel):
+    """An uploaded table: header ``t,theta_ref`` [s, rad] or ``t,Td,Tcc_d`` [s, rad/s²], t
+    strictly increasing (shifted to start at 0), each value held until the next time."""
 
-class _Definition(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
-
-    def spec(self) -> dict[str, object]:
-        """The same profile in control_core.references.profile's terms (one implementation)."""
-        raise NotImplementedError
-
-    def theta_ref(self, t: np.ndarray) -> np.ndarray:
-        """θ_ref sampled at ``t`` (seconds from the profile's start)."""
-        return profile("reference", self.spec(), t)
-
-
-class StepsProfile(_Definition):
-    """θ_ref holds each level for ``step_duration_s`` in turn (paper, Fig. 7)."""
-
-    kind: Literal["steps"]
-    levels_rad: list[Angle] = Field(min_length=1, max_length=MAX_LEVELS)
-    step_duration_s: Duration
-
-    @property
-    def duration_s(self) -> float:
-        return len(self.levels_rad) * self.step_duration_s
-
-    def spec(self) -> dict[str, object]:
-        return {"shape": "steps", "levels": self.levels_rad, "step_s": self.step_duration_s}
-
-
-class RampProfile(_Definition):
-    """Hold ``start_rad``, move linearly to ``end_rad`` in ``ramp_duration_s``, hold."""
-
-    kind: Literal["ramp"]
-    start_rad: Angle
-    end_rad: Angle
-    ramp_duration_s: Duration
-    hold_before_s: OptionalDuration = 0.0
-    hold_after_s: OptionalDuration = 0.0
-
-    @property
-    def duration_s(self) -> float:
-        return self.hold_before_s + self.ramp_duration_s + self.hold_after_s
-
-    def spec(self) -> dict[str, object]:
-        return {
-            "shape": "ramp",
-            "start": self.start_rad,
-            "end": self.end_rad,
-            "duration_s": self.ramp_duration_s,
-            "start_s": self.hold_before_s,
-        }
-
-
-class SineProfile(_Definition):
-    """θ_ref = offset + amplitude · sin(2π f t + phase)."""
-
-    kind: Literal["sine"]
-    offset_rad: Angle = 0.0
-    amplitude_rad: Annotated[float, Field(ge=0.0, le=math.tau)]
-    frequency_hz: Annotated[float, Field(gt=0.0)]
-    phase_rad: Angle = 0.0
-    duration_s: Duration
-
-    def spec(self) -> dict[str, object]:
-        return {
-            "shape": "sine",
-            "amplitude": self.amplitude_rad,
-            "frequency_hz": self.frequency_hz,
-            "offset": self.offset_rad,
-            "phase_rad": self.phase_rad,
-        }
-
-
-class TrapezoidProfile(_Definition):
-    """Repeated rise from ``low_rad`` to ``high_rad``, hold, fall back, rest."""
-
-    kind: Literal["trapezoid"]
-    low_rad: Angle
-    high_rad: Angle
-    rise_s: OptionalDuration
-    hold_s: OptionalDuration
-    fall_s: OptionalDuration
-    rest_s: OptionalDuration = 0.0
-    repetitions: Annotated[int, Field(ge=1, le=MAX_REPETITIONS)] = 1
-
-    @model_validator(mode="after")
-    def _has_a_period(self) -> TrapezoidProfile:
-        if self.period_s <= 0.0:
-            raise ValueError("rise_s + hold_s + fall_s + rest_s must be > 0")
-        return self
-
-    @property
-    def period_s(self) -> float:
-        return self.rise_s + self.hold_s + self.fall_s + self.rest_s
-
-    @property
-    def duration_s(self) -> float:
-        return self.repetitions * self.period_s
-
-    def spec(self) -> dict[str, object]:
-        return {
-            "shape": "trapezoid",
-            "base": self.low_rad,
-            "level": self.high_rad,
-            "rise_s": self.rise_s,
-            "hold_s": self.hold_s,
-            "fall_s": self.fall_s,
-            "period_s": self.period_s,
-        }
-
-
-class CsvProfile(_Definition):
-    """An uploaded table: header ``t,theta_ref`` or ``t,Td,Tcc_d``, t strictly increasing [s].
-
-    Resampled onto the Ta grid with a zero-order hold unless already on it
-    (:func:`control_core.references.to_sample_grid`).
-    """
-
-    kind: Literal["csv"]
+    shape: Literal["csv"]
     csv: Annotated[str, Field(min_length=1, max_length=MAX_CSV_CHARACTERS)]
 
 
-ParametricProfile = StepsProfile | RampProfile | SineProfile | TrapezoidProfile
-ProfileDefinition = Annotated[ParametricProfile | CsvProfile, Field(discriminator="kind")]
-
-
-@dataclass(frozen=True, slots=True)
-class AngleRange:
-    """The open interval ]low, high[ of angles the subject's model can reach (Sec. III)."""
-
-    low_rad: float
-    high_rad: float
-    subject: str
-    identification_version: int
-
-
-@dataclass(frozen=True, slots=True)
-class SampledProfile:
-    """A profile on the grid t = t0 + k Ta."""
-
-    t0_s: float
-    Ta_s: float
-    signals: dict[str, np.ndarray]
+ProfileDefinition = Annotated[
+    ConstantAngle | StepsAngle | SineAngle | RampAngle | TrapezoidAngle | SamplesAngle | CsvUpload,
+    Field(discriminator="shape"),
+]
+AngleDefinition = ConstantAngle | StepsAngle | SineAngle | RampAngle | TrapezoidAngle | SamplesAngle
 
 
 def create_profile(
     db: Session,
     *,
     name: str,
-    definition: ParametricProfile | CsvProfile,
+    definition: AngleDefinition | CsvUpload,
     subject_code: str | None,
     identification_version: int | None,
     actor: User,
 ) -> ReferenceProfile:
-    """Sample ``definition``, check it and save it as the next version of ``name``.
+    """Check ``definition`` and save it as the next version of ``name``.
 
-    With ``subject_code``, θ_ref must stay inside that subject's model range (of the given or
-    else the active identification), and the samples use that model's Ta.
+    With ``subject_code``, θ_ref must stay strictly inside that subject's safe range (of the
+    given or else the active identification); without, only the schema's bounds apply until a
+    session uses the profile (which checks it against its subject's range).
     """
-    angle_range, Ta = None, SAMPLE_PERIOD_S
-    if subject_code is not None:
-        angle_range, Ta = _model_range(db, subject_code, identification_version)
-    sampled = sample(definition, Ta)
-    if angle_range is not None and "theta_ref" in sampled.signals:
-        _check_range(sampled, angle_range)
-    parameters: dict[str, Any] = {
-        "definition": definition.model_dump(mode="json"),
-        "Ta_s": sampled.Ta_s,
-        "t0_s": sampled.t0_s,
-        "signals": list(sampled.signals),
-        "angle_range": None if angle_range is None else asdict(angle_range),
-    }
-    samples = None
-    if "theta_ref" in sampled.signals:
-        samples = sampled.signals["theta_ref"].tolist()
+    signals: dict[str, ShapeModel]
+    if isinstance(definition, CsvUpload):
+        signals = dict(_csv_signals(definition.csv))
     else:
-        parameters["samples"] = {name: values.tolist() for name, values in sampled.signals.items()}
+        signals = {"theta_ref": definition}
+    theta_ref = signals.get("theta_ref")
+    angle_range = None
+    if subject_code is not None:
+        angle_range = _safe_range(db, subject_code, identification_version)
+        if theta_ref is not None:
+            check_angle_range("definition", theta_ref, tuple(angle_range["angle_range_rad"]))
+    parameters: dict[str, Any] = {
+        "signals": {signal: shape.model_dump(mode="json") for signal, shape in signals.items()},
+        "angle_range": angle_range,
+    }
     return repository.create_reference_profile(
-        db, name=name, kind=definition.kind, parameters=parameters, samples=samples, actor=actor
+        db, name=name, kind=definition.shape, parameters=parameters, actor=actor
     )
 
 
-def profile_signals(profile: ReferenceProfile) -> dict[str, list[float]]:
-    """The saved samples of every signal of ``profile``, one value per tick."""
-    if profile.samples is not None:
-        return {"theta_ref": profile.samples}
-    return profile.parameters["samples"]
+def profile_signals(profile: ReferenceProfile) -> dict[str, dict[str, Any]]:
+    """The shape of every signal of ``profile`` (empty for a profile saved before shapes)."""
+    signals: dict[str, dict[str, Any]] = profile.parameters.get("signals", {})
+    return signals
 
 
-def sample(definition: ParametricProfile | CsvProfile, Ta: float) -> SampledProfile:
-    """``definition`` on the grid t = t0 + k Ta."""
-    if isinstance(definition, CsvProfile):
-        return _sample_csv(definition.csv, Ta)
-    duration_s = _check_duration("definition", definition.duration_s, Ta)
-    if isinstance(definition, SineProfile) and definition.frequency_hz >= 0.5 / Ta:
-        raise ParameterError(
-            "definition.frequency_hz",
-            f"must be below the Nyquist frequency 1/(2 Ta) = {0.5 / Ta:g} Hz",
-        )
-    t = np.arange(round(duration_s / Ta)) * Ta
-    return SampledProfile(t0_s=0.0, Ta_s=Ta, signals={"theta_ref": definition.theta_ref(t)})
-
-
-def _check_duration(field: str, duration_s: float, Ta: float) -> float:
-    if not Ta <= duration_s <= MAX_DURATION_S:
+def stored_signal(
+    db: Session, reference: StoredProfile, signal: str, field: str
+) -> tuple[int, dict[str, Any]]:
+    """The version and the shape of ``signal`` of the profile a phase's ``field`` names."""
+    try:
+        profile = repository.get_reference_profile(db, reference.profile, reference.version)
+    except NotFoundError as error:
+        raise ParameterError(field, str(error)) from None
+    signals = profile_signals(profile)
+    if signal not in signals:
+        given = ", ".join(signals) or "no signal in this vocabulary (save it again)"
         raise ParameterError(
             field,
-            f"lasts {duration_s:g} s; a profile lasts from one sample period "
-            f"({Ta:g} s) to {MAX_DURATION_S:g} s",
+            f"profile {profile.name!r} v{profile.version} has no {signal}; it gives {given}",
         )
-    return duration_s
+    return profile.version, signals[signal]
 
 
-def _sample_csv(text: str, Ta: float) -> SampledProfile:
+def _csv_signals(text: str) -> dict[str, SamplesShape]:
     header = text.splitlines()[0] if text.strip() else ""
     torque = any(name.strip() in TORQUE_SIGNALS for name in header.split(","))
     # Tcc_d is a co-contraction: never negative (as in `fes-station simulate torque-study`).
@@ -271,21 +139,31 @@ def _sample_csv(text: str, Ta: float) -> SampledProfile:
         path = Path(directory) / "upload.csv"
         path.write_text(text, encoding="utf-8")
         try:
-            t, signals = read_reference_csv(path, rules)
+            t, columns = read_reference_csv(path, rules)
         except InputError as error:
             # "csv:3: field 't': …" points at line 3 of the upload.
             raise ParameterError(
                 "definition.csv", str(error).replace(error.path, "csv", 1)
             ) from None
-    # Checked before resampling, so that a huge time span cannot allocate a huge grid.
-    _check_duration("definition.csv", float(t[-1] - t[0]) + Ta, Ta)
-    reference = to_sample_grid(t, signals, Ta)
-    return SampledProfile(t0_s=float(reference.t[0]), Ta_s=Ta, signals=reference.signals)
+    if len(t) > MAX_SAMPLES:
+        raise ParameterError("definition.csv", f"has {len(t)} rows; at most {MAX_SAMPLES}")
+    times = (t - t[0]).tolist()
+    shape, values_field = (SamplesShape, "values") if torque else (SamplesAngle, "values_rad")
+    signals: dict[str, SamplesShape] = {}
+    for signal, values in columns.items():
+        table = {"shape": "samples", "t_s": times, values_field: values.tolist()}
+        try:
+            signals[signal] = shape.model_validate(table)
+        except ValidationError as error:
+            reason = error.errors(include_url=False)[0]["msg"]
+            raise ParameterError("definition.csv", f"column {signal}: {reason}") from None
+    return signals
 
 
-def _model_range(
+def _safe_range(
     db: Session, subject_code: str, identification_version: int | None
-) -> tuple[AngleRange, float]:
+) -> dict[str, Any]:
+    """The subject's safe angle range (the supervisor's for that model) and whose it is."""
     subject = repository.get_subject(db, subject_code)
     if identification_version is None:
         identification = repository.get_active_identification(db, subject)
@@ -297,23 +175,8 @@ def _model_range(
     else:
         identification = repository.get_identification_version(db, subject, identification_version)
     plant = plant_of(identification)
-    angle_range = AngleRange(
-        low_rad=plant.theta_max2,
-        high_rad=plant.theta_max1,
-        subject=subject_code,
-        identification_version=identification.version,
-    )
-    return angle_range, plant.Ta
-
-
-def _check_range(sampled: SampledProfile, angle_range: AngleRange) -> None:
-    theta = sampled.signals["theta_ref"]
-    outside = np.flatnonzero((theta <= angle_range.low_rad) | (theta >= angle_range.high_rad))
-    if outside.size:
-        k = int(outside[0])
-        raise ParameterError(
-            "definition",
-            f"theta_ref is {theta[k]:g} rad at t = {sampled.t0_s + k * sampled.Ta_s:g} s, "
-            f"outside ]{angle_range.low_rad:g}, {angle_range.high_rad:g}[ rad, the range of "
-            f"{angle_range.subject}'s model (identification v{angle_range.identification_version})",
-        )
+    return {
+        "angle_range_rad": list(SupervisorConfig.for_plant(plant).angle_range_rad),
+        "subject": subject_code,
+        "identification_version": identification.version,
+    }

@@ -2,16 +2,19 @@
 
 The snapshot (:func:`parameter_snapshot`) is everything a session runs with, saved when it is
 created: the identification, the calibrations, the set-up's channel limits, the safe angle
-range, the heartbeat timeout, the protocol and the pipeline configuration. Its runtime plan and
-validated protocol (:func:`session_plan`) are built from it alone, so what ran is exactly what
-was saved; the results a session's procedures find go back as calibration values
-(:func:`calibration_values`).
+range, the heartbeat timeout, the protocol and the pipeline configuration. The protocol is saved
+with every stored profile it names replaced by that profile's shape (``protocol_profiles`` says
+which version each came from), so a later version of a profile does not change the session.
+Its runtime plan and validated protocol (:func:`session_plan`) are built from it alone, so what
+ran is exactly what was saved; the results a session's procedures find go back as calibration
+values (:func:`calibration_values`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import asdict
+from functools import partial
 from typing import Any
 
 from sqlalchemy.orm import Session
@@ -21,16 +24,18 @@ from control_core.errors import ParameterError
 from control_core.lambda_control import LambdaControllerParams
 from control_core.parameters import parameter_set_from_mapping
 from control_core.pipeline import PipelineConfig, PipelineResults
-from control_core.protocol import Protocol, protocol_from_mapping
+from control_core.protocol import Protocol
 from control_core.recruitment import RecruitmentCurve
 from server.db import repository
 from server.db.models import ModelIdentification, Subject
 from server.json_values import json_ready
+from server.protocol_schemas import build_protocol, parse_protocol, resolve_profiles
 from server.runtime.assembly import RuntimePlan
 from server.safety.guard import why_limits_never_stimulate
 from server.safety.limits import ChannelLimits
 from server.safety.supervisor import SupervisorConfig
 from server.services.errors import StateConflictError
+from server.services.profiles import stored_signal
 from server.services.validation import field_prefix
 from server.station_service import Station
 
@@ -106,14 +111,28 @@ def session_plan(snapshot: Mapping[str, Any]) -> tuple[RuntimePlan, Protocol]:
         # Absent from snapshots saved before the heartbeat existed: off.
         heartbeat_timeout_s=snapshot.get("heartbeat_timeout_s"),
     )
-    protocol = protocol_from_mapping(
+    protocol = build_protocol(
         snapshot["protocol"], parameters.plant.Ta, angle_range_rad=supervisor.angle_range_rad
     )
     return RuntimePlan(config, limits, supervisor), protocol
 
 
+def resolved_protocol(
+    db: Session, protocol: Mapping[str, Any]
+) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
+    """``protocol`` with the stored profiles it names replaced by their shapes, and which
+    profile version each field came from (a bad phase is a ParameterError naming
+    ``protocol.phases[i].field``)."""
+    with field_prefix("protocol"):
+        body, sources = resolve_profiles(
+            parse_protocol(protocol),
+            partial(stored_signal, db),
+        )
+    return body.model_dump(mode="json"), sources
+
+
 def checked_model(
-    db: Session, subject: Subject, protocol: dict[str, Any]
+    db: Session, subject: Subject, protocol: Mapping[str, Any]
 ) -> tuple[ModelIdentification, SupervisorConfig]:
     """The subject's active identification and safe angle range, with ``protocol`` checked
     against them (a bad phase is a ParameterError naming ``protocol.phases[i].field``)."""
@@ -124,8 +143,9 @@ def checked_model(
         )
     plant = parameter_set_from_mapping(identification.parameters).plant
     supervisor = SupervisorConfig.for_plant(plant)
+    resolved, _ = resolved_protocol(db, protocol)
     with field_prefix("protocol"):
-        protocol_from_mapping(protocol, plant.Ta, angle_range_rad=supervisor.angle_range_rad)
+        build_protocol(resolved, plant.Ta, angle_range_rad=supervisor.angle_range_rad)
     return identification, supervisor
 
 
@@ -135,7 +155,7 @@ def parameter_snapshot(
     station: Station,
     identification: ModelIdentification,
     supervisor: SupervisorConfig,
-    protocol: dict[str, Any],
+    protocol: Mapping[str, Any],
     heartbeat_timeout_s: float | None,
 ) -> dict[str, Any]:
     """Everything the session will run with (:mod:`server.services.sessions`)."""
@@ -181,8 +201,8 @@ def parameter_snapshot(
         "calibrations": calibrations,
         "angle_range_rad": list(supervisor.angle_range_rad),
         "heartbeat_timeout_s": heartbeat_timeout_s,
-        "protocol": protocol,
     }
+    snapshot["protocol"], snapshot["protocol_profiles"] = resolved_protocol(db, protocol)
     plan, _ = session_plan(snapshot)
     snapshot["pipeline"] = json_ready(asdict(plan.config))
     snapshot["supervisor"] = json_ready(asdict(plan.supervisor))

@@ -8,7 +8,7 @@ surrogate (which ``json.loads`` lets through from a ``"\\ud800"`` escape).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from typing import Any
 
@@ -57,6 +57,17 @@ def storable_json(value: Any, depth: int = 0) -> Any:
         for item in value:
             storable_json(item, depth + 1)
     return value
+
+
+def error_location(error: Mapping[str, Any]) -> tuple[int | str, ...]:
+    """Where a pydantic error is; for a discriminated union's unknown or missing tag, down to
+    the discriminating field (``phases.0.kind``, not just ``phases.0``)."""
+    location = tuple(error["loc"])
+    if error["type"] in ("union_tag_invalid", "union_tag_not_found"):
+        discriminator = str(error.get("ctx", {}).get("discriminator", "")).strip("'")
+        if discriminator.isidentifier():
+            location += (discriminator,)
+    return location
 
 
 @contextmanager

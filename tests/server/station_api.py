@@ -61,7 +61,7 @@ PROTOCOL = {
         {
             "kind": "angle_control",
             "duration_s": 4.0,
-            "reference": {"shape": "steps", "levels": [0.0, 0.05, 0.0], "step_s": 1.3},
+            "reference": {"shape": "steps", "levels_rad": [0.0, 0.05, 0.0], "step_duration_s": 1.3},
         },
         {"kind": "rest", "duration_s": 0.5},
     ]

@@ -25,11 +25,13 @@ from hypothesis import strategies as st
 from pydantic import BaseModel
 from sqlalchemy.engine import URL
 
+from control_core.parameters import parameter_set_from_mapping
 from server.api import create_app, schemas
 from server.db import make_engine, make_session_factory, migrate
 from server.db.models import SessionState, StimulationSession
 from server.db.repository import create_session, create_subject, create_user
 from server.passwords import hash_password
+from server.safety.supervisor import SupervisorConfig
 from server.security import Role, create_access_token
 from server.services import profiles
 from server.services import users as user_service
@@ -73,7 +75,7 @@ IDENTIFICATION = {
     "fit_metrics": {"rmse_rad": 0.03},
     "provenance": {"method": "least-squares", "source_session_ids": [1]},
 }
-STEPS = {"kind": "steps", "levels_rad": [0.0, 0.1, -0.1], "step_duration_s": 0.36}
+STEPS = {"shape": "steps", "levels_rad": [0.0, 0.1, -0.1], "step_duration_s": 0.36}
 SESSION_PROTOCOL = {"phases": [{"kind": "rest", "duration_s": 1.0}]}
 
 
@@ -432,33 +434,22 @@ def test_identifications_store_the_complete_validated_parameter_set(api: Api) ->
     assert actions == ["identification.create"] * 2 + ["identification.activate"]
 
 
-PROFILE_KINDS = {
-    "steps": (STEPS, 3 * 10, 0.1),
-    "ramp": (
-        {"kind": "ramp", "start_rad": 0.0, "end_rad": 0.2, "ramp_duration_s": 0.36,
-         "hold_before_s": 0.072, "hold_after_s": 0.072},
-        14,
-        0.2,
-    ),
-    "sine": (
-        {"kind": "sine", "amplitude_rad": 0.1, "frequency_hz": 0.5, "duration_s": 3.6},
-        100,
-        0.1,
-    ),
-    "trapezoid": (
-        {"kind": "trapezoid", "low_rad": 0.0, "high_rad": 0.15, "rise_s": 0.36, "hold_s": 0.36,
-         "fall_s": 0.36, "rest_s": 0.36, "repetitions": 2},
-        80,
-        0.15,
-    ),
-    "csv": ({"kind": "csv", "csv": "t,theta_ref\n0,0\n0.036,0.05\n0.072,0.1\n"}, 3, 0.1),
-}  # fmt: skip
+PROFILE_SHAPES = [
+    STEPS,
+    {"shape": "ramp", "start_rad": 0.0, "end_rad": 0.2, "ramp_duration_s": 0.36, "start_s": 0.5},
+    {"shape": "sine", "amplitude_rad": 0.1, "frequency_hz": 0.5},
+    {"shape": "trapezoid", "low_rad": 0.0, "high_rad": 0.15, "rise_s": 0.36, "hold_s": 0.36,
+     "fall_s": 0.36, "rest_s": 0.36, "repetitions": 2},
+    {"shape": "constant", "value_rad": 0.1},
+    {"shape": "samples", "t_s": [0.0, 0.5], "values_rad": [0.0, 0.1]},
+]  # fmt: skip
 
 
-@pytest.mark.parametrize("kind", PROFILE_KINDS)
-def test_reference_profiles_are_sampled_at_ta(api: Api, kind: str) -> None:
-    definition, count, peak = PROFILE_KINDS[kind]
-    name = f"{kind}-{uuid.uuid4().hex[:6]}"
+@pytest.mark.parametrize("definition", PROFILE_SHAPES, ids=lambda d: d["shape"])
+def test_reference_profiles_keep_their_shape_checked_against_the_safe_range(
+    api: Api, definition: dict[str, Any]
+) -> None:
+    name = f"{definition['shape']}-{uuid.uuid4().hex[:6]}"
     created = api.ok(
         api.post(
             "/api/v1/reference-profiles",
@@ -467,22 +458,42 @@ def test_reference_profiles_are_sampled_at_ta(api: Api, kind: str) -> None:
         ),
         201,
     )
-    theta = created["signals"]["theta_ref"]
-    assert created["Ta_s"] == 0.036
-    assert len(theta) == count
-    assert max(theta) == pytest.approx(peak, abs=1e-3)
-    assert created["parameters"]["angle_range"]["high_rad"] == TABLE_1B["theta_max1"]
+    defaults = {"start_s": 0.0, "offset_rad": 0.0, "phase_rad": 0.0, "rest_s": 0.0}
+    shape = created["signals"]["theta_ref"]
+    assert shape == {**{k: v for k, v in defaults.items() if k in shape}, **definition}
+    assert created["kind"] == definition["shape"]
+    safe_range = SupervisorConfig.for_plant(parameter_set_from_mapping(TABLE_1B).plant)
+    checked = created["parameters"]["angle_range"]
+    assert checked["angle_range_rad"] == list(safe_range.angle_range_rad)
     assert api.ok(api.get(f"/api/v1/reference-profiles/{name}"))["signals"] == created["signals"]
 
 
-def test_torque_csv_profiles_and_profile_versions(api: Api) -> None:
+def test_a_profile_is_refused_outside_the_safe_range_not_only_the_model_range(api: Api) -> None:
+    """Between the safe range and θmax1 is inside the model but outside the supervisor's range:
+    refused, as a session's phase would be."""
+    safe = SupervisorConfig.for_plant(parameter_set_from_mapping(TABLE_1B).plant)
+    between = (safe.angle_range_rad[1] + TABLE_1B["theta_max1"]) / 2.0
+    body = {
+        "name": "too-far",
+        "definition": {"shape": "steps", "levels_rad": [0.0, between], "step_duration_s": 1.0},
+        "subject_code": api.identified_subject(),
+    }
+    response = api.post("/api/v1/reference-profiles", Role.RESEARCHER, body)
+    assert response.status_code == 422, response.text
+    assert "safe range" in response.json()["detail"][0]["msg"]
+
+
+def test_csv_profiles_become_samples_and_profiles_are_versioned(api: Api) -> None:
     name = f"torque-{uuid.uuid4().hex[:6]}"
-    for rows in ("0,0,0\n0.05,0.3,0\n0.1,0.3,0.1", "0,0.1,0\n0.036,0.2,0.05"):
-        body = {"name": name, "definition": {"kind": "csv", "csv": f"t,Td,Tcc_d\n{rows}"}}
+    for rows in ("1,0,0\n1.05,0.3,0\n1.1,0.3,0.1", "0,0.1,0\n0.036,0.2,0.05"):
+        body = {"name": name, "definition": {"shape": "csv", "csv": f"t,Td,Tcc_d\n{rows}"}}
         api.ok(api.post("/api/v1/reference-profiles", Role.CLINICIAN, body), 201)
     first = api.ok(api.get(f"/api/v1/reference-profiles/{name}/1"))
-    # Off the grid: zero-order hold onto t = 0, 0.036, 0.072.
-    assert first["signals"] == {"Td": [0.0, 0.0, 0.3], "Tcc_d": [0.0, 0.0, 0.0]}
+    # Shifted to start at 0; torques keep the plain names.
+    times = first["signals"]["Td"]["t_s"]
+    assert times == pytest.approx([0.0, 0.05, 0.1])
+    assert first["signals"]["Td"]["values"] == [0.0, 0.3, 0.3]
+    assert first["signals"]["Tcc_d"] == {"shape": "samples", "t_s": times, "values": [0, 0, 0.1]}
     assert api.ok(api.get(f"/api/v1/reference-profiles/{name}"))["version"] == 2
     versions = [
         p["version"] for p in api.ok(api.get("/api/v1/reference-profiles")) if p["name"] == name
@@ -602,13 +613,13 @@ BAD_INPUTS = [
              path={"code": "NOPE"}),
     BadInput("/api/v1/subjects/{code}/identifications/{version}/activate", None, 404, "v5",
              path={"version": "5"}, check="/api/v1/subjects/{code}/identifications"),
-    BadInput("/api/v1/reference-profiles", _bad_profile(definition={"kind": "spiral"}), 422,
+    BadInput("/api/v1/reference-profiles", _bad_profile(definition={"shape": "spiral"}), 422,
              "definition", check="/api/v1/reference-profiles"),
     BadInput("/api/v1/reference-profiles",
              _bad_profile(definition={**STEPS, "step_duration_s": 0}), 422, "step_duration_s",
              check="/api/v1/reference-profiles"),
     BadInput("/api/v1/reference-profiles",
-             _bad_profile(definition={"kind": "csv", "csv": "t,theta_ref\n0,0\n0,1"}), 422,
+             _bad_profile(definition={"shape": "csv", "csv": "t,theta_ref\n0,0\n0,1"}), 422,
              "csv", check="/api/v1/reference-profiles"),
     BadInput("/api/v1/reference-profiles",
              _bad_profile(definition={**STEPS, "levels_rad": [0, 2.0]}, subject_code="{code}"),
@@ -621,6 +632,12 @@ BAD_INPUTS = [
              {"kind": "rest", "duration_s": 0}]}}, 422, "duration_s", check="/api/v1/sessions"),
     BadInput("/api/v1/sessions", {"subject_code": "{code}", "protocol": {"phases": [
              {"kind": "spin"}]}}, 422, "kind", check="/api/v1/sessions"),
+    *(BadInput("/api/v1/sessions", {"subject_code": "{code}", "protocol": {"phases": [
+              {"kind": "rest", "duration_s": duration}]}}, 422, "duration_s",
+              check="/api/v1/sessions") for duration in (1e6, 1e308)),
+    BadInput("/api/v1/sessions", {"subject_code": "{code}", "protocol": {"phases": [
+             {"kind": "angle_control", "duration_s": 1, "reference": {"profile": "absent"}}]}},
+             422, "reference", check="/api/v1/sessions"),
     BadInput("/api/v1/sessions", {"subject_code": "{code}", "protocol": SESSION_PROTOCOL,
              "station": "x"}, 422, "station", check="/api/v1/sessions"),
     *(BadInput("/api/v1/sessions", {"subject_code": "{code}", "protocol": SESSION_PROTOCOL,

@@ -497,10 +497,18 @@ def test_wrong_states_and_a_second_session_are_409_naming_the_state(api: Station
     bad = {"subject_code": code, "protocol": {"phases": [{"kind": "rest", "duration_s": -1}]}}
     response = api.post("/sessions", Role.RESEARCHER, bad)
     assert response.status_code == 422
-    assert response.json()["detail"][0]["loc"] == ["body", "protocol", "phases[0]", "duration_s"]
+    # pydantic's location names the phase's kind too
+    assert response.json()["detail"][0]["loc"] == [
+        "body",
+        "protocol",
+        "phases",
+        0,
+        "rest",
+        "duration_s",
+    ]
     outside = {"phases": [{**CONTROL_ONLY["phases"][0], "reference": 2.0}]}
     response = api.post("/sessions", Role.RESEARCHER, {"subject_code": code, "protocol": outside})
-    assert response.json()["detail"][0]["loc"][-2:] == ["phases[0]", "reference"]
+    assert response.json()["detail"][0]["loc"] == ["body", "protocol", "phases", 0, "reference"]
 
 
 def test_exports_download_every_format(api: StationApi) -> None:

@@ -48,7 +48,7 @@ LONG_CONTROL = {
         {
             "kind": "angle_control",
             "duration_s": 600.0,
-            "reference": {"shape": "steps", "levels": [0.0, 0.05, 0.0], "step_s": 1.3},
+            "reference": {"shape": "steps", "levels_rad": [0.0, 0.05, 0.0], "step_duration_s": 1.3},
         }
     ]
 }

@@ -73,7 +73,7 @@ def create_session(body: SessionCreate, user: ProtocolRunner, service: Sessions)
     """Create a session with its protocol and parameter snapshot (one open per station)."""
     return service.create(
         subject_code=body.subject_code,
-        protocol=body.protocol,
+        protocol=body.protocol.model_dump(mode="json"),
         user=Actor.of(user),
         heartbeat_timeout_s=body.heartbeat_timeout_s,
     )
