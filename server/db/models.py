@@ -294,14 +294,16 @@ class ActiveIdentification(ActivePointer, Base):
 
 
 class ReferenceProfile(VersionedRecord, Base):
-    """A joint-angle reference θ_ref: parametric (``kind`` + ``parameters``) or sampled."""
+    """A reference profile: ``kind`` is its shape (or ``csv``), ``parameters["signals"]`` the
+    shape of each signal it gives (``server.services.profiles``)."""
 
     __tablename__ = "reference_profiles"
 
     name: Mapped[str] = mapped_column(String(128))
     kind: Mapped[str] = mapped_column(String(32))
     parameters: Mapped[dict[str, Any]]
-    # θ_ref in rad, one value per control tick, for kind "samples"; None for parametric kinds.
+    # Unused since profiles are shapes (a CSV's samples are a "samples" shape); rows saved
+    # before keep θ_ref here, one value per control tick.
     samples: Mapped[list[float] | None]
 
     __table_args__ = (
