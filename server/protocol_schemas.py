@@ -86,6 +86,29 @@ SIGNAL_FIELDS = ("reference", "Td", "Tcc_d")
 """The fields of a phase that take a reference."""
 
 
+_SHAPE_EXAMPLES: dict[str, dict[str, Any]] = {
+    "constant": {"value": 0.05},
+    "steps": {"levels": [0.0, 0.1, 0.0, -0.1], "step_duration_s": 4.0},
+    "sine": {"amplitude": 0.1, "frequency_hz": 0.2, "offset": 0.05},
+    "ramp": {"start": 0.0, "end": 0.15, "ramp_duration_s": 5.0, "start_s": 2.0},
+    "trapezoid": {"low": 0.0, "high": 0.15, "rise_s": 1.0, "hold_s": 3.0, "fall_s": 1.0,
+                  "rest_s": 2.0, "repetitions": 5},
+    "samples": {"t_s": [0.0, 2.5, 4.0], "values": [0.0, 0.08, 0.02]},
+}  # fmt: skip
+
+
+def _in_rad(name: str) -> str:
+    return f"{name}_rad" if name in _VALUE_FIELDS else name
+
+
+def _example(shape: str, *, angle: bool) -> ConfigDict:
+    """The schema's example of ``shape``, in the angle (``_rad``) or the torque names."""
+    fields = _SHAPE_EXAMPLES[shape]
+    if angle:
+        fields = {_in_rad(name): value for name, value in fields.items()}
+    return ConfigDict(json_schema_extra={"examples": [{"shape": shape, **fields}]})
+
+
 class StrictModel(BaseModel):
     """Unknown fields, NaN/Infinity and strings or booleans for numbers are errors."""
 
@@ -115,6 +138,8 @@ class ShapeModel(StrictModel):
 class ConstantShape(ShapeModel):
     """r(t) = value."""
 
+    model_config = _example("constant", angle=False)
+
     shape: Literal["constant"]
     value: Value = Field(description="the value" + _UNIT_NOTE)
 
@@ -125,6 +150,8 @@ class ConstantShape(ShapeModel):
 class StepsShape(ShapeModel):
     """Each level held for ``step_duration_s`` in turn, the last one to the phase's end (the
     angle steps of the paper's Fig. 7)."""
+
+    model_config = _example("steps", angle=False)
 
     shape: Literal["steps"]
     levels: list[Value] = Field(
@@ -143,6 +170,8 @@ class StepsShape(ShapeModel):
 class SineShape(ShapeModel):
     """r(t) = offset + amplitude · sin(2π f (t - start_s) + phase_rad) from ``start_s`` on;
     ``offset`` before."""
+
+    model_config = _example("sine", angle=False)
 
     shape: Literal["sine"]
     amplitude: Annotated[float, Field(ge=0.0, le=MAX_REFERENCE_VALUE)] = Field(
@@ -166,6 +195,8 @@ class SineShape(ShapeModel):
 class RampShape(ShapeModel):
     """``start`` until ``start_s``, linearly to ``end`` in ``ramp_duration_s``, then ``end``."""
 
+    model_config = _example("ramp", angle=False)
+
     shape: Literal["ramp"]
     start: Value = Field(description="the value before and at start_s" + _UNIT_NOTE)
     end: Value = Field(description="the value after the ramp" + _UNIT_NOTE)
@@ -180,6 +211,8 @@ class TrapezoidShape(ShapeModel):
     """From ``start_s`` on, ``repetitions`` times: rise from ``low`` to ``high`` in
     ``rise_s``, hold ``hold_s``, fall back in ``fall_s``, rest at ``low`` for ``rest_s``;
     ``low`` before and after."""
+
+    model_config = _example("trapezoid", angle=False)
 
     shape: Literal["trapezoid"]
     low: Value = Field(description="the base value" + _UNIT_NOTE)
@@ -214,6 +247,8 @@ class SamplesShape(ShapeModel):
     """A table: each value held from its time until the next (zero-order hold), the last one to
     the phase's end; the times start at 0 and increase strictly."""
 
+    model_config = _example("samples", angle=False)
+
     shape: Literal["samples"]
     t_s: list[Seconds] = Field(
         min_length=1, max_length=MAX_SAMPLES, description="sample times from 0 [s]"
@@ -245,10 +280,6 @@ class SamplesShape(ShapeModel):
         return len(self.values)
 
 
-def _in_rad(name: str) -> str:
-    return f"{name}_rad" if name in _VALUE_FIELDS else name
-
-
 class _InRad(ShapeModel):
     """The angle form of a shape: value fields in rad, named with ``_rad``."""
 
@@ -257,26 +288,32 @@ class _InRad(ShapeModel):
 
 class ConstantAngle(ConstantShape, _InRad):
     __doc__ = ConstantShape.__doc__
+    model_config = _example("constant", angle=True)
 
 
 class StepsAngle(StepsShape, _InRad):
     __doc__ = StepsShape.__doc__
+    model_config = _example("steps", angle=True)
 
 
 class SineAngle(SineShape, _InRad):
     __doc__ = SineShape.__doc__
+    model_config = _example("sine", angle=True)
 
 
 class RampAngle(RampShape, _InRad):
     __doc__ = RampShape.__doc__
+    model_config = _example("ramp", angle=True)
 
 
 class TrapezoidAngle(TrapezoidShape, _InRad):
     __doc__ = TrapezoidShape.__doc__
+    model_config = _example("trapezoid", angle=True)
 
 
 class SamplesAngle(SamplesShape, _InRad):
     __doc__ = SamplesShape.__doc__
+    model_config = _example("samples", angle=True)
 
 
 class StoredProfile(StrictModel):
@@ -370,61 +407,6 @@ CoContraction = Annotated[
 ]
 
 
-class _Phase(StrictModel):
-    def signals(self) -> dict[str, Any]:
-        """The phase's reference fields and their values."""
-        return {name: getattr(self, name) for name in SIGNAL_FIELDS if hasattr(self, name)}
-
-
-class LambdaRangeCalibration(_Phase):
-    """Klauer's λ-range calibration of a muscle: ends when done, fails after ``timeout_s``."""
-
-    kind: Literal["lambda_range_calibration"]
-    muscle: Muscle = None
-    timeout_s: Timeout = DEFAULT_PROCEDURE_TIMEOUT_S
-
-
-class LambdaGainTuning(_Phase):
-    """Iterative tuning of a λ-controller's gain: ends when done, fails after ``timeout_s``."""
-
-    kind: Literal["lambda_gain_tuning"]
-    muscle: Muscle = None
-    timeout_s: Timeout = DEFAULT_PROCEDURE_TIMEOUT_S
-
-
-class AngleControl(_Phase):
-    """Joint-angle control: θ follows ``reference`` [rad], strictly inside the subject's safe
-    range, with co-contraction ``Tcc_d``."""
-
-    kind: Literal["angle_control"]
-    duration_s: Duration
-    reference: Annotated[AngleSignal, Field(description="θ_ref [rad]")]
-    Tcc_d: CoContraction = 0.0
-
-
-class TorqueControl(_Phase):
-    """Torque control (the linearizer study): the muscles produce ``Td`` and ``Tcc_d``."""
-
-    kind: Literal["torque_control"]
-    duration_s: Duration
-    Td: Annotated[
-        TorqueSignal, Field(description="desired accelerating torque per unit J [rad/s²]")
-    ]
-    Tcc_d: CoContraction = 0.0
-
-
-class Rest(_Phase):
-    """No stimulation for ``duration_s``."""
-
-    kind: Literal["rest"]
-    duration_s: Duration
-
-
-Phase = Annotated[
-    LambdaRangeCalibration | LambdaGainTuning | AngleControl | TorqueControl | Rest,
-    Field(discriminator="kind"),
-]
-
 EXAMPLE: dict[str, Any] = {
     "phases": [
         {"kind": "lambda_range_calibration", "muscle": 1, "timeout_s": 20},
@@ -449,6 +431,78 @@ EXAMPLE: dict[str, Any] = {
         {"kind": "rest", "duration_s": 5},
     ]
 }
+
+
+def _phase_example(kind: str) -> ConfigDict:
+    """The schema's example of a ``kind`` phase: the first of :data:`EXAMPLE`'s."""
+    phase = next(phase for phase in EXAMPLE["phases"] if phase["kind"] == kind)
+    return ConfigDict(json_schema_extra={"examples": [phase]})
+
+
+class _Phase(StrictModel):
+    def signals(self) -> dict[str, Any]:
+        """The phase's reference fields and their values."""
+        return {name: getattr(self, name) for name in SIGNAL_FIELDS if hasattr(self, name)}
+
+
+class LambdaRangeCalibration(_Phase):
+    """Klauer's λ-range calibration of a muscle: ends when done, fails after ``timeout_s``."""
+
+    model_config = _phase_example("lambda_range_calibration")
+
+    kind: Literal["lambda_range_calibration"]
+    muscle: Muscle = None
+    timeout_s: Timeout = DEFAULT_PROCEDURE_TIMEOUT_S
+
+
+class LambdaGainTuning(_Phase):
+    """Iterative tuning of a λ-controller's gain: ends when done, fails after ``timeout_s``."""
+
+    model_config = _phase_example("lambda_gain_tuning")
+
+    kind: Literal["lambda_gain_tuning"]
+    muscle: Muscle = None
+    timeout_s: Timeout = DEFAULT_PROCEDURE_TIMEOUT_S
+
+
+class AngleControl(_Phase):
+    """Joint-angle control: θ follows ``reference`` [rad], strictly inside the subject's safe
+    range, with co-contraction ``Tcc_d``."""
+
+    model_config = _phase_example("angle_control")
+
+    kind: Literal["angle_control"]
+    duration_s: Duration
+    reference: Annotated[AngleSignal, Field(description="θ_ref [rad]")]
+    Tcc_d: CoContraction = 0.0
+
+
+class TorqueControl(_Phase):
+    """Torque control (the linearizer study): the muscles produce ``Td`` and ``Tcc_d``."""
+
+    model_config = _phase_example("torque_control")
+
+    kind: Literal["torque_control"]
+    duration_s: Duration
+    Td: Annotated[
+        TorqueSignal, Field(description="desired accelerating torque per unit J [rad/s²]")
+    ]
+    Tcc_d: CoContraction = 0.0
+
+
+class Rest(_Phase):
+    """No stimulation for ``duration_s``."""
+
+    model_config = _phase_example("rest")
+
+    kind: Literal["rest"]
+    duration_s: Duration
+
+
+Phase = Annotated[
+    LambdaRangeCalibration | LambdaGainTuning | AngleControl | TorqueControl | Rest,
+    Field(discriminator="kind"),
+]
 
 
 class ProtocolBody(StrictModel):

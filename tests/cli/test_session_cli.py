@@ -76,6 +76,8 @@ BAD = {
     "bad subject field": (["--subject", "{subject}"], "{subject}", "mechanics.Km_J_s2"),
     "unknown phase kind": (["--protocol", "{protocol}"], "{protocol}", "phases[0].kind"),
     "bad protocol json": (["--protocol", "{broken}"], "{broken}:2", ""),
+    "overlong phase": (["--protocol", "{overlong}"], "{overlong}", "phases[0].duration_s"),
+    "stored profile": (["--protocol", "{stored}"], "{stored}", "phases[0].reference"),
     "missing protocol": (["--protocol", "{missing}"], "{missing}", ""),
     "bad duration": (["--duration", "-5"], "--duration", ""),
 }
@@ -88,10 +90,15 @@ def test_bad_session_input(case: str, tmp_path: Path, capsys) -> None:
         "protocol": tmp_path / "protocol.json",
         "broken": tmp_path / "broken.json",
         "missing": tmp_path / "missing.json",
+        "overlong": tmp_path / "overlong.json",
+        "stored": tmp_path / "stored.json",
     }
     files["subject"].write_text("[mechanics]\nKm_J_s2 = -1.0\n")
     files["protocol"].write_text(json.dumps({"phases": [{"kind": "nap", "duration_s": 1}]}))
     files["broken"].write_text('{"phases":\n  [,]}\n')
+    files["overlong"].write_text(json.dumps({"phases": [{"kind": "rest", "duration_s": 1e308}]}))
+    stored = {"kind": "angle_control", "duration_s": 1, "reference": {"profile": "fig7"}}
+    files["stored"].write_text(json.dumps({"phases": [stored]}))
     names = {key: str(path) for key, path in files.items()}
     flags, where, field = BAD[case]
     out = tmp_path / "never"

@@ -11,11 +11,13 @@ import pytest
 from control_core.errors import ParameterError
 from control_core.pipeline import PipelinePhase
 from control_core.protocol import ProtocolPlayer
+from server import protocol_schemas
 from server.protocol_schemas import (
     EXAMPLE,
     MAX_PHASE_DURATION_S,
     MAX_PHASES,
     MAX_SAMPLES,
+    ProtocolBody,
     StoredProfile,
     build_protocol,
     parse_protocol,
@@ -325,3 +327,18 @@ def test_stored_profiles_are_replaced_by_their_shapes() -> None:
     assert sources == {"phases[1].reference": {"name": "fig7", "version": 3}}
     assert body.model_dump(mode="json")["phases"][1]["reference"] == stored
     assert _played(body.model_dump(mode="json"))[-1] == 0.2
+
+
+def test_every_example_in_the_schema_is_accepted() -> None:
+    definitions = ProtocolBody.model_json_schema()["$defs"]
+    with_examples = {name: d["examples"] for name, d in definitions.items() if "examples" in d}
+    assert len(with_examples) == 5 + 2 * 6  # the phases, the angle and the torque shapes
+    for name, examples in with_examples.items():
+        model = getattr(protocol_schemas, name)
+        for example in examples:
+            model.model_validate(example)
+    build_protocol(
+        {"phases": [p for p in EXAMPLE["phases"] if "profile" not in str(p)]},
+        Ta,
+        angle_range_rad=RANGE,
+    )
