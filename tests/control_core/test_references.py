@@ -3,8 +3,17 @@
 from __future__ import annotations
 
 import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
 
 from control_core.references import (
+    Constant,
+    Ramp,
+    ReferenceShape,
+    Samples,
+    Sine,
+    Steps,
+    Trapezoid,
     default_angle_reference,
     default_torque_reference,
     on_sample_grid,
@@ -51,3 +60,40 @@ def test_default_profiles_start_at_rest() -> None:
     angle = default_angle_reference(Ta)
     assert angle.signals["theta_ref"][0] == 0.0
     assert np.abs(angle.signals["theta_ref"]).max() == 0.2
+
+
+_LEVEL = st.floats(-1.0, 1.0)
+_TIME = st.floats(0.0, 5.0)
+_SHAPES = st.one_of(
+    st.builds(Constant, _LEVEL),
+    st.builds(
+        Steps, st.lists(_LEVEL, min_size=1, max_size=5).map(tuple), st.floats(0.05, 2.0)
+    ),
+    st.builds(Sine, _LEVEL, st.floats(0.01, 5.0), _LEVEL, st.floats(-6.3, 6.3), _TIME),
+    st.builds(Ramp, _LEVEL, _LEVEL, st.floats(0.05, 5.0), _TIME),
+    st.builds(
+        Trapezoid, _LEVEL, _LEVEL, _TIME, _TIME, _TIME, st.floats(0.05, 2.0),
+        st.integers(1, 4), _TIME,
+    ),
+    st.lists(_LEVEL, min_size=1, max_size=6).map(
+        lambda values: Samples(tuple(0.5 * k for k in range(len(values))), tuple(values))
+    ),
+)  # fmt: skip
+
+
+@given(shape=_SHAPES)
+def test_every_value_of_a_shape_lies_within_its_bounds(shape: ReferenceShape) -> None:
+    """The range check of a protocol relies on bounds() alone, never on samples."""
+    low, high = shape.bounds()
+    values = [shape.value_at(k * Ta) for k in range(400)]  # 14.4 s, past every shape's end
+    assert low - 1e-12 <= min(values)
+    assert max(values) <= high + 1e-12
+
+
+def test_shapes_hold_their_last_value_after_their_end() -> None:
+    far = 4 * 3600.0
+    assert Steps((0.1, 0.2), 1.0).value_at(far) == 0.2
+    assert Ramp(0.0, 0.3, 2.0, start_s=1.0).value_at(far) == 0.3
+    assert Trapezoid(-0.1, 0.4, 1.0, 1.0, 1.0, repetitions=2).value_at(far) == -0.1
+    assert Samples((0.0, 1.0), (0.5, 0.7)).value_at(far) == 0.7
+    assert Sine(0.2, 0.5, offset=0.1, start_s=2.0).value_at(1.0) == 0.1  # before its start
