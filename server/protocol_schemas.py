@@ -325,13 +325,6 @@ class StoredProfile(StrictModel):
     version: Annotated[int, Field(ge=1, le=2**31 - 1)] | None = None
 
 
-AngleShape = Annotated[
-    ConstantAngle | StepsAngle | SineAngle | RampAngle | TrapezoidAngle | SamplesAngle,
-    Field(discriminator="shape"),
-]
-"""An angle reference in one of the shapes (what a stored profile defines)."""
-
-
 def _signal_tag(value: object) -> str | None:
     """Which alternative of a reference ``value`` is: a number, a stored profile or a shape."""
     if isinstance(value, Mapping):

@@ -47,7 +47,6 @@ from server.study_inputs import ColumnRule, InputError, read_reference_csv
 # A CSV of MAX_SAMPLES rows of three short numbers.
 MAX_CSV_CHARACTERS = 2_000_000
 
-ANGLE_SIGNALS = ("theta_ref",)
 TORQUE_SIGNALS = ("Td", "Tcc_d")
 
 
