@@ -33,7 +33,7 @@ from tests.server.loopback import served_on_loopback
 from tests.server.station_api import StationApi, limits
 
 CALIBRATION = {"muscle": "anterior_deltoid", "values": {"lambda_base": 0.02, "lambda_max": 0.9}}
-STEPS = {"kind": "steps", "levels_rad": [0.0, 0.1], "step_duration_s": 0.36}
+STEPS = {"shape": "steps", "levels_rad": [0.0, 0.1], "step_duration_s": 0.36}
 
 
 def _nested(depth: int) -> Any:
@@ -104,7 +104,7 @@ def test_an_array_longer_than_the_limit_is_a_422_naming_it(api: StationApi) -> N
 
 def test_a_csv_upload_with_too_many_rows_is_refused(api: StationApi) -> None:
     name = f"long-{uuid.uuid4().hex[:8]}"
-    definition = {"kind": "csv", "csv": _csv(profiles.MAX_CSV_ROWS + 1)}
+    definition = {"shape": "csv", "csv": _csv(profiles.MAX_CSV_ROWS + 1)}
     response = api.post(
         "/reference-profiles", Role.RESEARCHER, {"name": name, "definition": definition}
     )
@@ -119,7 +119,7 @@ def test_a_csv_upload_with_too_many_rows_is_refused(api: StationApi) -> None:
 def test_the_audit_entry_of_a_large_profile_holds_its_digest_and_size(api: StationApi) -> None:
     name = f"upload-{uuid.uuid4().hex[:8]}"
     table = _csv(2000)  # about 26 kB
-    body = {"name": name, "definition": {"kind": "csv", "csv": table}}
+    body = {"name": name, "definition": {"shape": "csv", "csv": table}}
     saved = api.ok(api.post("/reference-profiles", Role.RESEARCHER, body), 201)
     [entry] = _audited(api, f"profile:{name}")
     stored = canonical_json(saved["parameters"])
@@ -139,11 +139,16 @@ def test_a_small_document_is_copied_into_its_audit_entry(api: StationApi) -> Non
     )
     [entry] = _audited(api, f"profile:{name}")
     assert entry["after"]["parameters"] == saved["parameters"]
-    assert entry["after"]["parameters"]["definition"] == STEPS
+    assert saved["signals"]["theta_ref"] == STEPS
 
 
 def test_the_audit_entry_of_a_large_protocol_holds_its_digest_and_size(api: StationApi) -> None:
-    protocol = {"phases": [{"kind": "rest", "duration_s": 0.5 + k / 1000} for k in range(200)]}
+    protocol = {
+        "phases": [
+            {"kind": "angle_control", "duration_s": 0.5 + k / 1000, "reference": 0.0, "Tcc_d": 0.0}
+            for k in range(100)
+        ]
+    }
     session_id = api.session(api.subject(), protocol)
     saved = api.ok(api.get(f"/sessions/{session_id}"))["protocol"]
     [created] = [e for e in api.audit(session_id) if e["action"] == "session.create"]
@@ -184,7 +189,7 @@ def _definition(kind: str, **fields: Any) -> Callable[[Any], dict[str, Any]]:
     """A reference-profile body whose definition's fields given as None take the value."""
     return lambda v: {
         "name": "strict",
-        "definition": {"kind": kind, **{k: v if f is None else f for k, f in fields.items()}},
+        "definition": {"shape": kind, **{k: v if f is None else f for k, f in fields.items()}},
     }
 
 
@@ -209,8 +214,7 @@ NUMBER_FIELDS = [
     NumberField("/reference-profiles",
                 _definition("steps", levels_rad=[0.0], step_duration_s=None),
                 ("definition", "steps", "step_duration_s")),
-    NumberField("/reference-profiles", _definition("sine", amplitude_rad=None, frequency_hz=1,
-                                                   duration_s=1),
+    NumberField("/reference-profiles", _definition("sine", amplitude_rad=None, frequency_hz=1),
                 ("definition", "sine", "amplitude_rad")),
     NumberField("/reference-profiles",
                 _definition("trapezoid", low_rad=0, high_rad=0.1, rise_s=1, hold_s=1, fall_s=1,
@@ -243,7 +247,8 @@ def test_integers_are_accepted_where_floats_are_due(api: StationApi) -> None:
     body = {"name": f"ints-{uuid.uuid4().hex[:8]}", "definition": {**STEPS, "levels_rad": [0, 1],
             "step_duration_s": 1}}  # fmt: skip
     profile = api.ok(api.post("/reference-profiles", Role.RESEARCHER, body), 201)
-    assert len(profile["signals"]["theta_ref"]) == round(2 / 0.036)
+    levels = profile["signals"]["theta_ref"]["levels_rad"]
+    assert levels == [0.0, 1.0] and all(isinstance(level, float) for level in levels)
     calibration = {**CALIBRATION, "values": {"lambda_base": 0, "lambda_max": 1}, "quality": 1}
     api.ok(api.post(f"/subjects/{code}/calibrations", Role.CLINICIAN, calibration), 201)
 
@@ -351,12 +356,12 @@ def test_a_body_at_the_limit_is_read(served: httpx.Client, chunked: bool) -> Non
 def test_an_upload_may_be_larger_up_to_its_own_limit(served: httpx.Client) -> None:
     table = _csv(8000)  # about 100 kB: over the body limit, under the upload limit
     name = f"upload-{uuid.uuid4().hex[:8]}"
-    body = json.dumps({"name": name, "definition": {"kind": "csv", "csv": table}}).encode()
+    body = json.dumps({"name": name, "definition": {"shape": "csv", "csv": table}}).encode()
     assert MAX_BODY_BYTES < len(body) < MAX_UPLOAD_BYTES
     headers = {"Content-Type": "application/json"}
     response = served.post("/reference-profiles", content=_in_chunks(body), headers=headers)
     assert response.status_code == 201, response.text
-    assert len(response.json()["signals"]["theta_ref"]) == 8000
+    assert len(response.json()["signals"]["theta_ref"]["values_rad"]) == 8000
     # Another route keeps the body limit; the upload route has its own.
     assert served.post("/subjects", content=body, headers=headers).status_code == 413
     too_large = _padded({"name": f"{name}-2", "definition": STEPS}, MAX_UPLOAD_BYTES + 1)

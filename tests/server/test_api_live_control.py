@@ -36,7 +36,7 @@ NAIVE_STEP = {
         {
             "kind": "angle_control",
             "duration_s": 20.0,
-            "reference": {"shape": "steps", "levels": [0.0, 0.1], "step_s": 3.99},
+            "reference": {"shape": "steps", "levels_rad": [0.0, 0.1], "step_duration_s": 3.99},
             "Tcc_d": 0.05,
         }
     ]
