@@ -2,8 +2,10 @@
 
 Prints the median wall time of a few runs of ``fes-station --help``, of every sub-command's
 ``--help``, and of ``fes-station serve`` (simulated devices, a temporary data directory, free
-loopback ports) until ``GET /api/v1/health`` answers 200; each also as a ratio to the median of
-``python -c pass``. Budgets (issue): every ``--help`` <= 0.3 s, ``serve`` answering <= 2 s.
+loopback ports) until ``GET /api/v1/health`` first answers (503 ``starting`` while the devices
+are being built) and until it answers 200 (``ok``: the station is ready); each also as a ratio
+to the median of ``python -c pass``. Budgets: every ``--help`` <= 0.3 s, ``serve`` answering
+<= 2 s.
 
     .venv/bin/python bench/cli_startup.py [--repeats 5] [--serve-repeats 3]
 """
@@ -45,16 +47,20 @@ def _free_port() -> int:
         return probe.getsockname()[1]
 
 
-def _health_answers(url: str) -> bool:
+def _health_status(url: str) -> int | None:
+    """The health check's HTTP status, None while nothing listens."""
     try:
         with urllib.request.urlopen(url, timeout=1.0) as response:
-            return response.status == 200
+            return response.status
+    except urllib.error.HTTPError as error:
+        return error.code
     except (urllib.error.URLError, ConnectionError):
-        return False
+        return None
 
 
-def serve_time_s() -> float:
-    """Wall seconds from starting ``fes-station serve`` until /health answers 200."""
+def serve_times_s() -> tuple[float, float]:
+    """Wall seconds from starting ``fes-station serve`` until /health first answers, and until
+    it answers 200."""
     api_port, ui_port = _free_port(), _free_port()
     health = f"http://127.0.0.1:{api_port}/api/v1/health"
     with tempfile.TemporaryDirectory() as data_dir:
@@ -63,22 +69,25 @@ def serve_time_s() -> float:
             "--data-dir", data_dir,
         ]  # fmt: skip
         start = time.perf_counter()
+        answered: float | None = None
         process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            while not _health_answers(health):
+            while (status := _health_status(health)) != 200:
+                if status is not None and answered is None:
+                    answered = time.perf_counter() - start
                 if process.poll() is not None:
                     raise RuntimeError(f"serve exited with status {process.returncode}")
                 if time.perf_counter() - start > SERVE_DEADLINE_S:
                     raise RuntimeError(f"serve did not answer within {SERVE_DEADLINE_S} s")
                 time.sleep(POLL_INTERVAL_S)
-            elapsed = time.perf_counter() - start
+            ready = time.perf_counter() - start
             process.send_signal(signal.SIGTERM)
             process.wait(STOP_DEADLINE_S)
         finally:
             if process.poll() is None:
                 process.kill()
                 process.wait()
-    return elapsed
+    return (ready if answered is None else answered), ready
 
 
 def main() -> None:
@@ -97,9 +106,13 @@ def main() -> None:
         )
         label = " ".join(("fes-station", *path, "--help"))
         print(f"{label:<44} {median:7.3f} s {median / baseline:5.1f}x")
-    median = statistics.median(serve_time_s() for _ in range(args.serve_repeats))
-    label = "fes-station serve until /health answers"
-    print(f"{label:<44} {median:7.3f} s {median / baseline:5.1f}x")
+    answered, ready = zip(*(serve_times_s() for _ in range(args.serve_repeats)), strict=True)
+    for label, times in (
+        ("fes-station serve until /health answers", answered),
+        ("fes-station serve until /health is ok", ready),
+    ):
+        median = statistics.median(times)
+        print(f"{label:<44} {median:7.3f} s {median / baseline:5.1f}x")
 
 
 if __name__ == "__main__":

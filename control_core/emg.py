@@ -41,8 +41,6 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
-from scipy.linalg import toeplitz
-from scipy.signal import butter, sosfilt
 
 from control_core.errors import ParameterError
 from control_core.signals import EMG_FRAME_SAMPLES, EMG_SAMPLE_RATE_HZ
@@ -200,6 +198,9 @@ def frame_operator(params: EmgParams) -> np.ndarray:
     The Butterworth filter with zero initial state is the lower-triangular Toeplitz matrix of
     its impulse response; the blanking/referencing map is x ↦ (x − x[n_b]) on n ≥ n_b, 0 before.
     """
+    from scipy.linalg import toeplitz  # noqa: PLC0415 - scipy only when a pipeline is built
+    from scipy.signal import butter, sosfilt  # noqa: PLC0415
+
     n = params.frame_samples
     nb = params.blanking_samples
     sos = butter(

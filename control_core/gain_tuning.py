@@ -15,8 +15,6 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize_scalar
-from scipy.signal import lfilter
 
 from control_core.calibration import (
     KLAUER_TICKS_PER_SECOND,
@@ -146,6 +144,9 @@ def identify_first_order_loop(
         raise ParameterError("lambda_hat", "r_lambda, lambda_hat and valid need equal lengths")
     if np.count_nonzero(mask) < 3:
         raise ParameterError("lambda_hat", "needs at least 3 valid samples")
+    from scipy.optimize import minimize_scalar  # noqa: PLC0415 - scipy only when a fit runs
+    from scipy.signal import lfilter  # noqa: PLC0415
+
     k = np.arange(y.size)
     y_valid = np.where(mask, y, 0.0)
 

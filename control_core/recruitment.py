@@ -28,7 +28,6 @@ from enum import StrEnum
 from typing import Any
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from control_core.errors import ParameterError
 from control_core.validation import finite, from_mapping
@@ -262,6 +261,8 @@ def fit_recruitment_curve(
         (x_lo, span, lam_top),
         (x_lo + 0.25 * span, 0.5 * span, lam_top),
     ]
+    from scipy.optimize import least_squares  # noqa: PLC0415 - scipy only when a fit runs
+
     results = [
         least_squares(
             residuals,

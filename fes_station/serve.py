@@ -1,11 +1,15 @@
 """Run the station: the REST/WebSocket API (uvicorn) and the status page (viser).
 
 The composition root, above both ``server`` and ``web``: ``fes-station serve``
-(:mod:`fes_station.serve_command`) builds the station's devices (all simulated by default),
-hands them to the app, whose lifespan migrates the database and runs sessions on them, and
-starts the viser status page on its own port once the API listens (viser takes about half a
-second to import and start: the API answers first). SIGINT and SIGTERM first latch
-stimulation off (:meth:`Station.shut_down`: the runtime stops, no new one begins), before
+(:mod:`fes_station.serve_command`) starts the app, whose lifespan migrates the database, and
+once the API listens builds the station's devices (all simulated by default) on a thread of
+their own (:mod:`server.station_startup`: until they are ready the health check answers 503
+``starting`` and sessions are refused), then hands them to the app, which runs sessions on them,
+and starts the viser status page on its own port (the device stack and viser take a second or
+more to import and start: the API answers first). A station that fails to build stops the
+server and its error is raised. SIGINT and SIGTERM first latch stimulation off
+(:meth:`StationStartup.shut_down`: a station still being built never starts; a ready one's
+runtime stops and no new one begins), before
 uvicorn's graceful drain, which may wait long for open requests; then uvicorn shuts down as
 usual: the lifespan ends the running session (the recording and the audit flushed), the
 station's devices are closed and the page stopped. Stimulation is also switched off at
@@ -30,6 +34,7 @@ from devices.station import StationConfig
 from server.api import create_app
 from server.settings import Settings
 from server.station_service import Station
+from server.station_startup import StationStartup
 
 if TYPE_CHECKING:
     from web.status import StatusPage
@@ -50,7 +55,8 @@ signal interrupted."""
 
 
 class StationServer(uvicorn.Server):
-    """uvicorn, but a stop signal latches the station's stimulation off before anything else,
+    """uvicorn, but a stop signal latches the station's stimulation off before anything else
+    (whether the station is still starting or ready),
     and ``when_listening(server)`` is called once its socket listens (not if start-up failed).
 
     The latch runs on a thread of its own, because the signal interrupts the event loop's
@@ -60,7 +66,7 @@ class StationServer(uvicorn.Server):
     def __init__(
         self,
         config: uvicorn.Config,
-        station: Station,
+        station: StationStartup,
         out: TextIO,
         when_listening: Callable[[uvicorn.Server], None],
     ) -> None:
@@ -89,30 +95,28 @@ class StationServer(uvicorn.Server):
 
 
 class LateStatusPage:
-    """The status page, imported and started on a thread of its own by :meth:`start`; a page
-    that fails to start asks the API server to exit, and :meth:`stop` raises its error."""
+    """The status page, imported and started on a thread of its own by :meth:`start` (once the
+    station is ready); a page that fails to start asks the API server to exit, and :meth:`stop`
+    raises its error."""
 
-    def __init__(self, station: Station, settings: Settings, out: TextIO) -> None:
-        self.station = station
+    def __init__(self, settings: Settings, out: TextIO) -> None:
         self.settings = settings
         self.out = out
         self._page: StatusPage | None = None
         self._error: BaseException | None = None
         self._thread: threading.Thread | None = None
 
-    def start(self, server: uvicorn.Server) -> None:
+    def start(self, server: uvicorn.Server, station: Station) -> None:
         self._thread = threading.Thread(
-            target=self._run, args=(server,), name="status-page-start", daemon=True
+            target=self._run, args=(server, station), name="status-page-start", daemon=True
         )
         self._thread.start()
 
-    def _run(self, server: uvicorn.Server) -> None:
+    def _run(self, server: uvicorn.Server, station: Station) -> None:
         try:
             from web.status import StatusPage  # noqa: PLC0415 - viser only once the API answers
 
-            self._page = StatusPage(
-                self.station, host=self.settings.host, port=self.settings.viser_port
-            )
+            self._page = StatusPage(station, host=self.settings.host, port=self.settings.viser_port)
         except BaseException as error:
             self._error = error
             server.should_exit = True
@@ -134,19 +138,28 @@ class LateStatusPage:
 
 def serve(settings: Settings, devices: StationConfig, *, out: TextIO = sys.stdout) -> int:
     """Serve until SIGINT/SIGTERM; returns the exit status."""
-    station = Station.from_config(settings.station_id, devices)
+
+    def stop_server(_error: BaseException) -> None:
+        server.should_exit = True
+
+    def start_station(listening: uvicorn.Server) -> None:
+        # After the app's lifespan asked for the station: the API attaches it before the page.
+        station.when_ready(lambda ready: page.start(listening, ready))
+        station.start()
+
+    station = StationStartup(lambda: Station.from_config(settings.station_id, devices), stop_server)
     atexit.register(station.close, "the station process exited")
     for stop_signal in STOP_SIGNALS:
         signal.signal(stop_signal, _stop_requested)
-    app = create_app(settings, station=station)
-    page = LateStatusPage(station, settings, out)
+    app = create_app(settings, station_startup=station)
+    page = LateStatusPage(settings, out)
     server = StationServer(
         uvicorn.Config(
             app, host=settings.host, port=settings.http_port, log_level="warning", lifespan="on"
         ),
         station,
         out,
-        when_listening=page.start,
+        when_listening=start_station,
     )
     try:
         print(f"FES Station {settings.station_id}: devices {devices.source}", file=out)
@@ -159,4 +172,6 @@ def serve(settings: Settings, devices: StationConfig, *, out: TextIO = sys.stdou
             page.stop()
         finally:
             station.close("the station server stopped")
+    if station.error is not None:
+        raise station.error
     return 0 if server.started else 1

@@ -20,7 +20,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.signal import butter, sosfilt
 
 from control_core.signals import EMG_FRAME_SAMPLES, EMG_SAMPLE_RATE_HZ, SAMPLE_PERIOD_S
 from devices.simulated.config import EmgChannelConfig
@@ -86,6 +85,8 @@ class EemgSynthesizer:
     def __init__(
         self, channels: tuple[EmgChannelConfig, EmgChannelConfig], rng: np.random.Generator
     ) -> None:
+        from scipy.signal import butter, sosfilt  # noqa: PLC0415 - scipy only when a subject is built
+
         n = EMG_FRAME_SAMPLES
         self._channels = channels
         self._rng = rng

@@ -8,7 +8,10 @@ A :class:`~server.station_service.Station` (the devices
 and the session runtime) may be handed in: the lifespan then starts the session service and
 the live publisher on it, and on shutdown ends the running session (stimulation off, recording
 flushed) and closes the station. Without one the API serves the database only (sessions can
-be read and exported, not run). The health check reads ``app.state.runtime``
+be read and exported, not run). A :class:`~server.station_startup.StationStartup` may be handed
+in instead (``fes-station serve``): the API then answers while the station is being built, the
+health check says ``starting`` and sessions are refused until the station is attached, once
+ready (:mod:`server.station_startup`). The health check reads ``app.state.runtime``
 (``server.services.health.RuntimeStatus``): the station, unless another runtime is given.
 """
 
@@ -32,6 +35,7 @@ from server.services.sessions import SessionService
 from server.services.user_directory import UserDirectory
 from server.settings import Settings
 from server.station_service import Station
+from server.station_startup import StationStartup
 
 logger = logging.getLogger(__name__)
 
@@ -56,16 +60,28 @@ def _open_database(app: FastAPI, settings: Settings) -> None:
     app.state.users = users
 
 
+def _attach_station(app: FastAPI, station: Station) -> None:
+    """Run sessions and the live stream on ``station``, built after the API started."""
+    app.state.station = station
+    app.state.runtime = station
+    app.state.live = LivePublisher(
+        station, recording_problem=app.state.sessions.recording_problem
+    ).start()
+    app.state.sessions.attach_station(station)
+
+
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     # Blocking database work runs off the event loop, like every sync endpoint.
     settings: Settings = app.state.settings
     station: Station | None = app.state.station
+    startup: StationStartup | None = app.state.station_startup
     await run_in_threadpool(_open_database, app, settings)
     app.state.sessions = SessionService(
         app.state.session_factory,
         settings.station_id,
         station,
+        station_starting=startup is not None,
         recording_grace_s=settings.recording_grace_s,
     )
     app.state.live = (
@@ -74,17 +90,23 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         else LivePublisher(station, recording_problem=app.state.sessions.recording_problem).start()
     )
     app.state.users.start()
+    if startup is not None:
+        startup.when_ready(lambda ready: _attach_station(app, ready))
     try:
         yield
     finally:
         try:
+            if startup is not None:  # attaches nothing any more
+                startup.shut_down("the station server shut down")
             app.state.users.stop()
             if app.state.live is not None:
                 app.state.live.stop()
             # Stimulation off, the recording and the audit outbox flushed before the database
             # goes away.
             await run_in_threadpool(app.state.sessions.close, "the station server shut down")
-            if station is not None:
+            if startup is not None:
+                startup.close("the station server shut down")
+            elif station is not None:
                 station.close("the station server shut down")
         finally:
             app.state.engine.dispose()
@@ -95,11 +117,13 @@ def create_app(
     *,
     runtime: RuntimeStatus | None = None,
     station: Station | None = None,
+    station_startup: StationStartup | None = None,
 ) -> FastAPI:
     """The station's REST API under ``/api/v1`` (OpenAPI at ``/openapi.json``).
 
     ``station``: this server's devices, on which sessions run; the app owns it from now on
-    (its lifespan closes it).
+    (its lifespan closes it). ``station_startup``: instead of ``station``, the station being built
+    once the API listens; the app attaches it when ready and owns it too.
     """
     app = FastAPI(
         title="FES Station",
@@ -110,6 +134,7 @@ def create_app(
     )
     app.state.settings = settings
     app.state.station = station
+    app.state.station_startup = station_startup
     app.state.runtime = runtime if runtime is not None else station
     register_exception_handlers(app)
     app.include_router(api_router, prefix=API_V1_PREFIX)

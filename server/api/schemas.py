@@ -346,7 +346,7 @@ class DatabaseHealthRead(ResponseModel):
 class HealthRead(ResponseModel):
     """``devices`` and ``runtime_timing`` stay null until a control runtime is attached."""
 
-    status: Literal["ok", "degraded"]
+    status: Literal["ok", "degraded", "starting"]
     database: DatabaseHealthRead
     version: str
     station_id: str

@@ -1,7 +1,9 @@
 """The station's health: database, version, recording, and (once attached) devices and timing.
 
-``degraded`` when the database is unreachable or the current session is not being stored
-(``problems`` names why: a failing write, a stopped recorder, a state change not stored yet).
+``starting`` while the station's devices are being built (``fes-station serve`` answers before
+they are ready); ``degraded`` when the database is unreachable or the current session is not
+being stored (``problems`` names why: a failing write, a stopped recorder, a state change not
+stored yet).
 """
 
 from __future__ import annotations
@@ -63,6 +65,8 @@ def check_health(
     settings: Settings,
     runtime: RuntimeStatus | None,
     recording_problem: Callable[[], str | None] = lambda: None,
+    *,
+    starting: bool = False,
 ) -> HealthReport:
     """Probe the database with ``SELECT 1``, ask what of the session is not being stored and
     collect the runtime's report, if any."""
@@ -76,8 +80,10 @@ def check_health(
     recording = recording_problem()
     if recording is not None:
         problems.append(recording)
+    if starting:
+        problems.append("the station's devices are starting")
     return HealthReport(
-        status="degraded" if problems else "ok",
+        status="starting" if starting else "degraded" if problems else "ok",
         database=DatabaseHealth(reachable=reachable, backend=engine.dialect.name),
         version=package_version(),
         station_id=settings.station_id,

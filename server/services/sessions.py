@@ -173,12 +173,14 @@ class SessionService:
         station_id: str,
         station: Station | None,
         *,
+        station_starting: bool = False,
         recorder_config: RecorderConfig | None = None,
         recording_grace_s: float = DEFAULT_RECORDING_GRACE_S,
     ) -> None:
         self.session_factory = session_factory
         self.station_id = station_id
         self._station = station
+        self._station_starting = station_starting  # its devices are being built (serve)
         self.recorder_config = recorder_config
         self.recording_grace_s = recording_grace_s
         self._lock = threading.Lock()  # creating sessions and runs
@@ -188,13 +190,25 @@ class SessionService:
 
     @property
     def station(self) -> Station:
-        """The station's devices and runtime; 409 on a server without devices."""
+        """The station's devices and runtime; 409 on a server without devices, or whose devices
+        are still starting."""
+        if self._station is None and self._station_starting:
+            raise StateConflictError(
+                f"station {self.station_id} is starting: its devices are not ready yet; retry "
+                "once GET /health reports ok"
+            )
         if self._station is None:
             raise StateConflictError(
                 f"station {self.station_id} has no devices attached to this server: sessions "
                 "run on a server started with `fes-station serve`"
             )
         return self._station
+
+    def attach_station(self, station: Station) -> None:
+        """Run sessions on ``station`` from now on: the devices built after the API started
+        listening (:mod:`server.station_startup`)."""
+        self._station = station
+        self._station_starting = False
 
     # -- create ----------------------------------------------------------------------------
 

@@ -169,7 +169,11 @@ def station_api(url: URL, tmp_path: Any, station_id: str) -> Generator[StationAp
     wiring = Wiring()
     settings = settings_for(tmp_path, url).model_copy(update={"station_id": station_id})
     station = Station.from_config(station_id, virtual=True, wrap_devices=wiring.wrap)
-    app = create_app(settings, station=station)
+    yield from logged_in(create_app(settings, station=station), wiring)
+
+
+def logged_in(app: FastAPI, wiring: Wiring) -> Generator[StationApi, None, None]:
+    """``app`` running (lifespan included), its users made if need be and logged in."""
     with TestClient(app) as client:
         with app.state.session_factory.begin() as db:
             for role, username in USERS.items():

@@ -1,5 +1,5 @@
-"""``fes-station serve`` starts the status page once the API listens: what it prints, and a page
-that fails to start stops the server and is raised."""
+"""``fes-station serve`` starts the status page once the API listens and the station is ready:
+what it prints, and a page that fails to start stops the server and is raised."""
 
 from __future__ import annotations
 
@@ -51,9 +51,9 @@ def test_the_page_starts_on_start_prints_its_port_and_stops(
         io.StringIO(),
         SimpleNamespace(should_exit=False),
     )
-    page = LateStatusPage(station, _settings(tmp_path), out)
-    assert _Page.made == []  # nothing before the API listens
-    page.start(cast(uvicorn.Server, server))
+    page = LateStatusPage(_settings(tmp_path), out)
+    assert _Page.made == []  # nothing before the API listens and the station is ready
+    page.start(cast(uvicorn.Server, server), station)
     page.stop()
     assert _Page.made == [(station, "127.0.0.1", 18080)]
     assert _Page.stopped == 1
@@ -66,8 +66,8 @@ def test_a_page_that_cannot_start_stops_the_server_and_is_raised(
 ) -> None:
     monkeypatch.setattr(web.status, "StatusPage", _Unstartable)
     out, server = io.StringIO(), SimpleNamespace(should_exit=False)
-    page = LateStatusPage(cast(Station, object()), _settings(tmp_path), out)
-    page.start(cast(uvicorn.Server, server))
+    page = LateStatusPage(_settings(tmp_path), out)
+    page.start(cast(uvicorn.Server, server), cast(Station, object()))
     with pytest.raises(OSError, match="cannot bind"):
         page.stop()
     assert server.should_exit is True
@@ -75,4 +75,4 @@ def test_a_page_that_cannot_start_stops_the_server_and_is_raised(
 
 
 def test_a_page_never_started_stops_quietly(tmp_path: Path) -> None:
-    LateStatusPage(cast(Station, object()), _settings(tmp_path), io.StringIO()).stop()
+    LateStatusPage(_settings(tmp_path), io.StringIO()).stop()
