@@ -69,6 +69,8 @@ class StationStartup:
         self._thread.start()
 
     def _run(self) -> None:
+        if self._state is StartupState.STOPPED:  # stopped before the API even listened
+            return
         try:
             station = self._build()
         except BaseException as error:

@@ -14,6 +14,10 @@ EMERGENCY_STOP_REPLY_S = 0.1
 HELP_REPLY_S = 0.3
 """``fes-station ... --help``, from process start to exit (median of three)."""
 
+SERVE_HEALTH_ANSWER_S = 2.0
+"""``fes-station serve`` (simulated devices), from process start to ``/health`` answering (503
+``starting`` while the devices are built, or 200): median of three."""
+
 TICK_COMMIT_S = 1.0
 """From a tick entering the ring to its being committed (visible to another connection): so a
 killed station loses at most this much of its recording, plus the chunk being written."""

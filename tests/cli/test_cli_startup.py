@@ -1,5 +1,6 @@
 """The command line starts at once: its parser and every ``--help`` load none of the heavy
-modules a command uses (those are imported when the command runs)."""
+modules a command uses (those are imported when the command runs), and ``serve`` answers its
+health check before its devices are built."""
 
 from __future__ import annotations
 
@@ -10,10 +11,13 @@ import sys
 import time
 from pathlib import Path
 
+import httpx
 import pytest
 
 from fes_station.cli import build_parser, command_paths
 from tests import budgets
+from tests.server.loopback import free_port
+from tests.waiting import wait_until
 
 #: Top-level packages the parser must not load: each costs from 0.1 s to seconds to import.
 HEAVY_PACKAGES = ("scipy", "matplotlib", "viser", "fastapi", "sqlalchemy", "uvicorn", "numpy")
@@ -66,3 +70,38 @@ def test_help_answers_within_budget(path: tuple[str, ...]) -> None:
         return time.perf_counter() - start
 
     assert statistics.median(once() for _ in range(3)) <= budgets.HELP_REPLY_S
+
+
+SERVE_DEADLINE_S = 60.0
+"""Bound on waiting for a start that misses the budget, so the failure says by how much."""
+
+
+def _serve_answer_s(data_dir: Path) -> float:
+    """Seconds from starting ``fes-station serve`` until ``/health`` answers (any status)."""
+    api_port, ui_port = free_port(), free_port()
+    command = [
+        str(FES_STATION), "serve", "--port", str(api_port), "--ui-port", str(ui_port),
+        "--data-dir", str(data_dir),
+    ]  # fmt: skip
+    start = time.perf_counter()
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+
+        def answers() -> bool:
+            try:
+                httpx.get(f"http://127.0.0.1:{api_port}/api/v1/health", timeout=1.0)
+            except httpx.TransportError:
+                return False  # not listening yet
+            return True
+
+        wait_until(answers, SERVE_DEADLINE_S, what="serve to answer /health")
+        return time.perf_counter() - start
+    finally:
+        process.terminate()
+        process.wait(SERVE_DEADLINE_S)
+
+
+@pytest.mark.timing
+def test_serve_answers_health_within_budget(tmp_path: Path) -> None:
+    answers_s = [_serve_answer_s(tmp_path / f"var{run}") for run in range(3)]
+    assert statistics.median(answers_s) <= budgets.SERVE_HEALTH_ANSWER_S, answers_s

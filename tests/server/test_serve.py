@@ -196,3 +196,21 @@ def test_sigterm_latches_stimulation_off_before_the_drain(tmp_path: Path) -> Non
         ("shutdown", True, "the station received SIGTERM")
     ]
     assert any(e.kind == "annotation" and e.message == "sent during the drain" for e in events)
+
+
+def test_a_station_that_cannot_start_stops_serve_with_its_error(tmp_path: Path) -> None:
+    station_file = tmp_path / "station.toml"
+    station_file.write_text(
+        '[stimulator]\ndriver = "sciencemode2"\nport = "/nonexistent/ttyUSB9"\n'
+    )
+    command = [
+        sys.executable, "-c", "import sys; from fes_station.cli import main; sys.exit(main())",
+        "serve", "--port", str(free_port()), "--ui-port", str(free_port()),
+        "--data-dir", str(tmp_path / "var"), "--devices", str(station_file),
+    ]  # fmt: skip
+    result = subprocess.run(
+        command, check=False, capture_output=True, text=True, timeout=START_DEADLINE_S
+    )
+    assert result.returncode == 1
+    assert "DeviceAbsent: Cannot open /nonexistent/ttyUSB9 for the RehaStim 2" in result.stderr
+    assert "Status page:" not in result.stdout
