@@ -1,7 +1,9 @@
 """Access tokens and what each role may do: pure helpers, no I/O and no FastAPI.
 
 Passwords are hashed in :mod:`server.passwords`. Access tokens are HS256 JWTs (PyJWT) carrying the
-username (``sub``), the role and their issue/expiry times. Every function that depends on the
+username (``sub``), the role, the user's token generation (``gen``: a new password or a
+deactivation counts it up, which revokes every token issued before) and their issue/expiry
+times. Every function that depends on the
 time takes an explicit ``now`` so that callers and tests decide the clock.
 """
 
@@ -17,7 +19,7 @@ import jwt
 from server.roles import Role, UnknownRoleError
 
 JWT_ALGORITHM = "HS256"
-_REQUIRED_CLAIMS = ("sub", "role", "iat", "exp")
+_REQUIRED_CLAIMS = ("sub", "role", "gen", "iat", "exp")
 
 
 class AuthenticationError(Exception):
@@ -30,6 +32,10 @@ class InvalidTokenError(AuthenticationError):
 
 class TokenExpiredError(AuthenticationError):
     """The token was valid but has expired: log in again."""
+
+
+class RevokedTokenError(AuthenticationError):
+    """The token is of an older generation of its user's credentials: log in again."""
 
 
 class PermissionDeniedError(Exception):
@@ -108,6 +114,7 @@ class TokenClaims:
 
     username: str
     role: Role
+    generation: int
     issued_at: datetime
     expires_at: datetime
 
@@ -118,15 +125,18 @@ def create_access_token(
     *,
     secret_key: str,
     lifetime: timedelta,
+    generation: int = 0,
     now: datetime | None = None,
 ) -> str:
-    """An HS256 access token for ``username`` valid from ``now`` for ``lifetime``."""
+    """An HS256 access token for ``username`` valid from ``now`` for ``lifetime``, of the
+    user's ``generation`` (``User.token_generation``; a new user's is 0)."""
     if lifetime <= timedelta(0):
         raise ValueError(f"token lifetime must be positive, got {lifetime}")
     issued_at = _utc(now)
     claims = {
         "sub": username,
         "role": Role.parse(role).value,
+        "gen": generation,
         "iat": int(issued_at.timestamp()),
         "exp": int((issued_at + lifetime).timestamp()),
     }
@@ -150,6 +160,9 @@ def decode_access_token(token: str, *, secret_key: str, now: datetime | None = N
         raise InvalidTokenError(f"invalid access token ({error}); log in again") from None
     try:
         role = Role.parse(claims["role"])
+        generation = claims["gen"]
+        if not isinstance(generation, int) or isinstance(generation, bool):
+            raise TypeError("gen must be an integer")
         issued_at = datetime.fromtimestamp(int(claims["iat"]), UTC)
         expires_at = datetime.fromtimestamp(int(claims["exp"]), UTC)
     except (UnknownRoleError, TypeError, ValueError) as error:
@@ -159,8 +172,22 @@ def decode_access_token(token: str, *, secret_key: str, now: datetime | None = N
     if _utc(now) >= expires_at:
         raise TokenExpiredError(f"access token expired at {expires_at.isoformat()}; log in again")
     return TokenClaims(
-        username=claims["sub"], role=role, issued_at=issued_at, expires_at=expires_at
+        username=claims["sub"],
+        role=role,
+        generation=generation,
+        issued_at=issued_at,
+        expires_at=expires_at,
     )
+
+
+def require_current_generation(claims: TokenClaims, generation: int) -> None:
+    """Raise :class:`RevokedTokenError` unless the token is of the user's current
+    ``generation`` (tokens issued before a new password or a deactivation are not)."""
+    if claims.generation != generation:
+        raise RevokedTokenError(
+            "access token revoked (the password changed or the account was deactivated since "
+            "it was issued); log in again"
+        )
 
 
 def _utc(now: datetime | None) -> datetime:

@@ -110,6 +110,32 @@ class Settings(BaseSettings):
         le=60.0,
         description="Armed stimulation pauses once nothing was recorded for this long.",
     )
+    # Login throttling (server.services.login_throttle): every password check costs an Argon2
+    # hash, so failures beyond the free ones make the username and the client address wait,
+    # twice as long after each further failure, up to a cap.
+    login_free_failures_per_user: int = Field(
+        5, ge=1, le=100, description="Failed logins in a row a username may have before it waits."
+    )
+    login_free_failures_per_address: int = Field(
+        20,
+        ge=1,
+        le=1000,
+        description="Failed logins in a row a client address may have before it waits "
+        "(higher than per user: several people may log in from one workstation).",
+    )
+    login_first_backoff_s: float = Field(
+        1.0, gt=0.0, le=60.0, description="The wait after the first failure beyond the free ones."
+    )
+    login_max_backoff_s: float = Field(
+        900.0, gt=0.0, le=86400.0, description="The longest wait after failed logins."
+    )
+    login_max_backoff_last_admin_s: float = Field(
+        60.0,
+        gt=0.0,
+        le=86400.0,
+        description="The longest wait for the station's last active administrator, so that "
+        "nobody can keep the one account that manages the others out for long.",
+    )
 
     @field_validator("data_dir", mode="after")
     @classmethod
@@ -145,6 +171,14 @@ class Settings(BaseSettings):
     def _distinct_ports(self) -> Settings:
         if self.http_port == self.viser_port:
             raise ValueError(f"http_port and viser_port must differ (both {self.http_port})")
+        return self
+
+    @model_validator(mode="after")
+    def _ordered_login_backoffs(self) -> Settings:
+        if not self.login_first_backoff_s <= self.login_max_backoff_s:
+            raise ValueError("login_first_backoff_s must not exceed login_max_backoff_s")
+        if not self.login_max_backoff_last_admin_s <= self.login_max_backoff_s:
+            raise ValueError("login_max_backoff_last_admin_s must not exceed login_max_backoff_s")
         return self
 
     @property

@@ -28,6 +28,7 @@ from server.db import make_engine, make_session_factory, migrate
 from server.db.repository import interrupt_open_sessions
 from server.services.health import RuntimeStatus, package_version
 from server.services.live import LivePublisher
+from server.services.login_throttle import LoginThrottle, ThrottlePolicy
 from server.services.sessions import SessionService
 from server.services.user_directory import UserDirectory
 from server.settings import Settings
@@ -111,6 +112,15 @@ def create_app(
     app.state.settings = settings
     app.state.station = station
     app.state.runtime = runtime if runtime is not None else station
+    app.state.login_throttle = LoginThrottle(
+        ThrottlePolicy(
+            free_failures_per_user=settings.login_free_failures_per_user,
+            free_failures_per_address=settings.login_free_failures_per_address,
+            first_backoff_s=settings.login_first_backoff_s,
+            max_backoff_s=settings.login_max_backoff_s,
+            max_backoff_last_admin_s=settings.login_max_backoff_last_admin_s,
+        )
+    )
     register_exception_handlers(app)
     app.include_router(api_router, prefix=API_V1_PREFIX)
     return app

@@ -71,12 +71,14 @@ UsersDep = Annotated[UserDirectory, Depends(get_users)]
 _NO_SUCH_USER = "the user of this token no longer exists; log in again"
 
 
-def _checked(user: KnownUser | None) -> KnownUser:
-    """``user`` if it exists and is active (AuthenticationError saying what to do if not)."""
+def _checked(user: KnownUser | None, claims: security.TokenClaims) -> KnownUser:
+    """``user`` if it exists, is active and ``claims`` are of its current token generation
+    (AuthenticationError saying what to do if not)."""
     if user is None:
         raise AuthenticationError(_NO_SUCH_USER)
     if not user.is_active:
         raise AuthenticationError("this account is deactivated; ask an administrator")
+    security.require_current_generation(claims, user.token_generation)
     return user
 
 
@@ -96,7 +98,7 @@ def get_current_user(
         users.forget(claims.username)
         raise AuthenticationError(_NO_SUCH_USER) from None
     users.remember(user)
-    _checked(KnownUser.of(user))
+    _checked(KnownUser.of(user), claims)
     return user
 
 
@@ -109,7 +111,7 @@ def authenticate_token(state: State, token: str) -> KnownUser:
     settings: Settings = state.settings
     claims = security.decode_access_token(token, secret_key=settings.secret_key.get_secret_value())
     directory: UserDirectory = state.users
-    return _checked(directory.get(claims.username))
+    return _checked(directory.get(claims.username), claims)
 
 
 async def get_token_user(

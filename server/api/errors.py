@@ -26,6 +26,7 @@ from server.db.errors import (
 )
 from server.security import AuthenticationError, PermissionDeniedError
 from server.services.errors import EndNotStored, StateConflictError
+from server.services.login_throttle import LoginThrottledError
 
 # Errors whose message is the whole answer: {"detail": "<message>"}.
 _STATUS_OF: dict[type[Exception], int] = {
@@ -82,6 +83,15 @@ async def _authentication_error(_request: Request, error: AuthenticationError) -
     )
 
 
+async def _login_throttled(_request: Request, error: LoginThrottledError) -> JSONResponse:
+    """429: too many failed logins; ``Retry-After`` (RFC 9110 §10.2.3) says when to try again."""
+    return JSONResponse(
+        {"detail": _printable(error)},
+        status_code=status.HTTP_429_TOO_MANY_REQUESTS,
+        headers={"Retry-After": str(error.retry_after_s)},
+    )
+
+
 async def _end_not_stored(_request: Request, error: EndNotStored) -> JSONResponse:
     """503: the run ended as ``state`` says, but the database does not hold it yet."""
     return JSONResponse(
@@ -107,6 +117,7 @@ def register_exception_handlers(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, _request_validation_error)  # type: ignore[arg-type]  # Starlette types a handler as taking any Exception
     app.add_exception_handler(ParameterError, _parameter_error)  # type: ignore[arg-type]  # Starlette types a handler as taking any Exception
     app.add_exception_handler(AuthenticationError, _authentication_error)  # type: ignore[arg-type]  # Starlette types a handler as taking any Exception
+    app.add_exception_handler(LoginThrottledError, _login_throttled)  # type: ignore[arg-type]  # Starlette types a handler as taking any Exception
     app.add_exception_handler(EndNotStored, _end_not_stored)  # type: ignore[arg-type]  # Starlette types a handler as taking any Exception
     for kind in _STATUS_OF:
         app.add_exception_handler(kind, _message_error)

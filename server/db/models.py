@@ -140,6 +140,9 @@ class User(Base):
     role: Mapped[Role] = mapped_column(_string_enum(Role, "role"))
     is_active: Mapped[bool] = mapped_column(default=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    # Carried in every access token; counted up when the user's tokens must stop working
+    # (a new password, a deactivation), which makes every token issued before invalid.
+    token_generation: Mapped[int] = mapped_column(default=0, server_default="0")
 
     __table_args__ = (CheckConstraint("username <> ''", name="username_not_empty"),)
 

@@ -161,9 +161,11 @@ def list_users(db: Session) -> list[User]:
 
 
 def deactivate_user(db: Session, user: User, actor: User) -> None:
-    """Stop ``user`` from logging in (the row stays: audit entries and sessions refer to it)."""
+    """Stop ``user`` from logging in (the row stays: audit entries and sessions refer to it);
+    the tokens issued so far stay revoked should the user be reactivated."""
     before = {"is_active": user.is_active}
     user.is_active = False
+    user.token_generation += 1
     db.flush()
     append_audit(
         db,
@@ -172,6 +174,39 @@ def deactivate_user(db: Session, user: User, actor: User) -> None:
         target=f"user:{user.username}",
         before=before,
         after={"is_active": False},
+    )
+
+
+def reactivate_user(db: Session, user: User, actor: User | None) -> None:
+    """Let a deactivated ``user`` log in again (``actor=None``: from the shell)."""
+    before = {"is_active": user.is_active}
+    user.is_active = True
+    db.flush()
+    append_audit(
+        db,
+        actor=actor,
+        action="user.reactivate",
+        target=f"user:{user.username}",
+        before=before,
+        after={"is_active": True},
+    )
+
+
+def set_password_hash(
+    db: Session, user: User, hashed_password: str, actor: User | None, *, action: str
+) -> None:
+    """Give ``user`` a new password hash and revoke their tokens; audited as ``action``
+    (``user.password_change`` by the user, ``user.password_reset`` by someone else) without
+    the hash."""
+    user.hashed_password = hashed_password
+    user.token_generation += 1
+    db.flush()
+    append_audit(
+        db,
+        actor=actor,
+        action=action,
+        target=f"user:{user.username}",
+        after={"tokens_revoked": True},
     )
 
 

@@ -8,9 +8,10 @@ whenever it can be read:
 * :meth:`UserDirectory.reload` reads every user; the app does it when it opens the database and
   then every :data:`RELOAD_INTERVAL_S` on its own thread (a failed read keeps what was known);
 * every request authenticated against the database (:meth:`remember` in ``get_current_user``),
-  every login and every deactivation update the user concerned at once.
+  every login, deactivation, reactivation and password change update the user concerned at
+  once.
 
-So a user deactivated (or whose role changed) while the database is reachable loses that
+So a user deactivated (or whose role or password changed) while the database is reachable loses that
 access within one reload interval at the latest, at once when done through the API; while the
 database is unreachable, the last state it reported holds.
 """
@@ -41,10 +42,13 @@ class KnownUser:
     username: str
     role: Role
     is_active: bool
+    token_generation: int
 
     @classmethod
     def of(cls, user: User) -> KnownUser:
-        return cls(user.id, user.username, Role.parse(user.role), user.is_active)
+        return cls(
+            user.id, user.username, Role.parse(user.role), user.is_active, user.token_generation
+        )
 
 
 class UserDirectory:
@@ -64,6 +68,16 @@ class UserDirectory:
     def get(self, username: str) -> KnownUser | None:
         """What the database last said of ``username`` (None: no such user)."""
         return self._users.get(username)
+
+    def is_last_active_admin(self, username: str) -> bool:
+        """Whether ``username`` is the one active administrator the station has (the login
+        throttle never keeps that account out for long)."""
+        admins = [
+            known.username
+            for known in list(self._users.values())
+            if known.is_active and known.role is Role.ADMIN
+        ]
+        return admins == [username]
 
     def remember(self, user: User) -> None:
         """``user`` as just read from the database."""

@@ -1,4 +1,5 @@
-"""User accounts: the credential policy, login and deactivation (shared by the API and CLI)."""
+"""User accounts: the credential policy, login, deactivation and reactivation, new passwords
+(shared by the API and CLI)."""
 
 from __future__ import annotations
 
@@ -89,6 +90,41 @@ def authenticate(db: Session, username: str, password: str) -> User | None:
     if password_needs_rehash(user.hashed_password):
         user.hashed_password = hash_password(password)
     return user
+
+
+def reactivate_user(db: Session, username: str, actor: User | None) -> User:
+    """Let ``username`` log in again (``actor=None``: from the shell); a no-op if active."""
+    user = repository.get_user(db, username)
+    if not user.is_active:
+        repository.reactivate_user(db, user, actor)
+    return user
+
+
+def reset_password(db: Session, username: str, new_password: str, actor: User | None) -> User:
+    """An administrator (``actor``; None: from the shell) gives ``username`` a new password;
+    their tokens are revoked. Administrators change their own with the current one
+    (``server.services.login.change_own_password``), so that a stolen token cannot take over
+    the account."""
+    user = repository.get_user(db, username)
+    if actor is not None and user.id == actor.id:
+        raise StateConflictError(
+            "change your own password with PUT /api/v1/users/me/password and the current one"
+        )
+    set_password(db, user, new_password, "password", actor=actor, action="password_reset")
+    return user
+
+
+def set_password(
+    db: Session, user: User, password: str, field: str, *, actor: User | None, action: str
+) -> None:
+    """Give ``user`` the new ``password`` (the policy checked; a bad one is a
+    :class:`ParameterError` naming ``field``) and revoke their tokens; audited as
+    ``user.<action>``. Who may do it is the caller's to check."""
+    try:
+        check_new_credentials(user.username, password)
+    except ParameterError as error:
+        raise ParameterError(field, error.reason) from None
+    repository.set_password_hash(db, user, hash_password(password), actor, action=f"user.{action}")
 
 
 def deactivate_user(db: Session, username: str, actor: User) -> User:

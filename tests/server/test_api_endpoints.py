@@ -303,8 +303,30 @@ def test_admin_manages_users_and_deactivation_revokes_access(api: Api) -> None:
         "/api/v1/auth/token", data={"username": "temp-viewer", "password": PASSWORD}
     )
     assert login.status_code == 401
+
+    reactivated = api.ok(api.post("/api/v1/users/temp-viewer/reactivate", Role.ADMIN))
+    assert reactivated["is_active"] is True
+    # The tokens issued before the deactivation stay revoked; a new login works.
+    for response in (
+        api.client.get("/api/v1/subjects", headers=headers),
+        api.client.post("/api/v1/station/emergency-stop", headers=headers),
+    ):
+        assert response.status_code == 401
+        assert "revoked" in response.json()["detail"]
+    login = api.client.post(
+        "/api/v1/auth/token", data={"username": "temp-viewer", "password": PASSWORD}
+    )
+    fresh = {"Authorization": f"Bearer {api.ok(login)['access_token']}"}
+    assert api.client.get("/api/v1/subjects", headers=fresh).status_code == 200
     actions = [(e["action"], e["actor"]) for e in api.audit("user:temp-viewer")]
-    assert actions == [("user.create", "admin"), ("user.deactivate", "admin")]
+    assert actions == [
+        ("user.create", "admin"),
+        ("auth.login", "temp-viewer"),
+        ("user.deactivate", "admin"),
+        ("auth.login_failed", "system"),
+        ("user.reactivate", "admin"),
+        ("auth.login", "temp-viewer"),
+    ]
 
 
 # --- roles ---------------------------------------------------------------------------------------
@@ -552,6 +574,8 @@ BAD_INPUTS = [
              {"username": "ghost"}, check="/api/v1/users"),
     BadInput("/api/v1/users/{username}/deactivate", None, 409, "own account", Role.ADMIN,
              {"username": "admin"}, check="/api/v1/users"),
+    BadInput("/api/v1/users/{username}/reactivate", None, 404, "ghost", Role.ADMIN,
+             {"username": "ghost"}, check="/api/v1/users"),
     BadInput("/api/v1/subjects", {"code": "X-1", "bogus": 1}, 422, "bogus",
              check="/api/v1/subjects"),
     BadInput("/api/v1/subjects", {"code": 7}, 422, "code", check="/api/v1/subjects"),

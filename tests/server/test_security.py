@@ -15,6 +15,7 @@ from server.security import (
     InvalidTokenError,
     Permission,
     PermissionDeniedError,
+    RevokedTokenError,
     Role,
     TokenClaims,
     TokenExpiredError,
@@ -22,6 +23,7 @@ from server.security import (
     create_access_token,
     decode_access_token,
     has_permission,
+    require_current_generation,
     require_permission,
     require_role,
 )
@@ -71,7 +73,11 @@ def test_token_round_trip() -> None:
         token, secret_key=SECRET, now=ISSUED + LIFETIME - timedelta(seconds=1)
     )
     assert claims == TokenClaims(
-        username="therapist", role=Role.CLINICIAN, issued_at=ISSUED, expires_at=ISSUED + LIFETIME
+        username="therapist",
+        role=Role.CLINICIAN,
+        generation=0,
+        issued_at=ISSUED,
+        expires_at=ISSUED + LIFETIME,
     )
 
 
@@ -117,13 +123,27 @@ def test_unsigned_token_is_rejected() -> None:
     [
         {"sub": "eve", "role": "superuser", "iat": 0, "exp": 2**40},  # unknown role
         {"sub": "eve", "iat": 0, "exp": 2**40},  # no role
-        {"sub": "", "role": "viewer", "iat": 0, "exp": 2**40},  # no username
+        {"sub": "", "role": "viewer", "gen": 0, "iat": 0, "exp": 2**40},  # no username
+        {"sub": "eve", "role": "viewer", "iat": 0, "exp": 2**40},  # no token generation
+        {"sub": "eve", "role": "viewer", "gen": "0", "iat": 0, "exp": 2**40},
+        {"sub": "eve", "role": "viewer", "gen": True, "iat": 0, "exp": 2**40},
     ],
 )
 def test_token_with_bad_claims_is_rejected(claims: dict[str, object]) -> None:
     token = jwt.encode(claims, SECRET, algorithm="HS256")
     with pytest.raises(InvalidTokenError):
         decode_access_token(token, secret_key=SECRET, now=ISSUED)
+
+
+def test_a_token_of_an_older_generation_is_revoked() -> None:
+    token = create_access_token(
+        "therapist", Role.CLINICIAN, secret_key=SECRET, lifetime=LIFETIME, generation=3, now=ISSUED
+    )
+    claims = decode_access_token(token, secret_key=SECRET, now=ISSUED)
+    assert claims.generation == 3
+    require_current_generation(claims, 3)
+    with pytest.raises(RevokedTokenError, match="password changed"):
+        require_current_generation(claims, 4)
 
 
 def test_naive_now_is_refused() -> None:

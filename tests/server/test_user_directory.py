@@ -37,7 +37,9 @@ def directory(session_factory: sessionmaker[Session], clinician: User) -> Iterat
 def test_a_reload_sees_every_user_and_a_later_deactivation(
     directory: UserDirectory, clinician: User, session_factory: sessionmaker[Session]
 ) -> None:
-    assert directory.get("therapist") == KnownUser(clinician.id, "therapist", Role.CLINICIAN, True)
+    assert directory.get("therapist") == KnownUser(
+        clinician.id, "therapist", Role.CLINICIAN, True, 0
+    )
     assert directory.get("nobody") is None
     with session_factory.begin() as db:
         admin = repository.create_user(
@@ -53,7 +55,8 @@ def test_a_reload_sees_every_user_and_a_later_deactivation(
     wait_until(
         lambda: (
             directory.get("therapist")
-            == KnownUser(clinician.id, "therapist", Role.CLINICIAN, False)
+            # Deactivation revokes the tokens issued before it: a new token generation.
+            == KnownUser(clinician.id, "therapist", Role.CLINICIAN, False, 1)
         ),
         what="the reload to see the deactivation",
     )
@@ -72,7 +75,9 @@ def test_the_last_known_users_hold_while_the_database_is_away(
             directory.reload()
     finally:
         gone.dispose()
-    assert directory.get("therapist") == KnownUser(clinician.id, "therapist", Role.CLINICIAN, True)
+    assert directory.get("therapist") == KnownUser(
+        clinician.id, "therapist", Role.CLINICIAN, True, 0
+    )
     directory.forget("therapist")
     assert directory.get("therapist") is None
 
@@ -94,13 +99,13 @@ def test_database_backed_requests_and_logins_refresh_the_directory(tmp_path: Pat
         assert directory.get("late") is None  # created after the start's reload
         login = client.post("/api/v1/auth/token", data={"username": "late", "password": PASSWORD})
         headers = {"Authorization": f"Bearer {login.json()['access_token']}"}
-        assert directory.get("late") == KnownUser(user.id, "late", Role.VIEWER, True)
+        assert directory.get("late") == KnownUser(user.id, "late", Role.VIEWER, True, 0)
         # Changed in the database behind the server's back: the next database-backed request
         # of that user updates the directory, and the token-only routes follow it at once.
         with factory.begin() as db:
             db.get_one(User, user.id).is_active = False
         assert client.get("/api/v1/auth/me", headers=headers).status_code == 401
-        assert directory.get("late") == KnownUser(user.id, "late", Role.VIEWER, False)
+        assert directory.get("late") == KnownUser(user.id, "late", Role.VIEWER, False, 0)
         stop = client.post("/api/v1/station/emergency-stop", headers=headers)
         assert stop.status_code == 401
         assert "deactivated" in stop.json()["detail"]

@@ -1,38 +1,65 @@
-"""``/auth``: OAuth2 password login and the current user."""
+"""``/auth``: OAuth2 password login (throttled, audited) and the current user."""
 
 from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request
 from fastapi.security import OAuth2PasswordRequestForm
 
-from server.api.deps import CurrentUser, SessionDep, SettingsDep, UsersDep
+from server.api.deps import CurrentUser, SettingsDep, UsersDep
 from server.api.schemas import Token, UserRead
 from server.db.models import User
-from server.security import AuthenticationError, create_access_token
-from server.services import users
+from server.security import create_access_token
+from server.services.login import log_in
+from server.services.login_throttle import LoginThrottle
 
 router = APIRouter(prefix="/auth", tags=["auth"])
+
+UNKNOWN_ADDRESS = "unknown"
+"""The client address when the server was not told it (no peer address: a test transport)."""
+
+
+def get_login_throttle(request: Request) -> LoginThrottle:
+    """The failed-login counts of this app (``server.services.login_throttle``)."""
+    return request.app.state.login_throttle
+
+
+def client_address(request: Request) -> str:
+    """The address the request came from, as the throttle and the audit log know it."""
+    return UNKNOWN_ADDRESS if request.client is None else request.client.host
 
 
 @router.post("/token")
 def login(
-    db: SessionDep,
+    request: Request,
     settings: SettingsDep,
     form: Annotated[OAuth2PasswordRequestForm, Depends()],
     directory: UsersDep,
+    throttle: Annotated[LoginThrottle, Depends(get_login_throttle)],
 ) -> Token:
-    """Exchange a username and password (form fields) for a bearer token."""
-    user = users.authenticate(db, form.username, form.password)
-    if user is None:
-        raise AuthenticationError("incorrect username or password, or the account is deactivated")
-    directory.remember(user)
+    """Exchange a username and password (form fields) for a bearer token.
+
+    After a few failed logins in a row the username, and after more the client address, must
+    wait before the next attempt, twice as long after each further failure: 429 with
+    ``Retry-After`` (seconds) until then, before the password is even checked. A successful
+    login clears its username's failures. Logins and failures are audited (``auth.login``,
+    ``auth.login_failed``, ``auth.login_backoff``; never the password).
+    """
+    user = log_in(
+        request.app.state.session_factory,
+        throttle,
+        directory,
+        username=form.username,
+        password=form.password,
+        address=client_address(request),
+    )
     token = create_access_token(
         user.username,
         user.role,
         secret_key=settings.secret_key.get_secret_value(),
         lifetime=settings.access_token_lifetime,
+        generation=user.token_generation,
     )
     return Token(access_token=token)
 

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Path, status
+from fastapi import APIRouter, Depends, Path, Request, status
 
-from server.api.deps import SessionDep, UserManager, UsersDep
+from server.api.account_schemas import OwnPasswordChange, PasswordReset
+from server.api.deps import CurrentUser, SessionDep, UserManager, UsersDep
+from server.api.routes.auth import client_address, get_login_throttle
 from server.api.schemas import UserCreate, UserRead
 from server.db import repository
 from server.db.models import User
-from server.services import users
+from server.services import login, users
+from server.services.login_throttle import LoginThrottle
 
 router = APIRouter(prefix="/users", tags=["users"])
 
@@ -44,3 +47,52 @@ def deactivate_user(
     user = users.deactivate_user(db, username, admin)
     directory.remember(user)
     return user
+
+
+@router.post("/{username}/reactivate", response_model=UserRead)
+def reactivate_user(
+    username: UsernamePath, admin: UserManager, db: SessionDep, directory: UsersDep
+) -> User:
+    """Let a deactivated user log in again (tokens issued before the deactivation stay
+    revoked: they log in anew)."""
+    user = users.reactivate_user(db, username, admin)
+    directory.remember(user)
+    return user
+
+
+# Before "/{username}/password", which "me" would match too.
+@router.put("/me/password", status_code=status.HTTP_204_NO_CONTENT)
+def change_own_password(
+    body: OwnPasswordChange,
+    request: Request,
+    user: CurrentUser,
+    db: SessionDep,
+    directory: UsersDep,
+    throttle: Annotated[LoginThrottle, Depends(get_login_throttle)],
+) -> None:
+    """Change your own password, giving the current one (checked and throttled like a login:
+    429 with ``Retry-After`` after too many wrong ones). Every token of yours, this one too,
+    stops working: log in again with the new password."""
+    login.change_own_password(
+        db,
+        throttle,
+        directory,
+        user,
+        current_password=body.current_password.get_secret_value(),
+        new_password=body.new_password.get_secret_value(),
+        address=client_address(request),
+    )
+
+
+@router.put("/{username}/password", status_code=status.HTTP_204_NO_CONTENT)
+def reset_password(
+    username: UsernamePath,
+    body: PasswordReset,
+    admin: UserManager,
+    db: SessionDep,
+    directory: UsersDep,
+) -> None:
+    """Give another user a new password (the same policy as a new account's); their tokens
+    stop working. Your own password you change with ``PUT /users/me/password``."""
+    user = users.reset_password(db, username, body.new_password.get_secret_value(), admin)
+    directory.remember(user)
