@@ -110,7 +110,7 @@ def reset_password(db: Session, username: str, new_password: str, actor: User | 
         raise StateConflictError(
             "change your own password with PUT /api/v1/users/me/password and the current one"
         )
-    set_password(db, user, new_password, "password", actor=actor, action="password_reset")
+    set_password(db, user, new_password, "new_password", actor=actor, action="password_reset")
     return user
 
 
