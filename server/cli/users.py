@@ -1,17 +1,28 @@
 """``fes-station users``: manage the station's accounts from the shell.
 
 ``users create`` is how the first administrator comes into being: the API can only be used by
-someone who already has an account.
+someone who already has an account. ``users reactivate`` and ``users set-password`` let the
+person at the station's shell recover an account (a deactivated or forgotten one, the last
+administrator's too). A new password is typed at a prompt that does not echo it, or read from
+standard input; never given as an argument, which other local users could read.
 """
 
 from __future__ import annotations
 
 import argparse
+import getpass
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from control_core.errors import ParameterError
 from server.password_lengths import MIN_PASSWORD_LENGTH
 from server.roles import Role
+
+if TYPE_CHECKING:
+    from sqlalchemy.orm import Session
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -34,26 +45,56 @@ def register(commands: argparse._SubParsersAction) -> None:
     create.add_argument(
         "--role", required=True, choices=[role.value for role in Role], help="what the user may do"
     )
-    create.add_argument(
+    _add_database_options(create)
+    create.set_defaults(run=run_create_command)
+
+    reactivate = actions.add_parser(
+        "reactivate",
+        help="let a deactivated user log in again",
+        description="Let a deactivated user log in again (tokens issued before the "
+        "deactivation stay revoked). Audited as done by the station.",
+    )
+    reactivate.add_argument("--username", required=True, help="login name")
+    _add_database_options(reactivate)
+    reactivate.set_defaults(run=run_reactivate_command)
+
+    set_password = actions.add_parser(
+        "set-password",
+        help="give a user a new password",
+        description="Give a user a new password, typed twice at a prompt that does not echo "
+        f"it (at least {MIN_PASSWORD_LENGTH} characters); the user's tokens stop working. "
+        "Audited as done by the station.",
+    )
+    set_password.add_argument("--username", required=True, help="login name")
+    set_password.add_argument(
+        "--password-stdin",
+        action="store_true",
+        help="read the new password from the first line of standard input instead",
+    )
+    _add_database_options(set_password)
+    set_password.set_defaults(run=run_set_password_command)
+
+
+def _add_database_options(command: argparse.ArgumentParser) -> None:
+    command.add_argument(
         "--data-dir", type=Path, help="data directory of the station (default: FES_DATA_DIR)"
     )
-    create.add_argument(
+    command.add_argument(
         "--database-url",
         help="SQLAlchemy URL of the database (default: FES_DATABASE_URL, else data-dir's SQLite)",
     )
-    create.set_defaults(run=run_create_command)
 
 
-def run_create_command(args: argparse.Namespace) -> int:
+@contextmanager
+def _database(args: argparse.Namespace) -> Iterator[Session]:
+    """One transaction on the station's database (migrated first), committed on success; a
+    service's error names the option, not the field, as the shell user knows it."""
     from pydantic import ValidationError
 
-    from control_core.errors import ParameterError
     from server.db import make_engine, make_session_factory, migrate
-    from server.db.errors import AlreadyExistsError
-    from server.services import users
+    from server.db.errors import AlreadyExistsError, NotFoundError
     from server.settings import settings_from_cli
 
-    password = sys.stdin.readline().rstrip("\r\n") if args.password_stdin else args.password
     try:
         settings = settings_from_cli({"data_dir": args.data_dir, "database_url": args.database_url})
     except ValidationError as error:
@@ -64,15 +105,49 @@ def run_create_command(args: argparse.Namespace) -> int:
     engine = make_engine(settings.database_url)
     try:
         with make_session_factory(engine).begin() as db:
-            user = users.create_user(
-                db, username=args.username, password=password, role=args.role, actor=None
-            )
-    except AlreadyExistsError as error:
+            yield db
+    except (AlreadyExistsError, NotFoundError) as error:
         raise ParameterError("--username", str(error)) from None
     except ParameterError as error:
-        # The service names the field; the shell user knows it as an option.
-        raise ParameterError(f"--{error.field}", error.reason) from None
+        option = "password" if error.field == "new_password" else error.field
+        raise ParameterError(f"--{option}", error.reason) from None
     finally:
         engine.dispose()
+
+
+def run_create_command(args: argparse.Namespace) -> int:
+    from server.services import users
+
+    password = sys.stdin.readline().rstrip("\r\n") if args.password_stdin else args.password
+    with _database(args) as db:
+        user = users.create_user(
+            db, username=args.username, password=password, role=args.role, actor=None
+        )
     print(f"created user {user.username!r} with role {user.role.value}")
     return 0
+
+
+def run_reactivate_command(args: argparse.Namespace) -> int:
+    from server.services import users
+
+    with _database(args) as db:
+        user = users.reactivate_user(db, args.username, actor=None)
+    print(f"user {user.username!r} may log in again")
+    return 0
+
+
+def run_set_password_command(args: argparse.Namespace) -> int:
+    from server.services import users
+
+    password = sys.stdin.readline().rstrip("\r\n") if args.password_stdin else _typed_twice()
+    with _database(args) as db:
+        user = users.reset_password(db, args.username, password, actor=None)
+    print(f"new password set for {user.username!r}; their tokens no longer work")
+    return 0
+
+
+def _typed_twice() -> str:
+    password = getpass.getpass("New password: ")
+    if getpass.getpass("Repeat it: ") != password:
+        raise ParameterError("--password", "the two passwords typed differ; nothing changed")
+    return password
