@@ -40,8 +40,12 @@ def run_serve_command(args: argparse.Namespace) -> int:
     from devices.station import DEFAULT_CONFIG, StationConfigError, load_station_config
     from fes_station.serve import serve
     from server.input_error import InputError
+    from server.private_files import make_files_private
     from server.settings import settings_from_cli
 
+    # Before the settings, which may create the data directory: everything the station writes
+    # (the database and its journal, exports) is its account's alone.
+    make_files_private()
     try:
         settings = settings_from_cli(
             {

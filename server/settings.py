@@ -19,6 +19,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
+from server.private_files import private_directory
+
 DATABASE_FILENAME = "fes-station.sqlite3"
 SECRET_KEY_FILENAME = "secret_key"
 # RFC 7518 §3.2: an HS256 key must be at least as long as the hash output (32 bytes);
@@ -46,13 +48,14 @@ def default_database_url(data_dir: Path) -> str:
 
 
 def load_or_create_secret_key(data_dir: Path) -> str:
-    """Read the JWT secret from ``data_dir``; on first start, create it (mode 0600).
+    """Read the JWT secret from ``data_dir`` (created 0700 if missing); on first start, create
+    it (mode 0600).
 
     The file is created with ``O_EXCL``, so when two processes start at once the loser reads
     the winner's key instead of overwriting it (which would invalidate issued tokens).
     """
     path = data_dir / SECRET_KEY_FILENAME
-    data_dir.mkdir(parents=True, exist_ok=True)
+    private_directory(data_dir)
     try:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     except FileExistsError:

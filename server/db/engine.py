@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import URL, make_url
 from sqlalchemy.orm import Session, sessionmaker
+
+from server.private_files import narrow, private_file
 
 # How long a SQLite writer waits for another connection's write lock before failing.
 SQLITE_BUSY_TIMEOUT_MS = 15_000
@@ -28,10 +31,26 @@ def _configure_sqlite_connection(dbapi_connection: Any, _connection_record: Any)
         cursor.close()
 
 
+def _private_sqlite_file(url: URL) -> None:
+    """The database file of ``url`` made private (0600) before SQLite opens it: SQLite gives
+    its journal files (``-wal``, ``-shm``) the mode of the database file. A database in a
+    directory that does not exist is left to SQLite to refuse."""
+    if url.database in (None, "", ":memory:") or url.database.startswith("file:"):
+        return
+    path = Path(url.database)
+    if path.parent.is_dir():
+        private_file(path)
+        for journal in (path.with_name(path.name + suffix) for suffix in ("-wal", "-shm")):
+            if journal.exists():
+                narrow(journal)
+
+
 def make_engine(url: str | URL, *, echo: bool = False) -> Engine:
-    """An engine for ``url`` (``sqlite:///path`` or ``postgresql+psycopg://…``)."""
+    """An engine for ``url`` (``sqlite:///path`` or ``postgresql+psycopg://…``); a SQLite
+    file is private to the station's account (``server.private_files``)."""
     url = make_url(url)
     if url.get_backend_name() == "sqlite":
+        _private_sqlite_file(url)
         engine = create_engine(
             url,
             echo=echo,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import stat
 import subprocess
 import sys
 import threading
@@ -21,7 +22,7 @@ from server.db import make_engine, make_session_factory
 from server.db.models import Event, SessionState, StimulationSession
 from server.db.recording import read_recording
 from server.security import Role
-from server.settings import DATABASE_FILENAME
+from server.settings import DATABASE_FILENAME, SECRET_KEY_FILENAME
 from tests.server.http_api import HttpApi, create_users
 from tests.server.loopback import free_port
 from tests.server.station_api import USERS
@@ -106,6 +107,16 @@ def test_serve_answers_on_both_ports_and_stops_cleanly_on_sigterm(tmp_path: Path
         page = httpx.get(f"http://127.0.0.1:{ui_port}/", timeout=5.0)
         assert page.status_code == 200
         assert "<html" in page.text.lower()
+        # The data it created is the station account's alone.
+        modes = {
+            path.name: stat.S_IMODE(path.stat().st_mode)
+            for path in [served.data_dir, *served.data_dir.iterdir()]
+        }
+        assert modes == {
+            "var": 0o700,
+            SECRET_KEY_FILENAME: 0o600,
+            **{f"{DATABASE_FILENAME}{suffix}": 0o600 for suffix in ("", "-wal", "-shm")},
+        }
         served.process.send_signal(signal.SIGTERM)
         stderr = served.process.stderr
         assert served.process.wait(STOP_DEADLINE_S) == 0, stderr.read() if stderr else ""
