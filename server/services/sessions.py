@@ -448,14 +448,15 @@ class SessionService:
     def annotate(
         self, db: Session, session_id: int, note: str, data: dict[str, Any] | None, user: Actor
     ) -> Event:
-        """Add a user's note to the session's event log, at the session's current time."""
+        """Add a user's note to the session's event log, at the session's current time
+        (audited: ``session.annotate``)."""
         get_session(db, session_id)
         t_s = 0.0
         view = None if self._station is None else self._station.view
         if view is not None and view.session_id == session_id:
             latest = view.ring.latest()
             t_s = 0.0 if latest is None else latest["t"]
-        return repository.add_event(
+        event = repository.add_event(
             db,
             session_id=session_id,
             t_s=t_s,
@@ -463,6 +464,16 @@ class SessionService:
             message=note,
             data={"by": user.username, **(data or {})},
         )
+        # The event log holds the note and its data; the audit log who wrote it and where.
+        repository.append_audit(
+            db,
+            actor=user_row(db, user),
+            action="session.annotate",
+            target=f"session:{session_id}",
+            after={"event_id": event.id, "t_s": t_s, "note": note},
+            station_id=self.station_id,
+        )
+        return event
 
     def recording_problem(self) -> str | None:
         """What of the current run is not being stored now (health, live feed); None: all."""

@@ -466,11 +466,17 @@ def test_pause_disarms_and_resume_rearms_from_zero(api: StationApi) -> None:
     pause_ticks = slice(2 + 30 + 2, 2 + 30 + 2 + 10)  # after the pause and the disarm
     assert not armed[pause_ticks].any()
     assert not current[pause_ticks].any()
-    states = [e["action"] for e in api.audit(session_id) if e["action"].startswith("session.")]
+    audit = api.audit(session_id)
+    states = [e["action"] for e in audit if e["action"].startswith("session.")]
     assert states == [
         f"session.{state}"
-        for state in ("create", "armed", "running", "paused", "armed", "running", "finished")
-    ]
+        for state in (
+            "create", "armed", "running", "paused", "armed", "running", "annotate", "finished"
+        )
+    ]  # fmt: skip
+    [annotated] = [e for e in audit if e["action"] == "session.annotate"]
+    assert annotated["actor"] == "res"
+    assert annotated["after"] == {"event_id": note["id"], "t_s": note["t_s"], "note": "ok"}
 
 
 def test_wrong_states_and_a_second_session_are_409_naming_the_state(api: StationApi) -> None:
