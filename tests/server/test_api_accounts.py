@@ -22,7 +22,7 @@ from server.services import login as login_service
 from server.services import users as user_service
 from server.services.login_throttle import LoginThrottle, address_key, user_key
 from tests.server.api_settings import PASSWORD, settings_for
-from tests.server.test_login_throttle import SteppedClock
+from tests.server.stepped_clock import SteppedClock
 
 NEW_PASSWORD = "purple tractor lamp"
 WRONG = "not the password at all"

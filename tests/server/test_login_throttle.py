@@ -13,6 +13,7 @@ from server.services.login_throttle import (
     address_key,
     user_key,
 )
+from tests.server.stepped_clock import SteppedClock
 
 POLICY = ThrottlePolicy(
     free_failures_per_user=3,
@@ -21,19 +22,6 @@ POLICY = ThrottlePolicy(
     max_backoff_s=8.0,
     max_backoff_last_admin_s=2.0,
 )
-
-
-class SteppedClock:
-    """Monotonic seconds that move only when the test says so."""
-
-    def __init__(self) -> None:
-        self.now_s = 1000.0
-
-    def __call__(self) -> float:
-        return self.now_s
-
-    def advance(self, seconds: float) -> None:
-        self.now_s += seconds
 
 
 @pytest.fixture
