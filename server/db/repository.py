@@ -163,32 +163,26 @@ def list_users(db: Session) -> list[User]:
 def deactivate_user(db: Session, user: User, actor: User) -> None:
     """Stop ``user`` from logging in (the row stays: audit entries and sessions refer to it);
     the tokens issued so far stay revoked should the user be reactivated."""
-    before = {"is_active": user.is_active}
-    user.is_active = False
     user.token_generation += 1
-    db.flush()
-    append_audit(
-        db,
-        actor=actor,
-        action="user.deactivate",
-        target=f"user:{user.username}",
-        before=before,
-        after={"is_active": False},
-    )
+    _set_active(db, user, actor, active=False)
 
 
 def reactivate_user(db: Session, user: User, actor: User | None) -> None:
     """Let a deactivated ``user`` log in again (``actor=None``: from the shell)."""
+    _set_active(db, user, actor, active=True)
+
+
+def _set_active(db: Session, user: User, actor: User | None, *, active: bool) -> None:
     before = {"is_active": user.is_active}
-    user.is_active = True
+    user.is_active = active
     db.flush()
     append_audit(
         db,
         actor=actor,
-        action="user.reactivate",
+        action="user.reactivate" if active else "user.deactivate",
         target=f"user:{user.username}",
         before=before,
-        after={"is_active": True},
+        after={"is_active": active},
     )
 
 

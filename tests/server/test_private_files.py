@@ -21,6 +21,13 @@ def _mode(path: Path) -> int:
 
 
 @pytest.fixture
+def station_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The data directory's own key and database, whatever the environment says."""
+    monkeypatch.delenv("FES_SECRET_KEY", raising=False)
+    monkeypatch.delenv("FES_DATABASE_URL", raising=False)
+
+
+@pytest.fixture
 def permissive_umask() -> Iterator[None]:
     """The umask of most shells (files 0644, directories 0755), restored afterwards."""
     before = os.umask(0o022)
@@ -30,12 +37,8 @@ def permissive_umask() -> Iterator[None]:
         os.umask(before)
 
 
-@pytest.mark.usefixtures("permissive_umask")
-def test_a_new_data_directory_and_its_database_are_private(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    monkeypatch.delenv("FES_SECRET_KEY", raising=False)
-    monkeypatch.delenv("FES_DATABASE_URL", raising=False)
+@pytest.mark.usefixtures("permissive_umask", "station_defaults")
+def test_a_new_data_directory_and_its_database_are_private(tmp_path: Path) -> None:
     settings = Settings(data_dir=tmp_path / "station" / "var")
     migrate(settings.database_url)
     engine = make_engine(settings.database_url)
@@ -51,12 +54,8 @@ def test_a_new_data_directory_and_its_database_are_private(
     engine.dispose()
 
 
-@pytest.mark.usefixtures("permissive_umask")
-def test_what_an_older_version_left_readable_is_narrowed(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    monkeypatch.delenv("FES_SECRET_KEY", raising=False)
-    monkeypatch.delenv("FES_DATABASE_URL", raising=False)
+@pytest.mark.usefixtures("permissive_umask", "station_defaults")
+def test_what_an_older_version_left_readable_is_narrowed(tmp_path: Path) -> None:
     data_dir = tmp_path / "var"
     data_dir.mkdir(mode=0o755)
     database = data_dir / DATABASE_FILENAME
