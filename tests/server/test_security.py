@@ -9,6 +9,7 @@ from pathlib import Path
 
 import jwt
 import pytest
+from pydantic import SecretStr, ValidationError
 
 from server.passwords import hash_password, password_needs_rehash, verify_password
 from server.security import (
@@ -232,3 +233,18 @@ def test_settings_lifetime_feeds_the_token(tmp_path: Path, monkeypatch: pytest.M
     assert decode_access_token(token, secret_key=key, now=ISSUED).expires_at == ISSUED + timedelta(
         hours=1
     )
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"login_first_backoff_s": 30.0, "login_max_backoff_s": 10.0}, "login_first_backoff_s"),
+        ({"login_max_backoff_last_admin_s": 1000.0}, "login_max_backoff_last_admin_s"),
+        ({"login_free_failures_per_user": 0}, "login_free_failures_per_user"),
+    ],
+)
+def test_inconsistent_login_backoffs_are_refused(
+    tmp_path: Path, overrides: dict[str, float], message: str
+) -> None:
+    with pytest.raises(ValidationError, match=message):
+        Settings(data_dir=tmp_path, secret_key=SecretStr("s" * 32), **overrides)  # type: ignore[arg-type]
