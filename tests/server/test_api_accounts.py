@@ -142,25 +142,25 @@ def test_the_last_admin_is_never_kept_out_beyond_the_cap(accounts: Accounts) -> 
     for _ in range(3):
         assert accounts.login("admin", WRONG, guesser).status_code == 401
     waits = []
-    for _ in range(8):
+    for _ in range(6):
         assert accounts.login("admin", WRONG, guesser).status_code == 401
         refused = accounts.login("admin", PASSWORD, guesser)
         assert refused.status_code == 429
         waits.append(int(refused.headers["Retry-After"]))
         accounts.clock.advance(waits[-1])
     # Capped at 4 s on the user and the address alike (anyone else: 16 s).
-    assert waits == [2, 4, 4, 4, 4, 4, 4, 4]
-    assert accounts.login("admin", PASSWORD, guesser).status_code == 200
+    assert waits == [2, 4, 4, 4, 4, 4]
+    assert accounts.login("admin", WRONG, guesser).status_code == 401  # the 10th failure
     # With a second active administrator, the first is not the last one: the full cap.
-    headers = accounts.token("admin")
-    body = {"username": "admin2", "password": PASSWORD, "role": "admin"}
-    assert accounts.client.post("/api/v1/users", json=body, headers=headers).status_code == 201
-    accounts.clock.advance(16.0)
-    for _ in range(8):
-        assert accounts.login("admin", WRONG, guesser).status_code == 401
-        accounts.clock.advance(16.0)
-    assert accounts.login("admin", WRONG, guesser).status_code == 401
-    assert accounts.login("admin", PASSWORD, guesser).headers["Retry-After"] == "16"
+    with accounts.app.state.session_factory.begin() as db:
+        user_service.create_user(
+            db, username="admin2", password=PASSWORD, role=Role.ADMIN, actor=None
+        )
+    accounts.app.state.users.reload()
+    accounts.clock.advance(4.0)
+    assert accounts.login("admin", PASSWORD, guesser).headers["Retry-After"] == "12"
+    accounts.clock.advance(12.0)
+    assert accounts.login("admin", PASSWORD, guesser).status_code == 200
 
 
 def test_logins_failures_and_backoffs_are_audited_without_the_password(
