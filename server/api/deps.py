@@ -23,6 +23,7 @@ from server.db.errors import NotFoundError
 from server.db.models import Subject, User
 from server.security import AuthenticationError, Permission, Role
 from server.services.health import RuntimeStatus
+from server.services.login_throttle import LoginThrottle
 from server.services.user_directory import KnownUser, UserDirectory
 from server.settings import Settings
 
@@ -66,6 +67,25 @@ def get_users(request: Request) -> UserDirectory:
 
 
 UsersDep = Annotated[UserDirectory, Depends(get_users)]
+
+
+def get_login_throttle(request: Request) -> LoginThrottle:
+    """The failed-login counts of this app (``server.services.login_throttle``)."""
+    return request.app.state.login_throttle
+
+
+LoginThrottleDep = Annotated[LoginThrottle, Depends(get_login_throttle)]
+
+UNKNOWN_ADDRESS = "unknown"
+"""The client address when the server was not told it (no peer address: a test transport)."""
+
+
+def get_client_address(request: Request) -> str:
+    """The address the request came from, as the login throttle and the audit log know it."""
+    return UNKNOWN_ADDRESS if request.client is None else request.client.host
+
+
+ClientAddress = Annotated[str, Depends(get_client_address)]
 
 
 _NO_SUCH_USER = "the user of this token no longer exists; log in again"

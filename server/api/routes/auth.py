@@ -7,27 +7,13 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Request
 from fastapi.security import OAuth2PasswordRequestForm
 
-from server.api.deps import CurrentUser, SettingsDep, UsersDep
+from server.api.deps import ClientAddress, CurrentUser, LoginThrottleDep, SettingsDep, UsersDep
 from server.api.schemas import Token, UserRead
 from server.db.models import User
 from server.security import create_access_token
 from server.services.login import log_in
-from server.services.login_throttle import LoginThrottle
 
 router = APIRouter(prefix="/auth", tags=["auth"])
-
-UNKNOWN_ADDRESS = "unknown"
-"""The client address when the server was not told it (no peer address: a test transport)."""
-
-
-def get_login_throttle(request: Request) -> LoginThrottle:
-    """The failed-login counts of this app (``server.services.login_throttle``)."""
-    return request.app.state.login_throttle
-
-
-def client_address(request: Request) -> str:
-    """The address the request came from, as the throttle and the audit log know it."""
-    return UNKNOWN_ADDRESS if request.client is None else request.client.host
 
 
 @router.post("/token")
@@ -36,7 +22,8 @@ def login(
     settings: SettingsDep,
     form: Annotated[OAuth2PasswordRequestForm, Depends()],
     directory: UsersDep,
-    throttle: Annotated[LoginThrottle, Depends(get_login_throttle)],
+    throttle: LoginThrottleDep,
+    address: ClientAddress,
 ) -> Token:
     """Exchange a username and password (form fields) for a bearer token.
 
@@ -52,7 +39,7 @@ def login(
         directory,
         username=form.username,
         password=form.password,
-        address=client_address(request),
+        address=address,
     )
     token = create_access_token(
         user.username,

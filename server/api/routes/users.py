@@ -4,16 +4,21 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Path, Request, status
+from fastapi import APIRouter, Path, status
 
 from server.api.account_schemas import OwnPasswordChange, PasswordReset
-from server.api.deps import CurrentUser, SessionDep, UserManager, UsersDep
-from server.api.routes.auth import client_address, get_login_throttle
+from server.api.deps import (
+    ClientAddress,
+    CurrentUser,
+    LoginThrottleDep,
+    SessionDep,
+    UserManager,
+    UsersDep,
+)
 from server.api.schemas import UserCreate, UserRead
 from server.db import repository
 from server.db.models import User
 from server.services import login, users
-from server.services.login_throttle import LoginThrottle
 
 router = APIRouter(prefix="/users", tags=["users"])
 
@@ -64,11 +69,11 @@ def reactivate_user(
 @router.put("/me/password", status_code=status.HTTP_204_NO_CONTENT)
 def change_own_password(
     body: OwnPasswordChange,
-    request: Request,
     user: CurrentUser,
     db: SessionDep,
     directory: UsersDep,
-    throttle: Annotated[LoginThrottle, Depends(get_login_throttle)],
+    throttle: LoginThrottleDep,
+    address: ClientAddress,
 ) -> None:
     """Change your own password, giving the current one (checked and throttled like a login:
     429 with ``Retry-After`` after too many wrong ones). Every token of yours, this one too,
@@ -80,7 +85,7 @@ def change_own_password(
         user,
         current_password=body.current_password.get_secret_value(),
         new_password=body.new_password.get_secret_value(),
-        address=client_address(request),
+        address=address,
     )
 
 
