@@ -43,7 +43,7 @@ def log_in(
     with session_factory.begin() as db:
         user = users.authenticate(db, username, password)
         if user is None:
-            _audit_failure(db, attempt)
+            _audit_failure(db, attempt, "auth.login_failed")
         else:
             throttle.succeeded(attempt)
             repository.append_audit(
@@ -61,6 +61,7 @@ def log_in(
 
 def change_own_password(
     db: Session,
+    session_factory: sessionmaker[Session],
     throttle: LoginThrottle,
     directory: UserDirectory,
     user: User,
@@ -72,7 +73,9 @@ def change_own_password(
     """``user`` sets a new password, proving the current one; their tokens are revoked.
 
     The current password is checked like a login (throttled first, a wrong one counts as a
-    failed login), so that a stolen token cannot be used to guess it. Raises
+    failed login and is audited, ``auth.password_change_failed``, in a transaction of its own
+    from ``session_factory``: ``db``'s is rolled back), so that a stolen token cannot be used
+    to guess it. Raises
     :class:`ParameterError` naming ``current_password`` if it is wrong, ``new_password`` if the
     new one does not meet the policy or equals the current one.
     """
@@ -80,6 +83,8 @@ def change_own_password(
         user.username, address, last_admin=directory.is_last_active_admin(user.username)
     )
     if not verify_password(current_password, user.hashed_password):
+        with session_factory.begin() as audit_db:
+            _audit_failure(audit_db, attempt, "auth.password_change_failed")
         raise ParameterError("current_password", "is not the password of this account")
     throttle.succeeded(attempt)
     if new_password == current_password:
@@ -88,12 +93,12 @@ def change_own_password(
     directory.remember(user)
 
 
-def _audit_failure(db: Session, attempt: Attempt) -> None:
+def _audit_failure(db: Session, attempt: Attempt, action: str) -> None:
     tried = audit_text(attempt.username)
     repository.append_audit(
         db,
         actor=None,
-        action="auth.login_failed",
+        action=action,
         target=f"user:{tried}",
         after={"username": tried, "address": attempt.address},  # never the password
     )

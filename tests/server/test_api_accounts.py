@@ -211,6 +211,10 @@ def test_a_changed_password_revokes_the_tokens_and_the_old_password(accounts: Ac
     assert response.json()["detail"][0]["loc"] == ["body", "new_password"]
     good = {"current_password": PASSWORD, "new_password": NEW_PASSWORD}
     assert accounts.client.put(path, json=good, headers=headers).status_code == 204
+    [failed] = [
+        e for e in accounts.audit("user:clin") if e["action"] == "auth.password_change_failed"
+    ]
+    assert failed["after"] == {"username": "clin", "address": "testclient"}
     # The token used, on the database-backed and the token-only routes alike, is revoked.
     for response in (
         accounts.client.get("/api/v1/auth/me", headers=headers),

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Path, status
+from fastapi import APIRouter, Path, Request, status
 
 from server.api.account_schemas import OwnPasswordChange, PasswordReset
 from server.api.deps import (
@@ -69,6 +69,7 @@ def reactivate_user(
 @router.put("/me/password", status_code=status.HTTP_204_NO_CONTENT)
 def change_own_password(
     body: OwnPasswordChange,
+    request: Request,
     user: CurrentUser,
     db: SessionDep,
     directory: UsersDep,
@@ -76,10 +77,11 @@ def change_own_password(
     address: ClientAddress,
 ) -> None:
     """Change your own password, giving the current one (checked and throttled like a login:
-    429 with ``Retry-After`` after too many wrong ones). Every token of yours, this one too,
-    stops working: log in again with the new password."""
+    429 with ``Retry-After`` after too many wrong ones; each wrong one audited). Every token
+    of yours, this one too, stops working: log in again with the new password."""
     login.change_own_password(
         db,
+        request.app.state.session_factory,
         throttle,
         directory,
         user,
