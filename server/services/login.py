@@ -40,22 +40,34 @@ def log_in(
     attempt = throttle.attempt(
         username, address, last_admin=directory.is_last_active_admin(username)
     )
+    try:
+        user = _check_and_audit(session_factory, attempt, password)
+    except Exception:
+        throttle.withdrawn(attempt)  # the database failed: no password was checked
+        raise
+    if user is None:
+        raise AuthenticationError(LOGIN_REFUSED)
+    throttle.succeeded(attempt)
+    directory.remember(user)
+    return user
+
+
+def _check_and_audit(
+    session_factory: sessionmaker[Session], attempt: Attempt, password: str
+) -> User | None:
+    """The user whose password this is, or None; the outcome audited and committed either way."""
     with session_factory.begin() as db:
-        user = users.authenticate(db, username, password)
+        user = users.authenticate(db, attempt.username, password)
         if user is None:
             _audit_failure(db, attempt, "auth.login_failed")
         else:
-            throttle.succeeded(attempt)
             repository.append_audit(
                 db,
                 actor=user,
                 action="auth.login",
                 target=f"user:{user.username}",
-                after={"address": address},
+                after={"address": attempt.address},
             )
-            directory.remember(user)
-    if user is None:
-        raise AuthenticationError(LOGIN_REFUSED)
     return user
 
 

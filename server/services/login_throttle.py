@@ -4,7 +4,8 @@ Every password check costs an Argon2 hash (64 MiB, a quarter of a second), so th
 asked *before* the hash: :meth:`LoginThrottle.attempt` either refuses at once
 (:class:`LoginThrottledError`, the seconds to wait) or counts the attempt as a failure of its
 username and of its address; a login that then succeeds calls :meth:`LoginThrottle.succeeded`,
-which clears the username's failures and takes the attempt back from the address. Counting
+which clears the username's failures and takes the attempt back from the address (one whose
+password could not be checked at all, :meth:`LoginThrottle.withdrawn`, from both). Counting
 before the hash means that attempts made in parallel are throttled like attempts made one
 after another.
 
@@ -156,11 +157,14 @@ class LoginThrottle:
         at others' free)."""
         with self._lock:
             self._failures.pop(user_key(attempt.username), None)
-            failures = self._failures.get(address_key(attempt.address))
-            if failures is not None:
-                failures.count -= 1
-                if failures.count <= 0:
-                    del self._failures[address_key(attempt.address)]
+            self._take_back(address_key(attempt.address))
+
+    def withdrawn(self, attempt: Attempt) -> None:
+        """The password could not be checked (the database failed): the attempt counts for
+        neither key, so that an outage does not keep anyone out afterwards."""
+        with self._lock:
+            self._take_back(user_key(attempt.username))
+            self._take_back(address_key(attempt.address))
 
     def failures(self, key: str) -> int:
         """Failures in a row remembered for ``key`` (:func:`user_key`, :func:`address_key`)."""
@@ -183,6 +187,13 @@ class LoginThrottle:
         while len(self._failures) > self.policy.max_tracked_keys:
             self._failures.popitem(last=False)
         return failures.count
+
+    def _take_back(self, key: str) -> None:
+        failures = self._failures.get(key)
+        if failures is not None:
+            failures.count -= 1
+            if failures.count <= 0:
+                del self._failures[key]
 
     def _forget_older_than(self, cutoff_s: float) -> None:
         while self._failures:

@@ -13,6 +13,7 @@ import httpx2
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
+from sqlalchemy.exc import OperationalError
 
 from server.api import create_app
 from server.db.models import AuditEntry
@@ -278,3 +279,25 @@ def test_an_admin_resets_a_password_and_reactivates_a_user(accounts: Accounts) -
         ("user.deactivate", "admin"),
         ("user.reactivate", "admin"),
     ]
+
+
+def test_a_login_the_database_failed_is_not_counted(
+    accounts: Accounts, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    assert accounts.login("clin", WRONG).status_code == 401
+
+    def database_down(*_args: object) -> None:
+        raise OperationalError("SELECT", {}, Exception("database is locked"))
+
+    monkeypatch.setattr(user_service, "authenticate", database_down)
+    with pytest.raises(OperationalError):
+        login_service.log_in(
+            accounts.app.state.session_factory,
+            accounts.throttle,
+            accounts.app.state.users,
+            username="clin",
+            password=PASSWORD,
+            address="10.0.0.1",
+        )
+    assert accounts.throttle.failures(user_key("clin")) == 1
+    assert accounts.throttle.failures(address_key("10.0.0.1")) == 1

@@ -163,3 +163,12 @@ def test_an_absurdly_long_username_is_one_key() -> None:
 def test_an_inconsistent_policy_is_refused(bad: dict[str, float], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         ThrottlePolicy(**bad)  # type: ignore[arg-type]
+
+
+def test_a_withdrawn_attempt_counts_for_neither_key(clock: SteppedClock) -> None:
+    throttle = _throttle(clock)
+    throttle.attempt("alice", "10.0.0.1", last_admin=False)
+    unchecked = throttle.attempt("alice", "10.0.0.1", last_admin=False)
+    throttle.withdrawn(unchecked)
+    assert throttle.failures(user_key("alice")) == 1
+    assert throttle.failures(address_key("10.0.0.1")) == 1
