@@ -19,6 +19,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
+from server.private_files import private_directory
+
 DATABASE_FILENAME = "fes-station.sqlite3"
 SECRET_KEY_FILENAME = "secret_key"
 # RFC 7518 §3.2: an HS256 key must be at least as long as the hash output (32 bytes);
@@ -53,13 +55,14 @@ def default_database_url(data_dir: Path) -> str:
 
 
 def load_or_create_secret_key(data_dir: Path) -> str:
-    """Read the JWT secret from ``data_dir``; on first start, create it (mode 0600).
+    """Read the JWT secret from ``data_dir`` (created 0700 if missing); on first start, create
+    it (mode 0600).
 
     The file is created with ``O_EXCL``, so when two processes start at once the loser reads
     the winner's key instead of overwriting it (which would invalidate issued tokens).
     """
     path = data_dir / SECRET_KEY_FILENAME
-    data_dir.mkdir(parents=True, exist_ok=True)
+    private_directory(data_dir)
     try:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     except FileExistsError:
@@ -116,6 +119,32 @@ class Settings(BaseSettings):
         gt=0.0,
         le=60.0,
         description="Armed stimulation pauses once nothing was recorded for this long.",
+    )
+    # Login throttling (server.services.login_throttle): every password check costs an Argon2
+    # hash, so failures beyond the free ones make the username and the client address wait,
+    # twice as long after each further failure, up to a cap.
+    login_free_failures_per_user: int = Field(
+        5, ge=1, le=100, description="Failed logins in a row a username may have before it waits."
+    )
+    login_free_failures_per_address: int = Field(
+        20,
+        ge=1,
+        le=1000,
+        description="Failed logins in a row a client address may have before it waits "
+        "(higher than per user: several people may log in from one workstation).",
+    )
+    login_first_backoff_s: float = Field(
+        1.0, gt=0.0, le=60.0, description="The wait after the first failure beyond the free ones."
+    )
+    login_max_backoff_s: float = Field(
+        900.0, gt=0.0, le=86400.0, description="The longest wait after failed logins."
+    )
+    login_max_backoff_last_admin_s: float = Field(
+        60.0,
+        gt=0.0,
+        le=86400.0,
+        description="The longest wait for the station's last active administrator, so that "
+        "nobody can keep the one account that manages the others out for long.",
     )
 
     max_body_bytes: int = Field(
@@ -174,6 +203,14 @@ class Settings(BaseSettings):
                 f"max_upload_bytes ({self.max_upload_bytes}) must be at least max_body_bytes "
                 f"({self.max_body_bytes}): an upload route takes every body another one does"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _ordered_login_backoffs(self) -> Settings:
+        if not self.login_first_backoff_s <= self.login_max_backoff_s:
+            raise ValueError("login_first_backoff_s must not exceed login_max_backoff_s")
+        if not self.login_max_backoff_last_admin_s <= self.login_max_backoff_s:
+            raise ValueError("login_max_backoff_last_admin_s must not exceed login_max_backoff_s")
         return self
 
     @property

@@ -6,7 +6,7 @@ Saved set-ups get neither. SQLite cannot add a table constraint to an existing t
 the rule is the second column's own CHECK (it may name the first); PostgreSQL gets it as a
 table constraint of the same name.
 
-Revision ID: 0003_setup_range_of_motion
+Revision ID: 0003
 Revises: 0002
 Create Date: 2026-12-17 18:00:00+00:00
 """
@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = "0003_setup_range_of_motion"
+revision: str = "0003"
 down_revision: str | None = "0002"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None

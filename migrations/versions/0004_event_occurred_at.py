@@ -5,7 +5,7 @@ nullable column holds the UTC wall time of the same instant, derived from one cl
 taken when the session's runtime began. Events saved before this revision have none (NULL).
 
 Revision ID: 0004
-Revises: 0003_setup_range_of_motion
+Revises: 0003
 Create Date: 2026-12-17 18:00:00+00:00
 """
 
@@ -17,7 +17,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0004"
-down_revision: str | None = "0003_setup_range_of_motion"
+down_revision: str | None = "0003"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 

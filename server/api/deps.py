@@ -23,6 +23,7 @@ from server.db.errors import NotFoundError
 from server.db.models import Subject, User
 from server.security import AuthenticationError, Permission, Role
 from server.services.health import RuntimeStatus
+from server.services.login_throttle import LoginThrottle
 from server.services.user_directory import KnownUser, UserDirectory
 from server.settings import Settings
 
@@ -68,15 +69,36 @@ def get_users(request: Request) -> UserDirectory:
 UsersDep = Annotated[UserDirectory, Depends(get_users)]
 
 
+def get_login_throttle(request: Request) -> LoginThrottle:
+    """The failed-login counts of this app (``server.services.login_throttle``)."""
+    return request.app.state.login_throttle
+
+
+LoginThrottleDep = Annotated[LoginThrottle, Depends(get_login_throttle)]
+
+UNKNOWN_ADDRESS = "unknown"
+"""The client address when the server was not told it (no peer address: a test transport)."""
+
+
+def get_client_address(request: Request) -> str:
+    """The address the request came from, as the login throttle and the audit log know it."""
+    return UNKNOWN_ADDRESS if request.client is None else request.client.host
+
+
+ClientAddress = Annotated[str, Depends(get_client_address)]
+
+
 _NO_SUCH_USER = "the user of this token no longer exists; log in again"
 
 
-def _checked(user: KnownUser | None) -> KnownUser:
-    """``user`` if it exists and is active (AuthenticationError saying what to do if not)."""
+def _checked(user: KnownUser | None, claims: security.TokenClaims) -> KnownUser:
+    """``user`` if it exists, is active and ``claims`` are of its current token generation
+    (AuthenticationError saying what to do if not)."""
     if user is None:
         raise AuthenticationError(_NO_SUCH_USER)
     if not user.is_active:
         raise AuthenticationError("this account is deactivated; ask an administrator")
+    security.require_current_generation(claims, user.token_generation)
     return user
 
 
@@ -96,7 +118,7 @@ def get_current_user(
         users.forget(claims.username)
         raise AuthenticationError(_NO_SUCH_USER) from None
     users.remember(user)
-    _checked(KnownUser.of(user))
+    _checked(KnownUser.of(user), claims)
     return user
 
 
@@ -109,7 +131,7 @@ def authenticate_token(state: State, token: str) -> KnownUser:
     settings: Settings = state.settings
     claims = security.decode_access_token(token, secret_key=settings.secret_key.get_secret_value())
     directory: UserDirectory = state.users
-    return _checked(directory.get(claims.username))
+    return _checked(directory.get(claims.username), claims)
 
 
 async def get_token_user(

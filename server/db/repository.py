@@ -163,17 +163,46 @@ def list_users(db: Session) -> list[User]:
 
 
 def deactivate_user(db: Session, user: User, actor: User) -> None:
-    """Stop ``user`` from logging in (the row stays: audit entries and sessions refer to it)."""
+    """Stop ``user`` from logging in (the row stays: audit entries and sessions refer to it);
+    the tokens issued so far stay revoked should the user be reactivated."""
+    user.token_generation += 1
+    _set_active(db, user, actor, active=False)
+
+
+def reactivate_user(db: Session, user: User, actor: User | None) -> None:
+    """Let a deactivated ``user`` log in again (``actor=None``: from the shell)."""
+    _set_active(db, user, actor, active=True)
+
+
+def _set_active(db: Session, user: User, actor: User | None, *, active: bool) -> None:
     before = {"is_active": user.is_active}
-    user.is_active = False
+    user.is_active = active
     db.flush()
     append_audit(
         db,
         actor=actor,
-        action="user.deactivate",
+        action="user.reactivate" if active else "user.deactivate",
         target=f"user:{user.username}",
         before=before,
-        after={"is_active": False},
+        after={"is_active": active},
+    )
+
+
+def set_password_hash(
+    db: Session, user: User, hashed_password: str, actor: User | None, *, action: str
+) -> None:
+    """Give ``user`` a new password hash and revoke their tokens; audited as ``action``
+    (``user.password_change`` by the user, ``user.password_reset`` by someone else) without
+    the hash."""
+    user.hashed_password = hashed_password
+    user.token_generation += 1
+    db.flush()
+    append_audit(
+        db,
+        actor=actor,
+        action=action,
+        target=f"user:{user.username}",
+        after={"tokens_revoked": True},
     )
 
 

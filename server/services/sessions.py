@@ -465,7 +465,8 @@ class SessionService:
         self, db: Session, session_id: int, note: str, data: dict[str, Any] | None, user: Actor
     ) -> Event:
         """Add a user's note to the session's event log, now: at the session time and UTC of
-        its run's clock, or (a session that never ran here) at session time 0 and now."""
+        its run's clock, or (a session that never ran here) at session time 0 and now (audited:
+        ``session.annotate``)."""
         get_session(db, session_id)
         t_s, occurred_at = 0.0, datetime.now(UTC)
         run = self._run
@@ -473,7 +474,7 @@ class SessionService:
             clock = run.session_clock
             t_s = clock.session_time_s(run.runtime.clock.now_ns() / 1e9)
             occurred_at = clock.utc(t_s)
-        return repository.add_event(
+        event = repository.add_event(
             db,
             session_id=session_id,
             t_s=t_s,
@@ -482,6 +483,16 @@ class SessionService:
             data={"by": user.username, **(data or {})},
             occurred_at=occurred_at,
         )
+        # The event log holds the note and its data; the audit log who wrote it and where.
+        repository.append_audit(
+            db,
+            actor=user_row(db, user),
+            action="session.annotate",
+            target=f"session:{session_id}",
+            after={"event_id": event.id, "t_s": t_s, "note": note},
+            station_id=self.station_id,
+        )
+        return event
 
     def recording_problem(self) -> str | None:
         """What of the current run is not being stored now (health, live feed); None: all."""

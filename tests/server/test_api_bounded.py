@@ -248,7 +248,8 @@ def test_integers_are_accepted_where_floats_are_due(api: StationApi) -> None:
             "step_duration_s": 1}}  # fmt: skip
     profile = api.ok(api.post("/reference-profiles", Role.RESEARCHER, body), 201)
     levels = profile["signals"]["theta_ref"]["levels_rad"]
-    assert levels == [0.0, 1.0] and all(isinstance(level, float) for level in levels)
+    assert levels == [0.0, 1.0]
+    assert all(isinstance(level, float) for level in levels)
     calibration = {**CALIBRATION, "values": {"lambda_base": 0, "lambda_max": 1}, "quality": 1}
     api.ok(api.post(f"/subjects/{code}/calibrations", Role.CLINICIAN, calibration), 201)
 
