@@ -83,10 +83,15 @@ def has_permission(role: Role | str, permission: Permission) -> bool:
     return permission in ROLE_PERMISSIONS[Role.parse(role)]
 
 
+def roles_with(permission: Permission) -> frozenset[Role]:
+    """The roles that may perform ``permission``."""
+    return frozenset(role for role, granted in ROLE_PERMISSIONS.items() if permission in granted)
+
+
 def require_permission(role: Role | str, permission: Permission) -> None:
     """Raise :class:`PermissionDeniedError` unless ``role`` may perform ``permission``."""
     if not has_permission(role, permission):
-        allowed = sorted(r.value for r, perms in ROLE_PERMISSIONS.items() if permission in perms)
+        allowed = sorted(r.value for r in roles_with(permission))
         raise PermissionDeniedError(
             f"role {Role.parse(role).value!r} may not {permission.value}; "
             f"ask a user with role {' or '.join(allowed)}"

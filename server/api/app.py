@@ -22,6 +22,7 @@ from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import API_V1_PREFIX
+from server.api.documented_errors import document_errors
 from server.api.errors import register_exception_handlers
 from server.api.routes import api_router
 from server.db import make_engine, make_session_factory, migrate
@@ -113,4 +114,5 @@ def create_app(
     app.state.runtime = runtime if runtime is not None else station
     register_exception_handlers(app)
     app.include_router(api_router, prefix=API_V1_PREFIX)
+    document_errors(app)
     return app

@@ -7,8 +7,8 @@ client never sees a success that was not saved.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from typing import Annotated, Any
+from collections.abc import Callable, Iterable, Iterator
+from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, Path, Request
 from fastapi.security import OAuth2PasswordBearer
@@ -28,6 +28,8 @@ from server.settings import Settings
 
 API_V1_PREFIX = "/api/v1"
 TOKEN_URL = f"{API_V1_PREFIX}/auth/token"
+
+CheckT = TypeVar("CheckT", bound=Callable[..., Any])
 
 # Missing or non-Bearer Authorization header: 401 with WWW-Authenticate before anything else.
 _bearer_token = OAuth2PasswordBearer(tokenUrl=TOKEN_URL)
@@ -123,6 +125,18 @@ async def get_token_user(
 TokenUser = Annotated[KnownUser, Depends(get_token_user)]
 
 
+ROLE_CHECKS: set[Callable[..., Any]] = set()
+"""The dependencies that refuse some role (403): the OpenAPI document lists it for every
+operation that depends on one (``server.api.documented_errors``)."""
+
+
+def _role_check(check: CheckT, allowed: Iterable[Role]) -> CheckT:
+    """``check``, recorded in :data:`ROLE_CHECKS` unless it lets every role through."""
+    if set(Role) - set(allowed):
+        ROLE_CHECKS.add(check)
+    return check
+
+
 def require_token_permission(permission: Permission) -> Any:
     """Like :func:`require_permission`, from the token and the user directory alone."""
 
@@ -130,7 +144,7 @@ def require_token_permission(permission: Permission) -> Any:
         security.require_permission(user.role, permission)
         return user
 
-    return Depends(check)
+    return Depends(_role_check(check, security.roles_with(permission)))
 
 
 def require_permission(permission: Permission) -> Any:
@@ -140,7 +154,7 @@ def require_permission(permission: Permission) -> Any:
         security.require_permission(user.role, permission)
         return user
 
-    return Depends(check)
+    return Depends(_role_check(check, security.roles_with(permission)))
 
 
 def require_role(*roles: Role) -> Any:
@@ -150,7 +164,7 @@ def require_role(*roles: Role) -> Any:
         security.require_role(user.role, roles)
         return user
 
-    return Depends(check)
+    return Depends(_role_check(check, roles))
 
 
 # The acting user of each kind of request (server/security.py's role policy).

@@ -2,19 +2,21 @@
 
 Bad input is a 4xx whose JSON names the field or the state; the transaction of the request is
 rolled back before the response is sent (``deps.get_db``), so a refused request changes
-nothing. Validation errors keep FastAPI's shape ``{"detail": [{"type", "loc", "msg"}]}`` for
-every source (pydantic, control core, repository) but never echo the input, which may be a
-password.
+nothing. Every refusal is an :class:`ErrorBody` ``{"detail": "<message>"}``; validation errors
+are a :class:`ValidationErrorBody`, FastAPI's shape ``{"detail": [{"type", "loc", "msg"}]}``,
+for every source (pydantic, control core, repository) but never echo the input, which may be a
+password. The OpenAPI document refers to these models (``server.api.documented_errors``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 from fastapi import FastAPI, Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 
 from control_core.errors import ParameterError
 from server.db.errors import (
@@ -24,8 +26,42 @@ from server.db.errors import (
     NotFoundError,
     VersionConflictError,
 )
+from server.db.models import SessionState
 from server.security import AuthenticationError, PermissionDeniedError
 from server.services.errors import EndNotStored, StateConflictError
+
+
+class ErrorBody(BaseModel):
+    """A refused request: what was wrong, or what to do first."""
+
+    detail: str
+
+
+class ValidationIssue(BaseModel):
+    """One thing wrong with the request: ``loc`` names the part (``body``, ``path``,
+    ``query``, ``header``) and the field in it, ``msg`` says what is wrong. The input is never
+    echoed."""
+
+    type: str
+    loc: list[str | int]
+    msg: str
+
+
+class ValidationErrorBody(BaseModel):
+    """A request with bad input: every issue found."""
+
+    detail: list[ValidationIssue]
+
+
+class EndNotStoredBody(ErrorBody):
+    """A session's run ended as ``state`` and ``end_reason`` say, but the database does not
+    hold its end yet (the station retries until it does)."""
+
+    session_id: int
+    state: SessionState
+    end_reason: str
+    stored: Literal[False] = False
+
 
 # Errors whose message is the whole answer: {"detail": "<message>"}.
 _STATUS_OF: dict[type[Exception], int] = {
@@ -39,24 +75,28 @@ _STATUS_OF: dict[type[Exception], int] = {
 }
 
 
-def _printable(value: object) -> str | int:
-    """A location or message part that JSON can encode (a lone surrogate from the request
-    would otherwise make the error response itself fail)."""
-    if isinstance(value, int):
-        return value
+def _text(value: object) -> str:
+    """``value`` as text that JSON can encode (a lone surrogate from the request would
+    otherwise make the error response itself fail)."""
     return str(value).encode("utf-8", "backslashreplace").decode("utf-8")
 
 
+def _location_part(part: object) -> str | int:
+    return part if isinstance(part, int) else _text(part)
+
+
 def _validation_response(errors: Sequence[dict[str, Any]]) -> JSONResponse:
-    detail = [
-        {
-            "type": _printable(error["type"]),
-            "loc": [_printable(part) for part in error["loc"]],
-            "msg": _printable(error["msg"]),
-        }
-        for error in errors
-    ]
-    return JSONResponse({"detail": detail}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
+    body = ValidationErrorBody(
+        detail=[
+            ValidationIssue(
+                type=_text(error["type"]),
+                loc=[_location_part(part) for part in error["loc"]],
+                msg=_text(error["msg"]),
+            )
+            for error in errors
+        ]
+    )
+    return JSONResponse(body.model_dump(), status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
 
 
 async def _request_validation_error(
@@ -76,7 +116,7 @@ async def _parameter_error(_request: Request, error: ParameterError) -> JSONResp
 
 async def _authentication_error(_request: Request, error: AuthenticationError) -> JSONResponse:
     return JSONResponse(
-        {"detail": _printable(error)},
+        ErrorBody(detail=_text(error)).model_dump(),
         status_code=status.HTTP_401_UNAUTHORIZED,
         headers={"WWW-Authenticate": "Bearer"},  # RFC 6750 §3
     )
@@ -84,21 +124,20 @@ async def _authentication_error(_request: Request, error: AuthenticationError) -
 
 async def _end_not_stored(_request: Request, error: EndNotStored) -> JSONResponse:
     """503: the run ended as ``state`` says, but the database does not hold it yet."""
+    body = EndNotStoredBody(
+        detail=_text(error),
+        session_id=error.session_id,
+        state=error.state,
+        end_reason=_text(error.reason),
+    )
     return JSONResponse(
-        {
-            "detail": _printable(error),
-            "session_id": error.session_id,
-            "state": error.state.value,
-            "end_reason": _printable(error.reason),
-            "stored": False,
-        },
-        status_code=status.HTTP_503_SERVICE_UNAVAILABLE,
+        body.model_dump(mode="json"), status_code=status.HTTP_503_SERVICE_UNAVAILABLE
     )
 
 
 async def _message_error(_request: Request, error: Exception) -> JSONResponse:
     status_code = next(code for kind, code in _STATUS_OF.items() if isinstance(error, kind))
-    return JSONResponse({"detail": _printable(error)}, status_code=status_code)
+    return JSONResponse(ErrorBody(detail=_text(error)).model_dump(), status_code=status_code)
 
 
 def register_exception_handlers(app: FastAPI) -> None:

@@ -24,10 +24,11 @@ from pydantic import (
 
 from control_core.recruitment import RecruitmentShape
 from server.db.models import MUSCLE_LENGTH, USERNAME_LENGTH, ReferenceProfile, SessionState
-from server.db.repository import SUBJECT_CODE_PATTERN, ChannelSetup
+from server.db.repository import SUBJECT_CODE_PATTERN, SUBJECT_CODE_RULE, ChannelSetup
+from server.password_lengths import MAX_PASSWORD_LENGTH, MIN_PASSWORD_LENGTH
 from server.safety.limits import CHANNEL_LIMIT_NAMES, UNIT, ChannelLimits
 from server.security import Role
-from server.services import profiles
+from server.services import profiles, users
 from server.services.sessions import MAX_HEARTBEAT_TIMEOUT_S, MIN_HEARTBEAT_TIMEOUT_S
 from server.services.validation import storable_json, storable_text
 
@@ -49,7 +50,26 @@ JsonDocument = Annotated[dict[str, Any], AfterValidator(storable_json)]
 MuscleName = Annotated[
     str, Field(pattern=rf"^[A-Za-z0-9][A-Za-z0-9 ._-]{{0,{MUSCLE_LENGTH - 1}}}$")
 ]
-SubjectCode = Annotated[str, Field(pattern=f"^{SUBJECT_CODE_PATTERN}$")]
+SubjectCode = Annotated[
+    str, Field(pattern=f"^{SUBJECT_CODE_PATTERN}$", description=SUBJECT_CODE_RULE.capitalize())
+]
+Username = Annotated[
+    str,
+    Field(
+        min_length=1,
+        max_length=USERNAME_LENGTH,
+        pattern=f"^{users.USERNAME_PATTERN.pattern}$",
+        description=f"A login name: {users.USERNAME_RULE}.",
+    ),
+]
+NewPassword = Annotated[
+    SecretStr,
+    Field(
+        min_length=MIN_PASSWORD_LENGTH,
+        max_length=MAX_PASSWORD_LENGTH,
+        description=f"The password policy: {users.PASSWORD_POLICY}.",
+    ),
+]
 ProfileName = Annotated[
     str,
     Field(pattern=rf"^[A-Za-z0-9][A-Za-z0-9 ._-]{{0,{PROFILE_NAME_LENGTH - 1}}}$"),
@@ -80,10 +100,10 @@ class Token(ResponseModel):
 
 
 class UserCreate(RequestModel):
-    """A new account; the password policy is checked by the service (``server.services.users``)."""
+    """A new account (``server.services.users`` checks the same credential policy for the CLI)."""
 
-    username: Annotated[Text, Field(min_length=1, max_length=USERNAME_LENGTH)]
-    password: SecretStr
+    username: Username
+    password: NewPassword
     role: Role
 
 
@@ -100,7 +120,7 @@ class UserRead(ResponseModel):
 class SubjectCreate(RequestModel):
     """A subject under a pseudonymous code (checked by the repository: never a name)."""
 
-    code: Annotated[Text, Field(max_length=64)]
+    code: SubjectCode
     notes: Notes = ""
 
 

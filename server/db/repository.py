@@ -62,6 +62,10 @@ SESSION_INTERRUPTED = "session_interrupted"
 
 # Pseudonymous codes only: letters, digits, "-" and "_", no spaces (so no "Jane Doe").
 SUBJECT_CODE_PATTERN = rf"[A-Za-z0-9][A-Za-z0-9_-]{{0,{SUBJECT_CODE_LENGTH - 1}}}"
+SUBJECT_CODE_RULE = (
+    f"a pseudonymous code of 1-{SUBJECT_CODE_LENGTH} letters, digits, '-' or '_' "
+    "(never the subject's name)"
+)
 _SUBJECT_CODE = re.compile(SUBJECT_CODE_PATTERN)
 
 # Which state a session may move to from each open state. The runtime decides *when*; this table
@@ -178,11 +182,7 @@ def deactivate_user(db: Session, user: User, actor: User) -> None:
 def create_subject(db: Session, *, code: str, actor: User, notes: str = "") -> Subject:
     """Register a subject under a pseudonymous ``code``."""
     if _SUBJECT_CODE.fullmatch(code) is None:
-        raise ParameterError(
-            "code",
-            f"a pseudonymous code of 1-{SUBJECT_CODE_LENGTH} letters, digits, '-' or '_' "
-            "(never the subject's name)",
-        )
+        raise ParameterError("code", SUBJECT_CODE_RULE)
     subject = Subject(code=code, notes=notes)
     db.add(subject)
     _flush_unique(db, f"a subject with code {code!r} already exists")

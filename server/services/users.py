@@ -20,18 +20,22 @@ from server.services.validation import is_storable_text
 
 # Login names, not display names: no spaces, so that they read unambiguously in the audit log.
 USERNAME_PATTERN = re.compile(rf"[A-Za-z0-9][A-Za-z0-9._@-]{{0,{USERNAME_LENGTH - 1}}}")
+USERNAME_RULE = (
+    f"1-{USERNAME_LENGTH} letters, digits, '.', '_', '@' or '-', starting with a letter or digit"
+)
 # Rejects "aaaaaaaaaa" and "1212121212" without a dictionary.
 MIN_DISTINCT_CHARACTERS = 5
+PASSWORD_POLICY = (
+    f"{MIN_PASSWORD_LENGTH}-{MAX_PASSWORD_LENGTH} characters, at least "
+    f"{MIN_DISTINCT_CHARACTERS} of them different, not containing the username, no NUL "
+    "characters (a few unrelated words make a good one)"
+)
 
 
 def check_new_credentials(username: str, password: str) -> None:
     """Raise :class:`ParameterError` naming ``username`` or ``password`` if either is unfit."""
     if USERNAME_PATTERN.fullmatch(username) is None:
-        raise ParameterError(
-            "username",
-            f"1-{USERNAME_LENGTH} letters, digits, '.', '_', '@' or '-', starting with a letter "
-            "or digit",
-        )
+        raise ParameterError("username", USERNAME_RULE)
     if not password:
         raise ParameterError("password", "must not be empty")
     if not is_storable_text(password):

@@ -7,14 +7,14 @@ from typing import Annotated
 from fastapi import APIRouter, Path, status
 
 from server.api.deps import SessionDep, UserManager, UsersDep
-from server.api.schemas import UserCreate, UserRead
+from server.api.schemas import UserCreate, Username, UserRead
 from server.db import repository
 from server.db.models import User
 from server.services import users
 
 router = APIRouter(prefix="/users", tags=["users"])
 
-UsernamePath = Annotated[str, Path(pattern=f"^{users.USERNAME_PATTERN.pattern}$")]
+UsernamePath = Annotated[Username, Path()]
 
 
 @router.post("", response_model=UserRead, status_code=status.HTTP_201_CREATED)
