@@ -1,13 +1,13 @@
 """The error responses of every operation in the OpenAPI document, derived from what its route is.
 
-One table of rules (:data:`RULES`) says which refusals a route can answer from how it is built:
-a route that authenticates (the bearer scheme) answers 401, one that checks a role 403, one
-with path parameters 404, one that writes 409, one that takes a body 413 and 422, the login
-429 (throttled) and 401. :data:`OVERRIDES` adds or removes a code where a route is an
-exception (the emergency stops are never refused). :func:`document_errors` makes the app's
-``openapi()`` add them, so every route, also one added later, is documented the same way; the
-bodies are the models of ``server.api.errors``.
-"""
+One table of rules (:data:`RULES`) says which refusals an operation can answer from how its
+route is built: one that takes a body answers 400 (unreadable), 413 (too large) and 422, one
+with parameters 422, one that authenticates (the bearer scheme) 401, one that checks a role
+403, one with path parameters 404, one that writes 409, the login 401 and 429 (throttled).
+:data:`OVERRIDES` adds or removes a code where an operation is an exception (the emergency
+stops are never refused). :func:`document_errors` makes the app's ``openapi()`` add them, so
+every route, also one added later, is documented the same way; the bodies are the models of
+``server.api.errors``."""
 
 from __future__ import annotations
 
@@ -110,6 +110,7 @@ class ErrorRule:
 
 
 RULES: tuple[ErrorRule, ...] = (
+    ErrorRule(status.HTTP_400_BAD_REQUEST, takes_body),
     ErrorRule(status.HTTP_401_UNAUTHORIZED, authenticates),
     ErrorRule(status.HTTP_403_FORBIDDEN, checks_role),
     ErrorRule(status.HTTP_404_NOT_FOUND, has_path_parameters),
@@ -146,6 +147,12 @@ OVERRIDES: Mapping[tuple[str, str], Override] = {
     ("POST", f"{API_V1_PREFIX}/reference-profiles"): Override(
         add=frozenset({status.HTTP_404_NOT_FOUND})
     ),
+    # The query names the subject, which may not exist.
+    ("GET", f"{API_V1_PREFIX}/sessions"): Override(add=frozenset({status.HTTP_404_NOT_FOUND})),
+    # Only a session that runs (or ran) on this station since it started has a runtime.
+    ("GET", f"{API_V1_PREFIX}/sessions/{{session_id}}/live-statistics"): Override(
+        add=frozenset({status.HTTP_409_CONFLICT})
+    ),
 }
 
 
@@ -157,6 +164,10 @@ def error_statuses(operation: Operation) -> frozenset[int]:
 
 
 _DESCRIPTIONS = {
+    status.HTTP_400_BAD_REQUEST: (
+        "The body cannot be read at all (not UTF-8 text, or a malformed form); a readable "
+        "body with bad content is a 422."
+    ),
     status.HTTP_401_UNAUTHORIZED: (
         "Not authenticated: the bearer token is missing, malformed, expired or its user is "
         "deactivated (at the login: wrong username or password)."

@@ -91,9 +91,10 @@ class PostsAs(Protocol[ResponseT]):
     def ok(self, response: ResponseT, status: int = 200) -> Any: ...
 
 
-def new_subject(api: PostsAs[Any]) -> str:
-    """A subject with the station subject's model and limits for both channels."""
-    code = f"S-{uuid.uuid4().hex[:8]}"
+def new_subject(api: PostsAs[Any], code: str | None = None) -> str:
+    """A subject (``code``, or a new one) with the station subject's model and limits for both
+    channels."""
+    code = code or f"S-{uuid.uuid4().hex[:8]}"
     api.ok(api.post("/subjects", Role.CLINICIAN, {"code": code}), 201)
     identification = {"parameters": NOMINAL, "provenance": {"method": "simulation"}}
     api.ok(api.post(f"/subjects/{code}/identifications", Role.RESEARCHER, identification), 201)
@@ -125,8 +126,8 @@ class StationApi:
         assert response.status_code == status, response.text
         return response.json()
 
-    def subject(self) -> str:
-        return new_subject(self)
+    def subject(self, code: str | None = None) -> str:
+        return new_subject(self, code)
 
     def session(self, code: str, protocol: dict[str, Any] = PROTOCOL) -> int:
         body = {"subject_code": code, "protocol": protocol}
