@@ -4,8 +4,8 @@ status code the operation documents, a body, content type and headers as documen
 
 The real app runs in process (lifespan included, ``station_api``; schemathesis sends over its
 ASGI transport) with a simulated station on the virtual clock and a seeded database: users of
-every role, a subject with a model and a set-up, a created session, which most generated
-requests name. Requests are authenticated as an administrator where only one may act
+every role, a subject with a model and a set-up, a recorded session and a created one, which
+most generated requests name. Requests are authenticated as an administrator where only one may act
 (accounts, the audit trail) and as a clinician elsewhere, so that they get past the role
 checks. Arming, starting and resuming are left out: they put stimulation on and their answers
 depend on a running session's timing. The emergency stops latch the station off; they run
@@ -47,7 +47,7 @@ EMERGENCY_STOPS = r"emergency-stop$"
 # The seeded subject and session: named by most generated requests, which so get past the
 # lookup to the checks of what they ask.
 SUBJECT = "S-fuzzed"
-SESSION_ID = 1
+RECORDED_SESSION, CREATED_SESSION = 1, 2
 CHECKS = [
     not_a_server_error,
     status_code_conformance,
@@ -67,7 +67,7 @@ CONFIG = schemathesis.Config.from_dict(
         "phases": {"coverage": {"enabled": False}, "stateful": {"enabled": False}},
         "dictionaries": {
             "subjects": {"values": [SUBJECT]},
-            "sessions": {"values": [str(SESSION_ID)]},
+            "sessions": {"values": [str(RECORDED_SESSION), str(CREATED_SESSION)]},
         },
         "parameters": {
             "path.code": {"dictionary": "subjects", "probability": 0.75},
@@ -106,7 +106,11 @@ def station(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FuzzedStation]
         login = api.client.post(
             f"{API_V1_PREFIX}/auth/token", data={"username": "admin", "password": PASSWORD}
         )
-        assert api.session(api.subject(SUBJECT)) == SESSION_ID
+        api.subject(SUBJECT)
+        assert api.armed_and_started(SUBJECT) == RECORDED_SESSION
+        api.station.run_virtual(max_ticks=20)
+        api.ok(api.post(f"/sessions/{RECORDED_SESSION}/stop", Role.RESEARCHER))
+        assert api.session(SUBJECT) == CREATED_SESSION
         # schemathesis' own ASGI client, never entered (which would start a lifespan that its
         # pytest plugin ends after each test): the app's lifespan is api's.
         # (schemathesis types an ASGI app's scope as a dict, Starlette as a MutableMapping)

@@ -173,7 +173,19 @@ def list_session_events(session_id: SessionId, _reader: Reader, db: SessionDep) 
     return session_queries.list_events(db, session_id)
 
 
-@router.get("/{session_id}/export")
+@router.get(
+    "/{session_id}/export",
+    response_class=FileResponse,
+    responses={
+        status.HTTP_200_OK: {
+            "description": "The recording as a file in the format asked for.",
+            "content": {
+                media_type: {"schema": {"type": "string", "format": "binary"}}
+                for media_type in sorted(set(_MEDIA_TYPES.values()))
+            },
+        }
+    },
+)
 def export_session(
     session_id: SessionId,
     _reader: Reader,
