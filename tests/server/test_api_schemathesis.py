@@ -34,6 +34,7 @@ from sqlalchemy.engine import URL
 
 from server.api import create_app
 from server.api.deps import API_V1_PREFIX
+from server.api.errors import ErrorBody
 from server.security import Role
 from server.services import users as user_service
 from tests.server.api_settings import PASSWORD, STATION, settings_for
@@ -146,3 +147,57 @@ def test_every_emergency_stop_answer_is_documented(
     case: schemathesis.Case, station: FuzzedStation
 ) -> None:
     _call(case, station)
+
+
+# --- what schemathesis found, one request each ---------------------------------------------------
+
+
+def _documented(method: str, path: str) -> dict[str, Any]:
+    responses: dict[str, Any] = schema.raw_schema["paths"][path][method]["responses"]
+    return responses
+
+
+def test_an_unreadable_body_is_a_documented_400(station: FuzzedStation) -> None:
+    path = f"{API_V1_PREFIX}/subjects"
+    response = station.client.post(
+        path,
+        data=b"\xff\xfe{",
+        headers={**station.headers_for(path), "Content-Type": "application/json"},
+    )
+    assert response.status_code == 400
+    ErrorBody.model_validate(response.json())
+    assert "400" in _documented("post", path)
+
+
+def test_listing_the_sessions_of_an_unknown_subject_is_a_documented_404(
+    station: FuzzedStation,
+) -> None:
+    path = f"{API_V1_PREFIX}/sessions"
+    response = station.client.get(
+        path, params={"subject_code": "S-nobody"}, headers=station.headers_for(path)
+    )
+    assert response.status_code == 404
+    assert "S-nobody" in ErrorBody.model_validate(response.json()).detail
+    assert "404" in _documented("get", path)
+
+
+def test_live_statistics_without_a_runtime_are_a_documented_409(station: FuzzedStation) -> None:
+    path = f"{API_V1_PREFIX}/sessions/{CREATED_SESSION}/live-statistics"
+    response = station.client.get(path, headers=station.headers_for(path))
+    assert response.status_code == 409
+    assert "no runtime" in ErrorBody.model_validate(response.json()).detail
+    assert "409" in _documented("get", f"{API_V1_PREFIX}/sessions/{{session_id}}/live-statistics")
+
+
+@pytest.mark.parametrize(
+    ("fmt", "media_type"), [("csv", "application/zip"), ("h5", "application/x-hdf5")]
+)
+def test_an_export_answers_a_documented_content_type(
+    station: FuzzedStation, fmt: str, media_type: str
+) -> None:
+    path = f"{API_V1_PREFIX}/sessions/{RECORDED_SESSION}/export"
+    response = station.client.get(path, params={"format": fmt}, headers=station.headers_for(path))
+    assert response.status_code == 200
+    assert response.headers["Content-Type"] == media_type
+    documented = _documented("get", f"{API_V1_PREFIX}/sessions/{{session_id}}/export")["200"]
+    assert media_type in documented["content"]

@@ -11,7 +11,16 @@ from server.services.health import HealthReport, check_health
 router = APIRouter(tags=["health"])
 
 
-@router.get("/health", response_model=HealthRead)
+@router.get(
+    "/health",
+    response_model=HealthRead,
+    responses={
+        status.HTTP_503_SERVICE_UNAVAILABLE: {
+            "model": HealthRead,
+            "description": "Degraded: the database is unreachable (``problems`` says so).",
+        }
+    },
+)
 def read_health(
     engine: EngineDep,
     settings: SettingsDep,
