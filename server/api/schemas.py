@@ -181,7 +181,11 @@ ChannelLimitsRead = create_model(  # type: ignore[call-overload]
 class SetupCreate(RequestModel):
     """A new set-up version; it becomes the active one."""
 
-    channel_limits: list[ChannelLimitsIn] = Field(min_length=1, max_length=MAX_CHANNEL)
+    channel_limits: list[ChannelLimitsIn] = Field(
+        min_length=1,
+        max_length=MAX_CHANNEL,
+        description="The stimulated channels and their limits, each channel at most once.",
+    )
     notes: Notes = ""
 
 
