@@ -61,7 +61,7 @@ CONFIG = schemathesis.Config.from_dict(
         "seed": 20261217,
         "generation": {
             "mode": "all",
-            "max-examples": 12,
+            "max-examples": 20,
             "deterministic": True,
             "database": "none",
         },
@@ -121,6 +121,7 @@ def station(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FuzzedStation]
 
 def _document() -> dict[str, Any]:
     """The app's OpenAPI document (building it needs no database)."""
+    # Nothing is written there: without its lifespan the app opens no database.
     app = create_app(settings_for(Path("unused"), "sqlite:///unused.sqlite3"))
     return app.openapi()
 
