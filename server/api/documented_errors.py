@@ -176,7 +176,7 @@ _DESCRIPTIONS = {
     status.HTTP_404_NOT_FOUND: "A resource the request names does not exist.",
     status.HTTP_409_CONFLICT: (
         "The current state does not allow this (the message names the state and what to do "
-        "first), or the record already exists."
+        "first), the record already exists, or another request saved the same version first."
     ),
     status.HTTP_413_CONTENT_TOO_LARGE: "The request body is larger than the station accepts.",
     status.HTTP_422_UNPROCESSABLE_CONTENT: (
@@ -216,13 +216,13 @@ _COMPONENTS = "#/components/schemas/"
 _FASTAPI_VALIDATION_ERROR = "HTTPValidationError"
 
 
-def body_model(status_code: int) -> type[BaseModel]:
+def _body_model(status_code: int) -> type[BaseModel]:
     """The model of the body of an error response with ``status_code``."""
     return _BODIES.get(status_code, ErrorBody)
 
 
 def _error_response(status_code: int) -> dict[str, Any]:
-    schema = {"$ref": f"{_COMPONENTS}{body_model(status_code).__name__}"}
+    schema = {"$ref": f"{_COMPONENTS}{_body_model(status_code).__name__}"}
     response: dict[str, Any] = {
         "description": _DESCRIPTIONS[status_code],
         "content": {"application/json": {"schema": schema}},
@@ -270,9 +270,10 @@ def document_errors(app: FastAPI) -> None:
     build = app.openapi
 
     def openapi() -> dict[str, Any]:
-        if app.openapi_schema is None:
-            add_error_responses(build(), app.routes)
-        assert app.openapi_schema is not None
-        return app.openapi_schema
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        document = build()  # FastAPI keeps it as app.openapi_schema
+        add_error_responses(document, app.routes)
+        return document
 
     app.openapi = openapi  # type: ignore[method-assign]  # FastAPI's documented way to extend it
