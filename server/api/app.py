@@ -25,6 +25,7 @@ from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import API_V1_PREFIX
+from server.api.documented_errors import document_errors
 from server.api.errors import register_exception_handlers
 from server.api.live_messages import LIVE_STREAM_DESCRIPTION
 from server.api.request_limits import add_request_limits
@@ -152,4 +153,5 @@ def create_app(
     register_exception_handlers(app)
     add_request_limits(app, settings)
     app.include_router(api_router, prefix=API_V1_PREFIX)
+    document_errors(app)
     return app

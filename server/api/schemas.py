@@ -33,11 +33,12 @@ from control_core.plausible_ranges import (
 )
 from control_core.recruitment import RecruitmentShape
 from server.db.models import MUSCLE_LENGTH, USERNAME_LENGTH, ReferenceProfile, SessionState
-from server.db.repository import SUBJECT_CODE_PATTERN, ChannelSetup
+from server.db.repository import SUBJECT_CODE_PATTERN, SUBJECT_CODE_RULE, ChannelSetup
+from server.password_lengths import MAX_PASSWORD_LENGTH, MIN_PASSWORD_LENGTH
 from server.protocol_schemas import ProfileName, ProtocolBody
 from server.safety.limits import CHANNEL_LIMIT_NAMES, UNIT, ChannelLimits
 from server.security import Role
-from server.services import profiles
+from server.services import profiles, users
 from server.services.sessions import MAX_HEARTBEAT_TIMEOUT_S, MIN_HEARTBEAT_TIMEOUT_S
 from server.services.validation import storable_json, storable_text
 
@@ -58,7 +59,26 @@ JsonDocument = Annotated[dict[str, Any], AfterValidator(storable_json)]
 MuscleName = Annotated[
     str, Field(pattern=rf"^[A-Za-z0-9][A-Za-z0-9 ._-]{{0,{MUSCLE_LENGTH - 1}}}$")
 ]
-SubjectCode = Annotated[str, Field(pattern=f"^{SUBJECT_CODE_PATTERN}$")]
+SubjectCode = Annotated[
+    str, Field(pattern=f"^{SUBJECT_CODE_PATTERN}$", description=SUBJECT_CODE_RULE.capitalize())
+]
+Username = Annotated[
+    str,
+    Field(
+        min_length=1,
+        max_length=USERNAME_LENGTH,
+        pattern=f"^{users.USERNAME_PATTERN.pattern}$",
+        description=f"A login name: {users.USERNAME_RULE}.",
+    ),
+]
+NewPassword = Annotated[
+    SecretStr,
+    Field(
+        min_length=MIN_PASSWORD_LENGTH,
+        max_length=MAX_PASSWORD_LENGTH,
+        description=f"The password policy: {users.PASSWORD_POLICY}.",
+    ),
+]
 
 
 def _decimal_digits(value: object) -> object:
@@ -103,10 +123,10 @@ class Token(ResponseModel):
 
 
 class UserCreate(RequestModel):
-    """A new account; the password policy is checked by the service (``server.services.users``)."""
+    """A new account (``server.services.users`` checks the same credential policy for the CLI)."""
 
-    username: Annotated[Text, Field(min_length=1, max_length=USERNAME_LENGTH)]
-    password: SecretStr
+    username: Username
+    password: NewPassword
     role: Annotated[Role, FromJsonString]
 
 
@@ -123,7 +143,7 @@ class UserRead(ResponseModel):
 class SubjectCreate(RequestModel):
     """A subject under a pseudonymous code (checked by the repository: never a name)."""
 
-    code: Annotated[Text, Field(max_length=64)]
+    code: SubjectCode
     notes: Notes = ""
 
 
@@ -189,7 +209,11 @@ class SetupCreate(RequestModel):
     model can narrow the clinician's range, never widen it (docs/physiological-bounds.md).
     """
 
-    channel_limits: list[ChannelLimitsIn] = Field(min_length=1, max_length=MAX_CHANNEL)
+    channel_limits: list[ChannelLimitsIn] = Field(
+        min_length=1,
+        max_length=MAX_CHANNEL,
+        description="The stimulated channels and their limits, each channel at most once.",
+    )
     notes: Notes = ""
     angle_min_rad: Annotated[float, Field(ge=-MAX_JOINT_ANGLE_RAD, lt=0.0)] | None = None
     angle_max_rad: Annotated[float, Field(gt=0.0, le=MAX_JOINT_ANGLE_RAD)] | None = None
