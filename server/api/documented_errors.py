@@ -149,6 +149,10 @@ OVERRIDES: Mapping[tuple[str, str], Override] = {
     ),
     # The query names the subject, which may not exist.
     ("GET", f"{API_V1_PREFIX}/sessions"): Override(add=frozenset({status.HTTP_404_NOT_FOUND})),
+    # A wrong current password counts as a failed login: the same throttle answers 429.
+    ("PUT", f"{API_V1_PREFIX}/users/me/password"): Override(
+        add=frozenset({status.HTTP_429_TOO_MANY_REQUESTS})
+    ),
     # Only a session that runs (or ran) on this station since it started has a runtime.
     ("GET", f"{API_V1_PREFIX}/sessions/{{session_id}}/live-statistics"): Override(
         add=frozenset({status.HTTP_409_CONFLICT})
