@@ -155,7 +155,13 @@ def serve(settings: Settings, devices: StationConfig, *, out: TextIO = sys.stdou
     page = LateStatusPage(settings, out)
     server = StationServer(
         uvicorn.Config(
-            app, host=settings.host, port=settings.http_port, log_level="warning", lifespan="on"
+            app,
+            host=settings.host,
+            port=settings.http_port,
+            log_level="warning",
+            lifespan="on",
+            # A WebSocket message is a request too: held to the body limit (close code 1009).
+            ws_max_size=settings.max_body_bytes,
         ),
         station,
         out,

@@ -15,14 +15,18 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
+import pytest
 from sqlalchemy import select
+from websockets.exceptions import ConnectionClosed
+from websockets.frames import CloseCode
+from websockets.sync.client import connect
 
 from fes_station.cli import build_parser
 from server.db import make_engine, make_session_factory
 from server.db.models import Event, SessionState, StimulationSession
 from server.db.recording import read_recording
 from server.security import Role
-from server.settings import DATABASE_FILENAME, SECRET_KEY_FILENAME
+from server.settings import DATABASE_FILENAME, DEFAULT_MAX_BODY_BYTES, SECRET_KEY_FILENAME
 from tests.server.http_api import HttpApi, create_users
 from tests.server.loopback import free_port
 from tests.server.station_api import USERS
@@ -104,6 +108,13 @@ def test_serve_answers_on_both_ports_and_stops_cleanly_on_sigterm(tmp_path: Path
         assert health.status_code == 200, health.text
         assert health.json()["station_id"] == "serve-test"
         assert health.json()["devices"]["stimulator"]["state"] == "ready"
+        # A WebSocket message is held to the body limit as a request body is.
+        with connect(f"ws://127.0.0.1:{api_port}/api/v1/live", max_size=None) as socket:
+            socket.send("x" * (DEFAULT_MAX_BODY_BYTES + 1))
+            with pytest.raises(ConnectionClosed) as closed:
+                socket.recv(timeout=10.0)
+        assert closed.value.rcvd is not None
+        assert closed.value.rcvd.code == CloseCode.MESSAGE_TOO_BIG
         page = httpx.get(f"http://127.0.0.1:{ui_port}/", timeout=5.0)
         assert page.status_code == 200
         assert "<html" in page.text.lower()
