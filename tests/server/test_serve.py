@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import stat
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
@@ -25,66 +21,11 @@ from server.security import Role
 from server.settings import DATABASE_FILENAME, SECRET_KEY_FILENAME
 from tests.server.http_api import HttpApi, create_users
 from tests.server.loopback import free_port
+from tests.server.serve_process import FES_STATION, START_DEADLINE_S, serving
 from tests.server.station_api import USERS
 from tests.waiting import holds_within, wait_until
 
-START_DEADLINE_S = 30.0
 STOP_DEADLINE_S = 15.0
-
-
-@dataclass
-class Served:
-    """A running ``fes-station serve`` process and what it printed."""
-
-    process: subprocess.Popen[str]
-    api_port: int
-    ui_port: int
-    data_dir: Path
-    lines: list[str]
-
-    @property
-    def database_url(self) -> str:
-        return f"sqlite:///{self.data_dir / DATABASE_FILENAME}"
-
-    def printed(self, text: str) -> bool:
-        return any(line.startswith(text) for line in self.lines)
-
-
-@contextmanager
-def serving(tmp_path: Path, station_id: str) -> Iterator[Served]:
-    """``fes-station serve`` on free ports, answering its health check; killed if left running."""
-    api_port, ui_port = free_port(), free_port()
-    data_dir = tmp_path / "var"
-    command = [
-        sys.executable, "-c", "import sys; from fes_station.cli import main; sys.exit(main())",
-        "serve", "--port", str(api_port), "--ui-port", str(ui_port), "--data-dir", str(data_dir),
-    ]  # fmt: skip
-    env = {**os.environ, "FES_STATION_ID": station_id}
-    process = subprocess.Popen(
-        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
-    )
-    served = Served(process, api_port, ui_port, data_dir, [])
-
-    def read_stdout() -> None:
-        assert process.stdout is not None
-        served.lines.extend(process.stdout)
-
-    threading.Thread(target=read_stdout, daemon=True).start()
-    try:
-        wait_until(lambda: served.printed("Status page:"), START_DEADLINE_S, what="serve to start")
-
-        def answers() -> bool:
-            try:
-                return httpx.get(f"http://127.0.0.1:{api_port}/api/v1/health").status_code == 200
-            except httpx.TransportError:
-                return False  # uvicorn is still binding
-
-        wait_until(answers, START_DEADLINE_S, what="the health check")
-        yield served
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
 
 
 def test_serve_has_help() -> None:
@@ -215,8 +156,7 @@ def test_a_station_that_cannot_start_stops_serve_with_its_error(tmp_path: Path) 
         '[stimulator]\ndriver = "sciencemode2"\nport = "/nonexistent/ttyUSB9"\n'
     )
     command = [
-        sys.executable, "-c", "import sys; from fes_station.cli import main; sys.exit(main())",
-        "serve", "--port", str(free_port()), "--ui-port", str(free_port()),
+        *FES_STATION, "serve", "--port", str(free_port()), "--ui-port", str(free_port()),
         "--data-dir", str(tmp_path / "var"), "--devices", str(station_file),
     ]  # fmt: skip
     result = subprocess.run(
