@@ -264,6 +264,16 @@ class Progress:
             print(f"  {event['t_s']:6.1f} s  [{event['kind']}] {event['message']}", flush=True)
 
 
+def heartbeat(station: Station, session_id: int) -> None:
+    """Tell the station this script is alive. A 409 says the session is not armed now (a
+    clinician paused it, or it has just ended): the stream will say which, so go on."""
+    try:
+        station.send("POST", f"/sessions/{session_id}/heartbeat")
+    except Refused as refusal:
+        if refusal.status != 409:
+            raise
+
+
 def run(
     station: Station, session_id: int, socket: ClientConnection, heartbeat_timeout_s: float
 ) -> None:
@@ -281,7 +291,7 @@ def run(
     last_heartbeat = time.monotonic()
     while True:
         if time.monotonic() - last_heartbeat >= heartbeat_every_s:
-            station.call("POST", f"/sessions/{session_id}/heartbeat")
+            heartbeat(station, session_id)
             last_heartbeat = time.monotonic()
         message = receive(socket, heartbeat_every_s)
         if message is None or message.get("session_id") != session_id:
@@ -413,6 +423,9 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, json.JSONDecodeError) as error:  # a --model or --protocol file, or --out
         print(f"error: {error}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("interrupted (a session it had created is stopped)", file=sys.stderr)
+        return 130
     print(f"export: {export} ({time.monotonic() - started:.1f} s in all)")
     return 0 if session["state"] == "finished" else 1
 

@@ -73,6 +73,7 @@ def run_example(
         text=True,
         timeout=RUN_DEADLINE_S,
         check=False,
+        cwd=served.data_dir.parent,  # where its default --out goes
     )
 
 
@@ -129,6 +130,8 @@ def test_a_scripted_session_runs_the_stored_profile_and_downloads_its_recording(
     assert session["parameter_snapshot"]["protocol_profiles"] == {
         "phases[3].reference": {"name": "scripted-steps", "version": 1}
     }
+    # It ran with a heartbeat the script kept alive: no fault (heartbeat_lost) below.
+    assert session["parameter_snapshot"]["heartbeat_timeout_s"] == 3.0
 
     with zipfile.ZipFile(archive) as bundle:
         assert sorted(bundle.namelist()) == [
@@ -209,19 +212,30 @@ def test_a_refused_request_prints_the_servers_detail_and_changes_nothing_after_i
     )
 
 
-def test_a_refused_arming_ends_the_session_it_created(station: Served, tmp_path: Path) -> None:
+def test_a_refused_arming_ends_the_session_it_created(station: Served) -> None:
     # The subject's set-up is a clinician's to save: a clinician's run saves it and the model,
     # then stops at a profile beyond the safe range.
     clinician = run_example(station, "--subject", "P-EX-3", "--model", str(MODEL), "--levels", "9")
     assert clinician.returncode == 1
     assert "set-up v1: saved" in clinician.stdout
-    result = run_example(station, "--subject", "P-EX-3", "--levels", "0,0.05", username=RESEARCHER)
-    assert result.returncode == 1
-    created = [line for line in result.stdout.splitlines() if line.endswith(": created")]
-    session_id = int(created[0].removeprefix("session ").removesuffix(": created"))
-    assert result.stderr.startswith(f"error: POST /api/v1/sessions/{session_id}/arm: 403 ")
-    session = api_get(station, f"/sessions/{session_id}")
-    assert (session["state"], session["end_reason"]) == (
-        "aborted",
-        f"stopped by {RESEARCHER} before it was armed",
-    )
+    # Twice: the second run reuses the profile the first stored.
+    for saved in ("saved", "reused"):
+        result = run_example(
+            station, "--subject", "P-EX-3", "--profile", "small-steps", "--levels", "0,0.05",
+            username=RESEARCHER,
+        )  # fmt: skip
+        assert result.returncode == 1
+        lines = result.stdout.splitlines()
+        assert lines[:4] == [
+            "subject P-EX-3: already registered",
+            "set-up v1: reused (same limits)",
+            "model identification v1: reused",
+            f"reference profile small-steps v1: {saved}",
+        ]
+        session_id = int(lines[4].removeprefix("session ").removesuffix(": created"))
+        assert result.stderr.startswith(f"error: POST /api/v1/sessions/{session_id}/arm: 403 ")
+        session = api_get(station, f"/sessions/{session_id}")
+        assert (session["state"], session["end_reason"]) == (
+            "aborted",
+            f"stopped by {RESEARCHER} before it was armed",
+        )
