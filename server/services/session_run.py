@@ -44,8 +44,14 @@ from server.db.models import (
     User,
 )
 from server.db.write_errors import describe_error, write_error_kind
-from server.recording import EmgRecorder, Recorder, SessionEvent, save_events
-from server.recording.recorder import RUNTIME_CLOCK_FIELD, RecorderConfig
+from server.recording import (
+    RUNTIME_CLOCK_FIELD,
+    EmgRecorder,
+    Recorder,
+    RecorderConfig,
+    SessionEvent,
+    save_events,
+)
 from server.runtime.runtime import AppliedResults, ControlRuntime
 from server.safety.events import EventKind, SafetyEvent
 from server.safety.supervisor import FaultKind
