@@ -1,0 +1,232 @@
+"""Identification of the Table I model from a record (docs/control-core.md, "Model
+identification"): b_i from the closed λ-loops (eq. 7), a and the arm and torque factors from
+the discretised arm (eqs. 8, 9, 20-21), judged by the free-run θ on held-out rows.
+
+Steps, on the first ``fit_fraction`` of the rows (the fit part):
+
+1. b_i: the output-error first-order fit of each closed λ-loop (the gain tuning's, eq. 7);
+   an invalid λ̂_i is replaced by that loop model's prediction from r_λi.
+2. a, Km/J, Rm/J, ks_i/J, θmax_i: the linear least squares of eq. (21) with a by a bounded
+   scalar search, then refined on the free-run simulation error (arm_fit).
+3. Quality on the remaining rows: the arm simulated from the measured state at their start,
+   driven by σ_i of eq. (8), against the measured θ (NRMSE); standard errors from the final
+   fit's covariance; the verdict (quality).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from control_core.errors import ParameterError
+from control_core.gain_tuning import FirstOrderLoopFit, identify_first_order_loop
+from control_core.identification.arm_fit import (
+    ARM_FIELDS,
+    ArmFit,
+    activation,
+    arm_parameters,
+    fit_equation_error,
+    refine_output_error,
+    simulate_angle,
+)
+from control_core.identification.quality import (
+    MIN_EXCITATION,
+    MIN_RECORD_S,
+    Verdict,
+    judge,
+)
+from control_core.identification.record import IdentificationRecord
+from control_core.mechanics import make_arm
+from control_core.parameters import PRESETS, PlantParameters
+from control_core.plausible_ranges import calcium_pole_range, check_plausible_plant
+from control_core.validation import within
+
+PARAMETER_FIELDS = ("Km_J", "Rm_J", "theta_max1", "theta_max2", "ks1_J", "ks2_J", "a", "b1", "b2")
+"""The identified fields, named as in a parameter file (control_core.parameters)."""
+
+DEFAULT_FIT_FRACTION = 0.7
+
+DEFAULT_ARM_MODEL = "continuous"
+
+JUDGED_FIELDS = ("Km_J", "Rm_J", "a")
+"""Estimates whose standard error the verdict judges, with the torque factors at rest
+ks_i·θmax_i. ks_i and θmax_i one by one are reported but not judged: θmax_i lies far outside
+the angles an excitation can safely reach, so only f_i near those angles is sharp (and that is
+the f_i the linearizer uses); their product and ks_i's slope share one valley of the cost."""
+
+
+@dataclass(frozen=True, slots=True)
+class IdentificationQuality:
+    """How well the identified model explains the record, and what to do with it."""
+
+    verdict: Verdict
+    reason: str
+    nrmse: float | None
+    """Free-run θ error on the held-out rows, RMS / standard deviation (None: not simulated)."""
+    standard_errors: dict[str, float]
+    """Per estimated field (b_i excluded: their quality is the loop fit's r²)."""
+    loop_r_squared: dict[str, float]
+    n_fit: int
+    n_validation: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain, JSON-ready dict (a NaN or infinite number becomes None)."""
+
+        def clean(value: float | None) -> float | None:
+            return value if value is not None and math.isfinite(value) else None
+
+        return {
+            "verdict": self.verdict.value,
+            "reason": self.reason,
+            "nrmse": clean(self.nrmse),
+            "standard_errors": {k: clean(v) for k, v in self.standard_errors.items()},
+            "loop_r_squared": {k: clean(v) for k, v in self.loop_r_squared.items()},
+            "n_fit": self.n_fit,
+            "n_validation": self.n_validation,
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class IdentificationResult:
+    """The estimates, the plausible parameter set (None unless valid and plausible), the quality
+    and the held-out traces (for the figure of measured against simulated θ)."""
+
+    estimates: dict[str, float]
+    parameters: PlantParameters | None
+    quality: IdentificationQuality
+    validation_start: int = 0
+    validation_theta: np.ndarray = field(default_factory=lambda: np.empty(0))
+    validation_simulated: np.ndarray = field(default_factory=lambda: np.empty(0))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The parameter-file fields (None where not estimated) plus ``quality``."""
+        out: dict[str, Any] = {
+            name: self.estimates[name]
+            if math.isfinite(self.estimates.get(name, math.nan))
+            else None
+            for name in PARAMETER_FIELDS
+        }
+        out["quality"] = self.quality.to_dict()
+        return out
+
+
+def _redo(reason: str, n_fit: int, n_validation: int, **known: float) -> IdentificationResult:
+    quality = IdentificationQuality(Verdict.REDO, reason, None, {}, {}, n_fit, n_validation)
+    return IdentificationResult(dict(known), None, quality)
+
+
+def _filled_recruitment(lambda_hat: np.ndarray, r: np.ndarray, b: float) -> np.ndarray:
+    """λ̂ with each invalid row replaced by the loop model λ(k+1) = b λ(k) + (1 − b) r(k)."""
+    out = lambda_hat.tolist()
+    refs = r.tolist()
+    if math.isnan(out[0]):
+        out[0] = 0.0
+    for k in range(1, len(out)):
+        if math.isnan(out[k]):
+            out[k] = b * out[k - 1] + (1.0 - b) * refs[k - 1]
+    return np.asarray(out)
+
+
+def identify_model(
+    record: IdentificationRecord,
+    *,
+    fit_fraction: float = DEFAULT_FIT_FRACTION,
+    refine: bool = True,
+    arm_model: str = DEFAULT_ARM_MODEL,
+) -> IdentificationResult:
+    """Estimate the Table I parameters from ``record`` (module docstring); never raises for a
+    poor record: the verdict is then ``redo`` with the reason.
+
+    ``arm_model``: the arm the refinement and the validation simulate, ``"continuous"`` (eq. 6
+    solved exactly between samples: a subject's arm) or ``"euler"`` (eqs. 20-21: a record of the
+    Euler nominal plant). ``refine=False`` stops after the linear least squares.
+    """
+    make_arm(arm_model, PRESETS["table-1b"].plant)  # an unknown model fails before any fit
+    within("fit_fraction", fit_fraction, 0.0, 1.0, low_open=True, high_open=True)
+    n = record.n_samples
+    n_fit = round(fit_fraction * n)
+    n_validation = n - n_fit
+    duration = n * record.Ta
+    if duration < MIN_RECORD_S:
+        return _redo(
+            f"the record is too short ({duration:.1f} s < {MIN_RECORD_S:g} s)", n_fit, n_validation
+        )
+    fit = slice(0, n_fit)
+    loops: dict[str, FirstOrderLoopFit] = {}
+    for muscle in (1, 2):
+        r = record.reference(muscle)
+        excitation = float(np.std(r[fit]))
+        if excitation < MIN_EXCITATION:
+            return _redo(
+                f"muscle {muscle} was not excited (r_λ{muscle} standard deviation "
+                f"{excitation:.3f} < {MIN_EXCITATION:g} in the fit part)",
+                n_fit,
+                n_validation,
+            )
+        loops[f"b{muscle}"] = identify_first_order_loop(r[fit], record.recruitment(muscle)[fit])
+    b = {name: loop.b for name, loop in loops.items()}
+    recruitment = [
+        _filled_recruitment(record.recruitment(m), record.reference(m), b[f"b{m}"]) for m in (1, 2)
+    ]
+    theta, theta_dot = record.theta, record.velocity()
+    a_range = calcium_pole_range(record.Ta)
+    arm: ArmFit = fit_equation_error(
+        theta[fit],
+        theta_dot[fit],
+        recruitment[0][fit],
+        recruitment[1][fit],
+        record.Ta,
+        (a_range.low, a_range.high),
+    )
+    if refine:
+        arm = refine_output_error(
+            arm,
+            theta[fit],
+            theta_dot[fit],
+            recruitment[0][fit],
+            recruitment[1][fit],
+            record.Ta,
+            arm_model,
+        )
+    estimates = {name: arm.value(name) for name in ARM_FIELDS} | b
+    errors = {name: arm.standard_error(name) for name in ARM_FIELDS}
+    r_squared = {name: loop.r_squared for name, loop in loops.items()}
+    try:
+        plant = PlantParameters(**estimates, Ta=record.Ta)
+        check_plausible_plant(plant, record.Ta)
+    except ParameterError as error:
+        quality = IdentificationQuality(
+            Verdict.REDO,
+            f"implausible estimate: {error}",
+            None,
+            errors,
+            r_squared,
+            n_fit,
+            n_validation,
+        )
+        return IdentificationResult(estimates, None, quality)
+    a = plant.a
+    sigma1, sigma2 = (activation(lam, a)[n_fit:] for lam in recruitment)
+    simulated = simulate_angle(
+        arm_parameters(arm.values, record.Ta),
+        float(theta[n_fit]),
+        float(theta_dot[n_fit]),
+        sigma1,
+        sigma2,
+        arm_model,
+    )
+    measured = theta[n_fit:]
+    spread = float(np.std(measured))
+    rms = float(np.sqrt(np.mean((simulated - measured) ** 2)))
+    nrmse = rms / spread if spread > 0.0 else math.inf
+    relative = {name: errors[name] / abs(estimates[name]) for name in JUDGED_FIELDS}
+    for i in (1, 2):
+        torque = abs(estimates[f"ks{i}_J"] * estimates[f"theta_max{i}"])
+        torque_error = arm.product_standard_error(f"ks{i}_J", f"theta_max{i}")
+        relative[f"ks{i}_J·theta_max{i}"] = torque_error / torque
+    verdict, reason = judge(nrmse, relative, r_squared)
+    quality = IdentificationQuality(verdict, reason, nrmse, errors, r_squared, n_fit, n_validation)
+    return IdentificationResult(estimates, plant, quality, n_fit, measured, simulated)
