@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 from control_core.errors import ParameterError
 from fes_station import serve_command
-from server.cli import devices, simulate, users
+from server.cli import devices, identify, simulate, users
 from server.input_error import InputError
 
 EXIT_BAD_INPUT = 2
@@ -30,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.register(commands)
     users.register(commands)
     devices.register(commands)
+    identify.register(commands)
     serve_command.register(commands)
     return parser
 

@@ -12,7 +12,6 @@ import pytest
 
 from control_core.identification import (
     PARAMETER_FIELDS,
-    IdentificationRecord,
     IdentificationResult,
     Verdict,
     identify_model,
@@ -21,6 +20,7 @@ from control_core.identification import (
 from control_core.identification.quality import NRMSE_GOOD
 from control_core.parameters import PRESETS, PlantParameters
 from control_core.plant import NominalPlant
+from tests.control_core.identification_records import SEGMENT_S, simulated_record
 
 TABLE_1B = PRESETS["table-1b"].plant
 PERTURBED = replace(
@@ -36,11 +36,6 @@ PERTURBED = replace(
 )
 """Table I(b) with every gain and pole moved by about 25 % (the gains) or 0.1 (the poles)."""
 
-ANGLE_NOISE_RAD = 1e-3
-VELOCITY_NOISE_RAD_S = 1e-2
-LAMBDA_NOISE = 0.02
-SEGMENT_S = 40.0
-
 # Tolerances (relative unless absolute): the mechanics and the torque at rest are well
 # determined, ks_i and θmax_i one by one less so (θmax_i lies far outside the excited angles,
 # so only f_i near them, ks_i·(θmax_i − θ), is sharp).
@@ -49,46 +44,6 @@ TORQUE_AT_REST_TOLERANCE = 0.05
 FACTOR_TOLERANCE = 0.15
 POLE_TOLERANCE_A = 0.05
 POLE_TOLERANCE_B = 0.02
-
-
-def _prbs(rng: np.random.Generator, n: int, hold: int = 8) -> np.ndarray:
-    """A random binary sequence between r_λ = 0.05 and 0.6, each level held ``hold`` ticks."""
-    levels = rng.integers(0, 2, size=n // hold + 1)
-    return np.repeat(np.where(levels == 1, 0.6, 0.05), hold)[:n]
-
-
-def _record(
-    truth: PlantParameters,
-    *,
-    segments: tuple[str, ...] = ("1", "2", "both"),
-    segment_s: float = SEGMENT_S,
-    arm: str = "continuous",
-    seed: int = 7,
-    measured_velocity: bool = True,
-) -> IdentificationRecord:
-    """Simulate ``truth`` under PRBS excitation of the muscles named by ``segments``, in order."""
-    rng = np.random.default_rng(seed)
-    n_segment = round(segment_s / truth.Ta)
-    r1 = np.concatenate(
-        [_prbs(rng, n_segment) if s in ("1", "both") else np.zeros(n_segment) for s in segments]
-    )
-    r2 = np.concatenate(
-        [_prbs(rng, n_segment) if s in ("2", "both") else np.zeros(n_segment) for s in segments]
-    )
-    plant = NominalPlant(truth, arm=arm)
-    rows = []
-    for k in range(r1.size):
-        rows.append((plant.arm.theta, plant.arm.theta_dot, plant.muscle1.lam, plant.muscle2.lam))
-        plant.step(float(r1[k]), float(r2[k]))
-    theta, theta_dot, lam1, lam2 = np.asarray(rows).T
-    n = r1.size
-    theta = theta + ANGLE_NOISE_RAD * rng.standard_normal(n)
-    theta_dot = theta_dot + VELOCITY_NOISE_RAD_S * rng.standard_normal(n)
-    lam1 = lam1 + LAMBDA_NOISE * rng.standard_normal(n)
-    lam2 = lam2 + LAMBDA_NOISE * rng.standard_normal(n)
-    return IdentificationRecord(
-        theta, r1, r2, lam1, lam2, theta_dot if measured_velocity else None, truth.Ta
-    )
 
 
 def _assert_recovers(result: IdentificationResult, truth: PlantParameters) -> None:
@@ -113,7 +68,7 @@ def _assert_recovers(result: IdentificationResult, truth: PlantParameters) -> No
 
 @pytest.fixture(scope="module")
 def table_1b_result() -> IdentificationResult:
-    return identify_model(_record(TABLE_1B))
+    return identify_model(simulated_record(TABLE_1B))
 
 
 def test_table_1b_is_recovered_from_a_continuous_arm(table_1b_result: IdentificationResult) -> None:
@@ -121,12 +76,12 @@ def test_table_1b_is_recovered_from_a_continuous_arm(table_1b_result: Identifica
 
 
 def test_a_perturbed_subject_is_recovered() -> None:
-    _assert_recovers(identify_model(_record(PERTURBED, seed=11)), PERTURBED)
+    _assert_recovers(identify_model(simulated_record(PERTURBED, seed=11)), PERTURBED)
 
 
 def test_the_euler_plant_is_recovered_from_the_angle_alone() -> None:
     """θ̇ derived by eq. (20) read backwards; the Euler arm is then the record's own model."""
-    record = _record(PERTURBED, arm="euler", seed=3, measured_velocity=False)
+    record = simulated_record(PERTURBED, arm="euler", seed=3, measured_velocity=False)
     _assert_recovers(identify_model(record, arm_model="euler"), PERTURBED)
 
 
@@ -157,7 +112,7 @@ def test_the_document_has_the_parameter_file_fields(table_1b_result: Identificat
 
 
 def test_invalid_lambda_rows_are_bridged_by_the_loop_model() -> None:
-    record = _record(TABLE_1B, seed=5)
+    record = simulated_record(TABLE_1B, seed=5)
     rng = np.random.default_rng(2)
     lost = rng.random(record.n_samples) < 0.05
     gappy = replace(record, lambda_hat1=np.where(lost, np.nan, record.lambda_hat1))
@@ -165,7 +120,7 @@ def test_invalid_lambda_rows_are_bridged_by_the_loop_model() -> None:
 
 
 def test_a_short_record_is_redo() -> None:
-    result = identify_model(_record(TABLE_1B, segment_s=8.0))
+    result = identify_model(simulated_record(TABLE_1B, segment_s=8.0))
     assert result.quality.verdict is Verdict.REDO
     assert "too short (24.0 s < 30 s)" in result.quality.reason
     assert result.parameters is None
@@ -173,7 +128,7 @@ def test_a_short_record_is_redo() -> None:
 
 
 def test_a_record_without_muscle_2_is_redo() -> None:
-    result = identify_model(_record(TABLE_1B, segments=("1", "1")))
+    result = identify_model(simulated_record(TABLE_1B, segments=("1", "1")))
     assert result.quality.verdict is Verdict.REDO
     assert result.quality.reason.startswith("muscle 2 was not excited")
     assert result.parameters is None
@@ -182,7 +137,7 @@ def test_a_record_without_muscle_2_is_redo() -> None:
 def test_an_implausible_estimate_is_redo_naming_the_parameter() -> None:
     """A subject stiffer than the plausible range (Km/J ≤ 44.2 1/s²) is identified as such."""
     stiff = replace(TABLE_1B, Km_J=60.0, Rm_J=12.0, ks1_J=12.0, ks2_J=8.0)
-    result = identify_model(_record(stiff, seed=13))
+    result = identify_model(simulated_record(stiff, seed=13))
     # A stiff arm moves less under the same excitation: a looser tolerance than the others.
     assert result.estimates["Km_J"] == pytest.approx(60.0, rel=0.1)
     assert result.quality.verdict is Verdict.REDO
