@@ -39,11 +39,11 @@ PERTURBED = replace(
 # Tolerances (relative unless absolute): the mechanics and the torque at rest are well
 # determined, ks_i and θmax_i one by one less so (θmax_i lies far outside the excited angles,
 # so only f_i near them, ks_i·(θmax_i − θ), is sharp).
-MECHANICS_TOLERANCE = 0.05
-TORQUE_AT_REST_TOLERANCE = 0.05
-FACTOR_TOLERANCE = 0.15
-POLE_TOLERANCE_A = 0.05
-POLE_TOLERANCE_B = 0.02
+MECHANICS_TOLERANCE = 0.03
+TORQUE_AT_REST_TOLERANCE = 0.03
+FACTOR_TOLERANCE = 0.08
+POLE_TOLERANCE_A = 0.02
+POLE_TOLERANCE_B = 0.01
 
 
 def _assert_recovers(result: IdentificationResult, truth: PlantParameters) -> None:
