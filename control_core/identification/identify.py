@@ -51,11 +51,11 @@ DEFAULT_FIT_FRACTION = 0.7
 
 DEFAULT_ARM_MODEL = "continuous"
 
-JUDGED_FIELDS = ("Km_J", "Rm_J", "a")
+JUDGED_FIELDS = ("Km_J", "Rm_J", "ks1_J", "ks2_J", "a")
 """Estimates whose standard error the verdict judges, with the torque factors at rest
-ks_i·θmax_i. ks_i and θmax_i one by one are reported but not judged: θmax_i lies far outside
-the angles an excitation can safely reach, so only f_i near those angles is sharp (and that is
-the f_i the linearizer uses); their product and ks_i's slope share one valley of the cost."""
+ks_i·θmax_i. θmax_i is reported but not judged: it lies far outside the angles an excitation
+can safely reach, and its error follows from those of ks_i (the change of f_i with θ) and of
+the product, which are judged."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,6 +71,9 @@ class IdentificationQuality:
     loop_r_squared: dict[str, float]
     n_fit: int
     n_validation: int
+    angle_range_rad: tuple[float, float] | None = None
+    """The lowest and highest θ of the fit rows: the model is fitted on these angles only, and
+    f_i beyond them is extrapolated (ks_i and θmax_i one by one are sharp only when it is wide)."""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain, JSON-ready dict (a NaN or infinite number becomes None)."""
@@ -86,6 +89,7 @@ class IdentificationQuality:
             "loop_r_squared": {k: clean(v) for k, v in self.loop_r_squared.items()},
             "n_fit": self.n_fit,
             "n_validation": self.n_validation,
+            "angle_range_rad": None if self.angle_range_rad is None else list(self.angle_range_rad),
         }
 
 
@@ -194,6 +198,7 @@ def identify_model(
     estimates = {name: arm.value(name) for name in ARM_FIELDS} | b
     errors = {name: arm.standard_error(name) for name in ARM_FIELDS}
     r_squared = {name: loop.r_squared for name, loop in loops.items()}
+    angles = (float(np.min(theta[fit])), float(np.max(theta[fit])))
     try:
         plant = PlantParameters(**estimates, Ta=record.Ta)
         check_plausible_plant(plant, record.Ta)
@@ -206,6 +211,7 @@ def identify_model(
             r_squared,
             n_fit,
             n_validation,
+            angles,
         )
         return IdentificationResult(estimates, None, quality)
     a = plant.a
@@ -228,5 +234,7 @@ def identify_model(
         torque_error = arm.product_standard_error(f"ks{i}_J", f"theta_max{i}")
         relative[f"ks{i}_J·theta_max{i}"] = torque_error / torque
     verdict, reason = judge(nrmse, relative, r_squared)
-    quality = IdentificationQuality(verdict, reason, nrmse, errors, r_squared, n_fit, n_validation)
+    quality = IdentificationQuality(
+        verdict, reason, nrmse, errors, r_squared, n_fit, n_validation, angles
+    )
     return IdentificationResult(estimates, plant, quality, n_fit, measured, simulated)

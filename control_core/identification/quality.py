@@ -75,7 +75,7 @@ def judge(
     if loop < LOOP_R_SQUARED_GOOD:
         weaker.append(f"λ-loop of {loop_name} r² {loop:.2f} < {LOOP_R_SQUARED_GOOD:g}")
     if weaker:
-        return Verdict.USABLE, "usable, not good: " + "; ".join(weaker)
+        return Verdict.USABLE, "not good: " + "; ".join(weaker)
     return Verdict.GOOD, (
         f"NRMSE {nrmse:.3f} ≤ {NRMSE_GOOD:g}, every standard error ≤ "
         f"{100 * RELATIVE_SE_GOOD:g} %, λ-loops first order"

@@ -17,7 +17,7 @@ from control_core.identification import (
     identify_model,
     velocity_from_angle,
 )
-from control_core.identification.quality import NRMSE_GOOD
+from control_core.identification.quality import NRMSE_GOOD, judge
 from control_core.parameters import PRESETS, PlantParameters
 from control_core.plant import NominalPlant
 from tests.control_core.identification_records import SEGMENT_S, simulated_record
@@ -109,6 +109,12 @@ def test_the_document_has_the_parameter_file_fields(table_1b_result: Identificat
     assert document["Km_J"] == table_1b_result.estimates["Km_J"]
     assert document["quality"]["verdict"] == "good"
     assert 0.0 < document["quality"]["nrmse"] < NRMSE_GOOD
+    low, high = document["quality"]["angle_range_rad"]
+    fitted = table_1b_result.quality.n_fit
+    record = simulated_record(TABLE_1B)
+    assert (low, high) == (record.theta[:fitted].min(), record.theta[:fitted].max())
+    assert low < -0.4  # the excitation swings the arm well out both ways
+    assert high > 0.2
 
 
 def test_invalid_lambda_rows_are_bridged_by_the_loop_model() -> None:
@@ -154,3 +160,31 @@ def test_the_velocity_from_the_angle_is_the_euler_state() -> None:
         plant.step(0.5 if k < 20 else 0.0, 0.0)
     derived = velocity_from_angle(np.asarray(theta), TABLE_1B.Ta)
     np.testing.assert_allclose(derived[:-1], theta_dot[:-1], atol=1e-12)
+
+
+GOOD_ERRORS = {"Km_J": 0.02, "ks2_J": 0.05}
+GOOD_LOOPS = {"b1": 0.95, "b2": 0.9}
+
+
+@pytest.mark.parametrize(
+    ("nrmse", "errors", "loops", "verdict", "reason"),
+    [
+        (0.05, GOOD_ERRORS, GOOD_LOOPS, Verdict.GOOD, "NRMSE 0.050 ≤ 0.15"),
+        (0.2, GOOD_ERRORS, GOOD_LOOPS, Verdict.USABLE, "not good: NRMSE 0.200 > 0.15"),
+        (0.05, {"Km_J": 0.02, "ks2_J": 0.2}, GOOD_LOOPS, Verdict.USABLE, "ks2_J standard error 20"),
+        (0.05, GOOD_ERRORS, {"b1": 0.95, "b2": 0.6}, Verdict.USABLE, "λ-loop of b2 r² 0.60"),
+        (0.4, GOOD_ERRORS, GOOD_LOOPS, Verdict.REDO, "misses the held-out angle (NRMSE 0.400"),
+        (0.05, {"Km_J": 0.4, "ks2_J": 0.05}, GOOD_LOOPS, Verdict.REDO, "Km_J is poorly determined"),
+        (0.05, GOOD_ERRORS, {"b1": 0.3, "b2": 0.9}, Verdict.REDO, "λ-loop of b1 is not first"),
+    ],
+)
+def test_the_verdict_thresholds(
+    nrmse: float,
+    errors: dict[str, float],
+    loops: dict[str, float],
+    verdict: Verdict,
+    reason: str,
+) -> None:
+    got, why = judge(nrmse, errors, loops)
+    assert got is verdict
+    assert reason in why
