@@ -170,7 +170,14 @@ def identify_model(
                 n_fit,
                 n_validation,
             )
-        loops[f"b{muscle}"] = identify_first_order_loop(r[fit], record.recruitment(muscle)[fit])
+        try:
+            loops[f"b{muscle}"] = identify_first_order_loop(r[fit], record.recruitment(muscle)[fit])
+        except ParameterError as error:
+            return _redo(
+                f"the λ-loop of muscle {muscle} cannot be fitted: {error.reason}",
+                n_fit,
+                n_validation,
+            )
     b = {name: loop.b for name, loop in loops.items()}
     recruitment = [
         _filled_recruitment(record.recruitment(m), record.reference(m), b[f"b{m}"]) for m in (1, 2)

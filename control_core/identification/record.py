@@ -47,6 +47,8 @@ class IdentificationRecord:
         positive("Ta", self.Ta)
         object.__setattr__(self, "theta", _column("theta", self.theta, allow_nan=False))
         n = self.theta.size
+        if n < 2:
+            raise ParameterError("theta", f"needs at least 2 rows, got {n}")
         for name in ("r_lambda1", "r_lambda2", "lambda_hat1", "lambda_hat2", "theta_dot"):
             raw = getattr(self, name)
             if raw is None:

@@ -140,6 +140,16 @@ def test_a_record_without_muscle_2_is_redo() -> None:
     assert result.parameters is None
 
 
+def test_a_record_without_valid_lambda_of_muscle_1_is_redo() -> None:
+    record = simulated_record(TABLE_1B)
+    lost = replace(record, lambda_hat1=np.full(record.n_samples, np.nan))
+    result = identify_model(lost)
+    assert result.quality.verdict is Verdict.REDO
+    assert result.quality.reason == (
+        "the λ-loop of muscle 1 cannot be fitted: needs at least 3 valid samples"
+    )
+
+
 def test_an_implausible_estimate_is_redo_naming_the_parameter() -> None:
     """A subject stiffer than the plausible range (Km/J ≤ 44.2 1/s²) is identified as such."""
     stiff = replace(TABLE_1B, Km_J=60.0, Rm_J=12.0, ks1_J=12.0, ks2_J=8.0)
