@@ -1,0 +1,1 @@
+"""The clinician UI's panels: one module each, each with a ``build(context) -> Panel``."""

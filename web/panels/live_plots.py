@@ -1,0 +1,160 @@
+"""Live plots: the last 10 s of the session's angle, torques, recruitment and stimulation.
+
+One uPlot chart per quantity group (:data:`PLOTS`), x = seconds before the newest tick, and
+under each chart the newest value of every series, a number labelled with its unit and shown
+with three decimals (its step, 0.001). uPlot has
+no append: each refresh resends the window (about 280 ticks per series), so a chart is only
+resent when a new tick arrived, and viser coalesces what a slow tab has not taken yet.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import viser
+from viser import uplot
+
+from web.panel_context import LiveFrame, PanelContext
+from web.panels.live_values import newest
+
+WINDOW_S = 10.0
+"""The span the charts show, up to the newest tick."""
+
+
+@dataclass(frozen=True, slots=True)
+class Series:
+    """One recorded field as a chart shows it."""
+
+    field: str
+    label: str
+    unit: str
+    colour: str
+
+    @property
+    def title(self) -> str:
+        """The label with its unit, e.g. ``θ (rad)``."""
+        return f"{self.label} ({self.unit})"
+
+
+@dataclass(frozen=True, slots=True)
+class Plot:
+    title: str
+    series: tuple[Series, ...]
+
+
+PLOTS: tuple[Plot, ...] = (
+    Plot(
+        "Angle",
+        (
+            Series("theta", "θ", "rad", "#d62728"),
+            Series("theta_ref", "θ_ref", "rad", "#1f77b4"),
+            Series("theta_nom", "θ_nom", "rad", "#7f7f7f"),
+        ),
+    ),
+    Plot(
+        "Torque per unit inertia",
+        (
+            Series("Td", "Td", "rad/s²", "#d62728"),
+            Series("T_est", "T_est", "rad/s²", "#1f77b4"),
+            Series("Tcc_d", "Tcc_d", "rad/s²", "#2ca02c"),
+            Series("Tcc_est", "Tcc_est", "rad/s²", "#9467bd"),
+        ),
+    ),
+    *(
+        Plot(
+            f"Recruitment, muscle {muscle}",
+            (
+                Series(f"r_lambda{muscle}", f"r_λ{muscle}", "1", "#1f77b4"),
+                Series(f"lambda_hat{muscle}", f"λ̂{muscle}", "1", "#d62728"),
+            ),
+        )
+        for muscle in (1, 2)
+    ),
+    Plot(
+        "Stimulation current",
+        (
+            Series("stim_current_mA1", "current ch 1", "mA", "#1f77b4"),
+            Series("stim_current_mA2", "current ch 2", "mA", "#ff7f0e"),
+        ),
+    ),
+    Plot(
+        "Pulse width",
+        (
+            Series("stim_pulse_width_us1", "pulse width ch 1", "µs", "#1f77b4"),
+            Series("stim_pulse_width_us2", "pulse width ch 2", "µs", "#ff7f0e"),
+        ),
+    ),
+)
+"""What the panel plots (field names of the tick record, docs/live-stream.md for units)."""
+
+
+def window_start(t: np.ndarray, span_s: float = WINDOW_S) -> int:
+    """The index of the first tick within ``span_s`` of the newest (``t`` ascending)."""
+    if len(t) == 0:
+        return 0
+    return int(np.searchsorted(t, t[-1] - span_s, side="left"))
+
+
+def uplot_data(
+    window: Mapping[str, np.ndarray], fields: Sequence[str], span_s: float = WINDOW_S
+) -> tuple[np.ndarray, ...]:
+    """uPlot's data tuple for ``fields``: seconds relative to the newest tick (<= 0), then each
+    field's values over the last ``span_s``, all of one length (empty before any tick)."""
+    t = window.get("t")
+    if t is None or len(t) == 0:
+        return tuple(np.zeros(0) for _ in range(len(fields) + 1))
+    start = window_start(t, span_s)
+    x = t[start:] - t[-1]
+    return (x, *(np.asarray(window[name][start:], dtype=np.float64) for name in fields))
+
+
+class LivePlots:
+    """The charts and live numbers of one tab."""
+
+    def __init__(self, context: PanelContext) -> None:
+        gui = context.gui
+        self._charts: list[tuple[viser.GuiUplotHandle, tuple[str, ...]]] = []
+        self._numbers: list[tuple[viser.GuiNumberHandle, Series]] = []
+        self._last_t: float | None = None
+        with gui.add_folder("Live plots"):
+            for plot in PLOTS:
+                fields = tuple(series.field for series in plot.series)
+                chart = gui.add_uplot(
+                    uplot_data({}, fields),
+                    series=(
+                        uplot.Series(label="t (s)"),
+                        *(
+                            uplot.Series(label=s.title, stroke=s.colour, width=2)
+                            for s in plot.series
+                        ),
+                    ),
+                    title=plot.title,
+                    scales={"x": {"time": False}},
+                    legend={"show": True},
+                    aspect=2.0,
+                )
+                self._charts.append((chart, fields))
+                for series in plot.series:
+                    number = gui.add_number(
+                        series.title, initial_value=0.0, step=0.001, disabled=True
+                    )
+                    self._numbers.append((number, series))
+
+    def refresh(self, frame: LiveFrame) -> None:
+        window = frame.window
+        t = newest(window, "t")
+        if t is None or t == self._last_t:
+            return  # no new tick: nothing to resend
+        self._last_t = t
+        for chart, fields in self._charts:
+            chart.data = uplot_data(window, fields)
+        for number, series in self._numbers:
+            value = newest(window, series.field)
+            if value is not None:
+                number.value = round(value, 3)  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+
+
+def build(context: PanelContext) -> LivePlots:
+    return LivePlots(context)
