@@ -67,6 +67,11 @@ PROTOCOL = {
     ]
 }
 
+CALIBRATE = {"phases": PROTOCOL["phases"][:2]}
+"""λ-range calibration and λ-gain tuning of both muscles: the subject's calibrations."""
+HOLD = {"phases": [{"kind": "angle_control", "duration_s": 20.0, "reference": 0.0, "Tcc_d": 0.05}]}
+"""Angle control at 0 rad for 20 s (556 ticks)."""
+
 
 @dataclass
 class Wiring:
@@ -142,6 +147,14 @@ class StationApi:
         started = self.ok(self.post(f"/sessions/{session_id}/start", Role.RESEARCHER))
         assert started["state"] == "running"
         return session_id
+
+    def calibrated_subject(self) -> str:
+        """A new subject whose both muscles were calibrated and tuned by a session."""
+        code = self.subject()
+        session_id = self.armed_and_started(code, CALIBRATE)
+        self.station.run_virtual()
+        assert self.wait_for_end(session_id)["state"] == "finished"
+        return code
 
     def wait_for_end(self, session_id: int) -> dict[str, Any]:
         deadline = time.monotonic() + DEADLINE_S

@@ -23,14 +23,10 @@ from control_core.reference_shaping import NominalResponseShaper, OverrideMode
 from server.runtime.runtime import ControlRuntime
 from server.security import Role
 from server.services.live import FIELDS
-from tests.server.station_api import PROTOCOL, StationApi, new_subject
+from tests.server.station_api import CALIBRATE, HOLD, StationApi, new_subject
 from tests.server.uvicorn_station import live_station
 from tests.waiting import wait_until
 
-CALIBRATE = {"phases": PROTOCOL["phases"][:2]}
-"""λ-range calibration and λ-gain tuning of both muscles: the subject's calibrations."""
-HOLD = {"phases": [{"kind": "angle_control", "duration_s": 20.0, "reference": 0.0, "Tcc_d": 0.05}]}
-"""Angle control at 0 rad for 20 s (556 ticks)."""
 NAIVE_STEP = {
     "phases": [
         {
@@ -60,11 +56,7 @@ def largest_change(rows: np.ndarray, name: str) -> float:
 @pytest.fixture(scope="module")
 def calibrated(api: StationApi) -> str:
     """A subject whose both muscles were calibrated and tuned by a session."""
-    code = api.subject()
-    session_id = api.armed_and_started(code, CALIBRATE)
-    api.station.run_virtual()
-    assert api.wait_for_end(session_id)["state"] == "finished"
-    return code
+    return api.calibrated_subject()
 
 
 @pytest.fixture

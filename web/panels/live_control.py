@@ -49,10 +49,10 @@ def steering_refusal(
         return f"the {user.role.value} role watches only"
     if not status.running:
         return f"session {session_id} is not running"
-    if status.phase != PipelinePhase.ANGLE_CONTROL.value:
-        return f"session {session_id} runs {status.phase or 'nothing'}, not angle control"
     if paused:
         return f"session {session_id} is paused"
+    if status.phase != PipelinePhase.ANGLE_CONTROL.value:
+        return f"session {session_id} runs {status.phase or 'nothing'}, not angle control"
     return None
 
 

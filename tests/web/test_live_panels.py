@@ -1,0 +1,305 @@
+"""The live panels on a live viser server (port 0), refreshed with frames of a real simulated
+session (the real app, virtual clock), their handles driven by assigning ``.value``.
+
+A viser ``ClientHandle`` exists only for a connected browser, so each tab here is
+:class:`Tab`: the server's own GUI and scene and a list of the notifications the tab got
+(the part of a client a panel uses). The frames are built as the UI's publisher does, from the
+station's ring (the last 10 s); events are the session's stored log, newest first.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field, replace
+from typing import Any, cast
+
+import numpy as np
+import pytest
+import viser
+from sqlalchemy.engine import URL
+
+from control_core.gain_tuning import design_gain_from_curve
+from control_core.joint_angle import design_angle_controller
+from control_core.reference_shaping import NominalResponseShaper
+from server.db import repository
+from server.runtime.runtime import ControlRuntime
+from server.security import Role
+from server.services.actor import Actor
+from server.station_service import Station
+from tests.server.station_api import HOLD, USERS, StationApi, station_api
+from tests.waiting import wait_until
+from web.panel_context import LiveFrame, PanelContext, UiServices, UiUser
+from web.panels import arm_view, events, live_control, live_plots
+from web.panels.arm_view import recruitment_colour, yaw
+from web.panels.live_control import slider_bounds
+
+BEFORE = 110
+"""Protocol ticks run before the panels act (closed loop is established by then)."""
+SETTLE = 200
+WINDOW_TICKS = 278
+"""10 s of ticks at 36 ms: what the publisher hands the panels."""
+TARGET = 0.1
+
+
+@dataclass
+class Tab:
+    """The part of a viser client a panel uses: GUI, scene and notifications."""
+
+    server: viser.ViserServer
+    notifications: list[tuple[str, str]] = field(default_factory=list)
+
+    @property
+    def gui(self) -> viser.GuiApi:
+        return self.server.gui
+
+    @property
+    def scene(self) -> viser.SceneApi:
+        return self.server.scene
+
+    def add_notification(self, title: str, body: str, **_style: Any) -> None:
+        self.notifications.append((title, body))
+
+
+@pytest.fixture(scope="module")
+def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[StationApi]:
+    url = URL.create("sqlite", database=str(tmp_path_factory.mktemp("s") / "fes.sqlite3"))
+    yield from station_api(url, tmp_path_factory.mktemp("data"), "station-a")
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[viser.ViserServer]:
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def calibrated(api: StationApi) -> str:
+    """A subject whose both muscles were calibrated and tuned by a session."""
+    return api.calibrated_subject()
+
+
+@pytest.fixture
+def running(api: StationApi, calibrated: str) -> Iterator[int]:
+    """A session (created by the researcher) holding 0 rad in angle control, BEFORE ticks into
+    its protocol; stopped afterwards."""
+    session_id = api.armed_and_started(calibrated, HOLD)
+    api.station.run_virtual(max_ticks=BEFORE)
+    yield session_id
+    if api.ok(api.get(f"/sessions/{session_id}"))["ended_at"] is None:
+        api.ok(api.post(f"/sessions/{session_id}/stop", Role.CLINICIAN))
+
+
+def tab(api: StationApi, server: viser.ViserServer, role: Role) -> tuple[PanelContext, Tab]:
+    state = api.app.state
+    with state.session_factory() as db:
+        actor = Actor.of(repository.get_user(db, USERS[role]))
+    services = UiServices(state.settings, state.session_factory, state.sessions, state.station)
+    client = Tab(server)
+    context = PanelContext(cast(viser.ClientHandle, client), UiUser(actor, role), services)
+    return context, client
+
+
+def frame_of(station: Station) -> LiveFrame:
+    """The latest frame as the publisher builds it: the ring's last 10 s (no events: the
+    app's own live publisher takes them from the live view)."""
+    view = station.view
+    assert view is not None
+    ring = view.ring
+    rows = ring.read(max(ring.written - WINDOW_TICKS, 0)).rows
+    window = {name: rows[:, index] for index, name in enumerate(ring.fields)}
+    return LiveFrame(station.status(), window)
+
+
+def runtime(api: StationApi) -> ControlRuntime:
+    view = api.station.view
+    assert view is not None
+    return view.runtime
+
+
+def test_live_plots_show_the_window_and_the_newest_numbers(
+    api: StationApi, server: viser.ViserServer, running: int
+) -> None:
+    context, _ = tab(api, server, Role.VIEWER)
+    panel = live_plots.build(context)
+    frame = frame_of(api.station)
+    panel.refresh(frame)
+    ticks = len(frame.window["t"])
+    assert ticks == 2 + BEFORE  # the arm and start ticks, then the protocol's
+    for chart, fields in panel._charts:
+        assert len(chart.data) == len(fields) + 1
+        assert {len(series) for series in chart.data} == {ticks}
+        assert chart.data[0][-1] == 0.0
+        np.testing.assert_array_equal(chart.data[1], frame.window[fields[0]])
+    numbers = {series.title: number for number, series in panel._numbers}
+    assert numbers["θ (rad)"].value == round(float(frame.window["theta"][-1]), 3)
+    assert numbers["θ (rad)"].step == 0.001  # three decimals
+    assert numbers["current ch 1 (mA)"].value == round(
+        float(frame.window["stim_current_mA1"][-1]), 3
+    )
+    api.station.run_virtual(max_ticks=WINDOW_TICKS)
+    later = frame_of(api.station)
+    panel.refresh(later)
+    chart, _ = panel._charts[0]
+    assert len(chart.data[0]) == WINDOW_TICKS
+    assert -10.0 <= chart.data[0][0] < -10.0 + 0.036
+
+
+def test_the_target_slider_holds_the_angle_along_the_nominal_response(
+    api: StationApi, server: viser.ViserServer, running: int
+) -> None:
+    context, client = tab(api, server, Role.CLINICIAN)
+    panel = live_control.build(context)
+    panel.refresh(frame_of(api.station))
+    assert not panel.target.disabled
+    snapshot = api.ok(api.get(f"/sessions/{running}"))["parameter_snapshot"]
+    assert (panel.target.min, panel.target.max) == slider_bounds(tuple(snapshot["angle_range_rad"]))
+    assert panel.target.value == 0.0  # where the loop's reference was
+
+    panel.target.value = TARGET  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+    override = runtime(api).setpoint_override
+    assert override.holding
+    assert override.theta_target == TARGET
+    assert panel.mode.content == "Setpoints: manual, θ_ref 0.100 rad, Tcc_d 0.050 rad/s²"
+    api.station.run_virtual(max_ticks=SETTLE)
+    window = frame_of(api.station).window
+    reference = window["theta_ref"][window["theta_ref"] != 0.0]
+    parameters = runtime(api).tick.pipeline.config.parameters
+    per_tick = NominalResponseShaper.for_design(
+        design_angle_controller(parameters.plant, parameters.controller)
+    )
+    expected = [per_tick.step(TARGET) for _ in range(len(reference))]
+    assert len(reference) >= SETTLE
+    np.testing.assert_allclose(reference, expected, rtol=1e-9)
+    assert abs(window["theta"][-1] - TARGET) < 0.005  # the arm got there
+
+    panel.to_protocol.value = True  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+    assert not runtime(api).setpoint_override.holding
+    assert panel.mode.content == "Setpoints: protocol"
+    assert client.notifications == []
+
+
+def test_apply_and_revert_of_a_pole_change_the_gain_and_back(
+    api: StationApi, server: viser.ViserServer, running: int
+) -> None:
+    context, client = tab(api, server, Role.RESEARCHER)  # the session's creator
+    panel = live_control.build(context)
+    panel.refresh(frame_of(api.station))
+    controls = panel.muscles[1]
+    assert controls.revert.disabled  # nothing applied yet
+    config = runtime(api).tick.pipeline.config
+    before = config.muscle(1).lambda_gain
+    muscle = config.muscle(1)
+    procedure = muscle.gain_tuning
+    assert muscle.recruitment_curve is not None
+    designed = design_gain_from_curve(
+        muscle.recruitment_curve,
+        lambda_operating=procedure.lambda_operating,
+        pole=0.8,
+        time_constant_s=None,
+        period_s=config.parameters.plant.Ta,
+        robust=procedure.robust,
+    ).gain
+    assert designed != pytest.approx(before)
+
+    controls.pole.value = 0.8  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+    controls.apply.value = True  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+    assert runtime(api).tick.pipeline.config.muscle(1).lambda_gain == pytest.approx(designed)
+    assert not controls.revert.disabled
+    assert controls.gain.content == f"Gain {designed:.3f} (pole 0.800); before {before:.3f}"
+
+    controls.revert.value = True
+    assert runtime(api).tick.pipeline.config.muscle(1).lambda_gain == pytest.approx(before)
+    assert controls.revert.disabled
+    assert runtime(api).tick.pipeline.config.muscle(2).lambda_gain == config.muscle(2).lambda_gain
+    assert client.notifications == []
+
+
+def test_a_viewer_cannot_steer_and_a_refusal_is_a_notification(
+    api: StationApi, server: viser.ViserServer, running: int
+) -> None:
+    context, client = tab(api, server, Role.VIEWER)
+    panel = live_control.build(context)
+    panel.refresh(frame_of(api.station))
+    handles = [panel.target, panel.cocontraction, panel.to_protocol]
+    for controls in panel.muscles.values():
+        handles += [controls.pole, controls.apply, controls.revert]
+    assert all(handle.disabled for handle in handles)
+    assert panel.state.content == "*the viewer role watches only*"
+    log = events.build(context)
+    assert log.note.disabled
+    assert log.add.disabled
+
+    panel.target.value = TARGET  # type: ignore[misc]  # what a forged message would do: the service decides
+    assert not runtime(api).setpoint_override.holding
+    [(title, body)] = client.notifications
+    assert title == "Setpoints: refused"
+    assert body == "the viewer role may not set the setpoints of a session"
+
+
+def test_controls_grey_out_while_the_session_is_paused(
+    api: StationApi, server: viser.ViserServer, running: int
+) -> None:
+    context, _ = tab(api, server, Role.CLINICIAN)
+    panel = live_control.build(context)
+    panel.refresh(frame_of(api.station))
+    assert not panel.target.disabled
+    api.ok(api.post(f"/sessions/{running}/pause", Role.CLINICIAN))
+    api.station.run_virtual(max_ticks=2)
+    panel.refresh(frame_of(api.station))
+    assert panel.target.disabled
+    assert panel.muscles[2].apply.disabled
+    assert panel.state.content == f"*session {running} is paused*"
+
+
+def stored_events(api: StationApi, session_id: int) -> list[dict[str, Any]]:
+    """The session's event log as stored, newest first (the live stream sends the same
+    fields; the app's own live publisher takes the live view's events)."""
+    return api.ok(api.get(f"/sessions/{session_id}/events"))[::-1]
+
+
+def test_an_annotation_is_stored_and_the_log_reads_in_words(
+    api: StationApi, server: viser.ViserServer, running: int
+) -> None:
+    context, client = tab(api, server, Role.CLINICIAN)
+    panel = events.build(context)
+    wait_until(
+        lambda: any(event["kind"] == "armed" for event in stored_events(api, running)),
+        what="the arming to be recorded",
+    )
+    log = stored_events(api, running)
+    panel.refresh(replace(frame_of(api.station), events=log))
+    lines = panel.log.content.split("  \n")
+    assert lines == [events.event_words(event) for event in log]  # newest first
+    assert any(" Armed — " in line for line in lines)
+
+    panel.note.value = "  arm feels heavy "  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+    panel.add.value = True  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+    notes = [event for event in stored_events(api, running) if event["kind"] == "annotation"]
+    assert [(note["message"], note["data"]["by"]) for note in notes] == [
+        ("arm feels heavy", "clin")
+    ]
+    assert panel.note.value == ""
+    panel.refresh(replace(frame_of(api.station), events=stored_events(api, running)))
+    assert panel.log.content.split("  \n")[0].endswith(" Note by clin — arm feels heavy")
+    panel.add.value = True  # type: ignore[misc]  # an empty note is refused
+    assert client.notifications == [("Annotation: refused", "note: write a note first")]
+
+
+def test_the_arm_view_follows_theta_and_the_recruitment(
+    api: StationApi, server: viser.ViserServer, running: int
+) -> None:
+    context, _ = tab(api, server, Role.VIEWER)
+    panel = arm_view.build(context)
+    frame = frame_of(api.station)
+    panel.refresh(frame)
+    window = frame.window
+    np.testing.assert_allclose(panel._arm.wxyz, yaw(float(window["theta"][-1])))
+    np.testing.assert_allclose(panel._ghost.wxyz, yaw(float(window["theta_ref"][-1])))
+    for muscle, deltoid in enumerate(panel._deltoids, start=1):
+        assert tuple(deltoid.color) == recruitment_colour(float(window[f"lambda_hat{muscle}"][-1]))
+    snapshot = api.ok(api.get(f"/sessions/{running}"))["parameter_snapshot"]
+    assert panel._range_of == tuple(snapshot["angle_range_rad"])
+    arc = panel._range[0]
+    low, high = snapshot["angle_range_rad"]
+    np.testing.assert_allclose(arc.points[[0, -1]], arm_view.range_arc(low, high)[[0, -1]])  # type: ignore[attr-defined]
