@@ -3,13 +3,15 @@ session (the real app, virtual clock), their handles driven by assigning ``.valu
 
 A viser ``ClientHandle`` exists only for a connected browser, so each tab here is
 :class:`Tab`: the server's own GUI and scene and a list of the notifications the tab got
-(the part of a client a panel uses). The frames are built as the UI's publisher does, from the
+(the part of a client a panel uses: its camera too, which the
+server has only per client). The frames are built as the UI's publisher does, from the
 station's ring (the last 10 s); events are the session's stored log, newest first.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field, replace
 from typing import Any, cast
 
@@ -42,10 +44,17 @@ TARGET = 0.1
 
 
 @dataclass
+class Camera:
+    position: tuple[float, float, float] = (3.0, 3.0, 3.0)
+    look_at: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass
 class Tab:
-    """The part of a viser client a panel uses: GUI, scene and notifications."""
+    """The part of a viser client a panel uses: GUI, scene, camera, atomic, notifications."""
 
     server: viser.ViserServer
+    camera: Camera = field(default_factory=Camera)
     notifications: list[tuple[str, str]] = field(default_factory=list)
 
     @property
@@ -55,6 +64,9 @@ class Tab:
     @property
     def scene(self) -> viser.SceneApi:
         return self.server.scene
+
+    def atomic(self) -> AbstractContextManager[None]:
+        return self.server.atomic()
 
     def add_notification(self, title: str, body: str, **_style: Any) -> None:
         self.notifications.append((title, body))
@@ -289,8 +301,9 @@ def test_an_annotation_is_stored_and_the_log_reads_in_words(
 def test_the_arm_view_follows_theta_and_the_recruitment(
     api: StationApi, server: viser.ViserServer, running: int
 ) -> None:
-    context, _ = tab(api, server, Role.VIEWER)
+    context, client = tab(api, server, Role.VIEWER)
     panel = arm_view.build(context)
+    assert client.camera == Camera(arm_view.CAMERA_POSITION, arm_view.CAMERA_LOOK_AT)
     frame = frame_of(api.station)
     panel.refresh(frame)
     window = frame.window

@@ -37,6 +37,10 @@ ARM_COLOUR = (230, 200, 170)
 RANGE_COLOUR = (40, 160, 60)
 
 ROOT = "/arm_view"
+CAMERA_POSITION = (0.15, -0.05, 1.0)
+"""The tab's camera, about a metre above the arm's range; the small offset along −y keeps the
+view's up direction (+z, viser's default) from being parallel to the line of sight."""
+CAMERA_LOOK_AT = (0.15, 0.0, 0.0)
 
 
 def arm_direction(theta_rad: float) -> tuple[float, float, float]:
@@ -88,8 +92,12 @@ class ArmView:
     """The arm of one tab's scene."""
 
     def __init__(self, context: PanelContext) -> None:
+        self._client = context.client
         self._scene = context.client.scene
         self._facts = SessionFacts(context.services)
+        camera = context.client.camera
+        camera.position = CAMERA_POSITION
+        camera.look_at = CAMERA_LOOK_AT
         scene = self._scene
         scene.add_icosphere(f"{ROOT}/shoulder", radius=0.04, color=ARM_COLOUR)
         self._arm = scene.add_frame(f"{ROOT}/arm", show_axes=False)
@@ -117,6 +125,10 @@ class ArmView:
         self._shown: dict[str, float | None] = {}
 
     def refresh(self, frame: LiveFrame) -> None:
+        with self._client.atomic():  # the arm, its ghost and colours move together
+            self._update(frame)
+
+    def _update(self, frame: LiveFrame) -> None:
         fact = self._facts.of(frame)
         if fact is not None and fact.angle_range_rad != self._range_of:
             self._draw_range(*fact.angle_range_rad)

@@ -20,6 +20,7 @@ from functools import partial
 import viser
 
 from control_core.pipeline import PipelinePhase
+from server.security import Role
 from server.services.live_control import LiveControlService, SetpointsView, TuningView
 from server.station_service import StationStatus
 from web.panel_context import LiveFrame, PanelContext, UiUser
@@ -44,7 +45,7 @@ def steering_refusal(
     if fact is None or session_id is None:
         return "no session on this station yet"
     if not fact.may_steer(user):
-        if user.role.value == "researcher":
+        if user.role is Role.RESEARCHER:
             return f"session {session_id} was created by {fact.clinician}: watch only"
         return f"the {user.role.value} role watches only"
     if not status.running:

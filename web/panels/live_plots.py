@@ -115,6 +115,7 @@ class LivePlots:
 
     def __init__(self, context: PanelContext) -> None:
         gui = context.gui
+        self._client = context.client
         self._charts: list[tuple[viser.GuiUplotHandle, tuple[str, ...]]] = []
         self._numbers: list[tuple[viser.GuiNumberHandle, Series]] = []
         self._last_t: float | None = None
@@ -148,12 +149,13 @@ class LivePlots:
         if t is None or t == self._last_t:
             return  # no new tick: nothing to resend
         self._last_t = t
-        for chart, fields in self._charts:
-            chart.data = uplot_data(window, fields)
-        for number, series in self._numbers:
-            value = newest(window, series.field)
-            if value is not None:
-                number.value = round(value, 3)  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+        with self._client.atomic():  # one wake-up of viser's loop, one update in the tab
+            for chart, fields in self._charts:
+                chart.data = uplot_data(window, fields)
+            for number, series in self._numbers:
+                value = newest(window, series.field)
+                if value is not None:
+                    number.value = round(value, 3)  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
 
 
 def build(context: PanelContext) -> LivePlots:
