@@ -27,7 +27,7 @@ from server.db import repository
 from server.runtime.runtime import ControlRuntime
 from server.security import Role
 from server.services.actor import Actor
-from server.station_service import Station
+from server.station_service import Station, StationStatus
 from tests.server.station_api import HOLD, USERS, StationApi, station_api
 from tests.waiting import wait_until
 from web.panel_context import LiveFrame, PanelContext, UiServices, UiUser
@@ -316,3 +316,27 @@ def test_the_arm_view_follows_theta_and_the_recruitment(
     arc = panel._range[0]
     low, high = snapshot["angle_range_rad"]
     np.testing.assert_allclose(arc.points[[0, -1]], arm_view.range_arc(low, high)[[0, -1]])  # type: ignore[attr-defined]
+
+
+def test_before_any_session_the_panels_show_nothing_and_cannot_act(
+    api: StationApi, server: viser.ViserServer
+) -> None:
+    context, client = tab(api, server, Role.CLINICIAN)
+    idle = LiveFrame(
+        StationStatus("station-a", None, False, "disarmed", False, False, [], 0, None, None), {}
+    )
+    plots = live_plots.build(context)
+    arm = arm_view.build(context)
+    control = live_control.build(context)
+    log = events.build(context)
+    for panel in (plots, arm, control, log):
+        panel.refresh(idle)
+    chart, fields = plots._charts[0]
+    assert [len(series) for series in chart.data] == [0] * (len(fields) + 1)
+    assert arm._range == ()  # no safe range to draw yet
+    assert control.target.disabled
+    assert control.state.content == "*no session on this station yet*"
+    assert log.log.content == "*No events yet.*"
+    log.note.value = "a note"  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+    log.add.value = True  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+    assert client.notifications == [("Annotation: refused", "no session to annotate yet")]
