@@ -1,19 +1,16 @@
 """The live panels on a live viser server (port 0), refreshed with frames of a real simulated
 session (the real app, virtual clock), their handles driven by assigning ``.value``.
 
-A viser ``ClientHandle`` exists only for a connected browser, so each tab here is
-:class:`Tab`: the server's own GUI and scene and a list of the notifications the tab got
-(the part of a client a panel uses: its camera too, which the
-server has only per client). The frames are built as the UI's publisher does, from the
+Each tab is a :class:`~tests.web.panel_tabs.Tab` (no browser); the frames come from the
 station's ring (the last 10 s); events are the session's stored log, newest first.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
-from contextlib import AbstractContextManager
-from dataclasses import dataclass, field, replace
-from typing import Any, cast
+from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,14 +20,14 @@ from sqlalchemy.engine import URL
 from control_core.gain_tuning import design_gain_from_curve
 from control_core.joint_angle import design_angle_controller
 from control_core.reference_shaping import NominalResponseShaper
-from server.db import repository
 from server.runtime.runtime import ControlRuntime
 from server.security import Role
-from server.services.actor import Actor
-from server.station_service import Station, StationStatus
-from tests.server.station_api import HOLD, USERS, StationApi, station_api
+from server.station_service import StationStatus
+from tests import budgets
+from tests.server.station_api import HOLD, StationApi, station_api
 from tests.waiting import wait_until
-from web.panel_context import LiveFrame, PanelContext, UiServices, UiUser
+from tests.web.panel_tabs import WINDOW_TICKS, Camera, frame_of, tab
+from web.panel_context import LiveFrame
 from web.panels import arm_view, events, live_control, live_plots
 from web.panels.arm_view import recruitment_colour, yaw
 from web.panels.live_control import slider_bounds
@@ -38,38 +35,7 @@ from web.panels.live_control import slider_bounds
 BEFORE = 110
 """Protocol ticks run before the panels act (closed loop is established by then)."""
 SETTLE = 200
-WINDOW_TICKS = 278
-"""10 s of ticks at 36 ms: what the publisher hands the panels."""
 TARGET = 0.1
-
-
-@dataclass
-class Camera:
-    position: tuple[float, float, float] = (3.0, 3.0, 3.0)
-    look_at: tuple[float, float, float] = (0.0, 0.0, 0.0)
-
-
-@dataclass
-class Tab:
-    """The part of a viser client a panel uses: GUI, scene, camera, atomic, notifications."""
-
-    server: viser.ViserServer
-    camera: Camera = field(default_factory=Camera)
-    notifications: list[tuple[str, str]] = field(default_factory=list)
-
-    @property
-    def gui(self) -> viser.GuiApi:
-        return self.server.gui
-
-    @property
-    def scene(self) -> viser.SceneApi:
-        return self.server.scene
-
-    def atomic(self) -> AbstractContextManager[None]:
-        return self.server.atomic()
-
-    def add_notification(self, title: str, body: str, **_style: Any) -> None:
-        self.notifications.append((title, body))
 
 
 @pytest.fixture(scope="module")
@@ -100,27 +66,6 @@ def running(api: StationApi, calibrated: str) -> Iterator[int]:
     yield session_id
     if api.ok(api.get(f"/sessions/{session_id}"))["ended_at"] is None:
         api.ok(api.post(f"/sessions/{session_id}/stop", Role.CLINICIAN))
-
-
-def tab(api: StationApi, server: viser.ViserServer, role: Role) -> tuple[PanelContext, Tab]:
-    state = api.app.state
-    with state.session_factory() as db:
-        actor = Actor.of(repository.get_user(db, USERS[role]))
-    services = UiServices(state.settings, state.session_factory, state.sessions, state.station)
-    client = Tab(server)
-    context = PanelContext(cast(viser.ClientHandle, client), UiUser(actor, role), services)
-    return context, client
-
-
-def frame_of(station: Station) -> LiveFrame:
-    """The latest frame as the publisher builds it: the ring's last 10 s (no events: the
-    app's own live publisher takes them from the live view)."""
-    view = station.view
-    assert view is not None
-    ring = view.ring
-    rows = ring.read(max(ring.written - WINDOW_TICKS, 0)).rows
-    window = {name: rows[:, index] for index, name in enumerate(ring.fields)}
-    return LiveFrame(station.status(), window)
 
 
 def runtime(api: StationApi) -> ControlRuntime:
@@ -340,3 +285,22 @@ def test_before_any_session_the_panels_show_nothing_and_cannot_act(
     log.note.value = "a note"  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
     log.add.value = True  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
     assert client.notifications == [("Annotation: refused", "no session to annotate yet")]
+
+
+@pytest.mark.timing
+def test_a_live_plots_refresh_stays_within_its_budget(
+    api: StationApi, server: viser.ViserServer, running: int
+) -> None:
+    context, _ = tab(api, server, Role.VIEWER)
+    panel = live_plots.build(context)
+    api.station.run_virtual(max_ticks=WINDOW_TICKS)  # a full 10 s window
+    durations = []
+    for _ in range(100):
+        api.station.run_virtual(max_ticks=3)  # the publisher's period: about three new ticks
+        frame = frame_of(api.station)
+        start = time.perf_counter()
+        panel.refresh(frame)
+        durations.append(time.perf_counter() - start)
+    p50, p95 = np.percentile(durations, [50, 95])
+    print(f"live plots refresh: p50 {1e3 * p50:.2f} ms, p95 {1e3 * p95:.2f} ms")
+    assert p95 <= budgets.UI_LIVE_PLOTS_REFRESH_P95_S
