@@ -27,7 +27,12 @@ from web.panels.arm_view import (
     yaw,
 )
 from web.panels.events import checked_note, event_log, event_words
-from web.panels.live_control import pole_for_gain, slider_bounds, steering_refusal
+from web.panels.live_control import (
+    pole_for_gain,
+    setpoints_text,
+    slider_bounds,
+    steering_refusal,
+)
 from web.panels.live_plots import uplot_data
 from web.panels.live_values import newest
 from web.panels.session_facts import SessionFact
@@ -163,3 +168,8 @@ def test_a_note_must_be_storable_text() -> None:
         with pytest.raises(ParameterError) as refused:
             checked_note(bad)
         assert refused.value.field == "note"
+
+
+def test_the_setpoints_source_in_words() -> None:
+    assert setpoints_text(None, None) == "Setpoints: protocol"
+    assert setpoints_text(0.1, 0.05) == "Setpoints: manual, θ_ref 0.100 rad, Tcc_d 0.050 rad/s²"

@@ -118,6 +118,10 @@ def test_the_target_slider_holds_the_angle_along_the_nominal_response(
     assert override.holding
     assert override.theta_target == TARGET
     assert panel.mode.content == "Setpoints: manual, θ_ref 0.100 rad, Tcc_d 0.050 rad/s²"
+    other_context, _ = tab(api, server, Role.CLINICIAN)  # another tab sees the hold
+    other = live_control.build(other_context)
+    other.refresh(frame_of(api.station))
+    assert other.mode.content == panel.mode.content
     api.station.run_virtual(max_ticks=SETTLE)
     window = frame_of(api.station).window
     reference = window["theta_ref"][window["theta_ref"] != 0.0]
@@ -133,6 +137,8 @@ def test_the_target_slider_holds_the_angle_along_the_nominal_response(
     panel.to_protocol.value = True  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
     assert not runtime(api).setpoint_override.holding
     assert panel.mode.content == "Setpoints: protocol"
+    other.refresh(frame_of(api.station))
+    assert other.mode.content == "Setpoints: protocol"
     assert client.notifications == []
 
 

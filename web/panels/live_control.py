@@ -62,6 +62,13 @@ def pole_for_gain(gain: float, slope: float) -> float:
     return 1.0 - gain * slope
 
 
+def setpoints_text(theta_ref_rad: float | None, Tcc_d: float | None) -> str:
+    """Where the setpoints come from: the protocol (None), or the manual targets held."""
+    if theta_ref_rad is None or Tcc_d is None:
+        return "Setpoints: protocol"
+    return f"Setpoints: manual, θ_ref {theta_ref_rad:.3f} rad, Tcc_d {Tcc_d:.3f} rad/s²"
+
+
 def slider_bounds(angle_range_rad: tuple[float, float]) -> tuple[float, float]:
     """The target slider's ends: one step inside the safe range at each side."""
     low, high = angle_range_rad
@@ -106,7 +113,7 @@ class LiveControl:
                 initial_value=0.0, disabled=True,
             )  # fmt: skip
             self.to_protocol = gui.add_button("Back to protocol", disabled=True)
-            self.mode = gui.add_markdown("Setpoints: protocol")
+            self.mode = gui.add_markdown(setpoints_text(None, None))
             self.muscles = {
                 muscle: MuscleControls(
                     pole=gui.add_number(
@@ -148,6 +155,9 @@ class LiveControl:
             self._refusal = refusal
             self._set_enabled(refusal is None)
             self.state.content = f"*{refusal}*" if refusal else "Steering the running session."
+        mode = self._shown_mode()
+        if mode != self.mode.content:  # another tab may have changed it
+            self.mode.content = mode
 
     def _follow(self, frame: LiveFrame) -> None:
         """Put the sliders at the loop's newest setpoints, without sending them."""
@@ -205,15 +215,20 @@ class LiveControl:
         self._show_mode(view)
 
     def _show_mode(self, view: SetpointsView | None) -> None:
-        if view is None:
-            return
-        if view.mode == "manual":
-            self.mode.content = (
-                f"Setpoints: manual, θ_ref {view.theta_ref_rad:.3f} rad, "
-                f"Tcc_d {view.Tcc_d:.3f} rad/s²"
-            )
-        else:
-            self.mode.content = "Setpoints: protocol"
+        if view is not None:
+            self.mode.content = setpoints_text(view.theta_ref_rad, view.Tcc_d)
+
+    def _shown_mode(self) -> str:
+        """The setpoints' source now, read from the session's runtime (what another tab set
+        shows here too)."""
+        station = self._context.services.station
+        view = None if station is None else station.view
+        if view is None or view.session_id != self._session_id:
+            return setpoints_text(None, None)
+        override = view.runtime.setpoint_override
+        if not override.holding:
+            return setpoints_text(None, None)
+        return setpoints_text(override.theta_target, override.Tcc_target)
 
     def _apply(self, muscle: int, _event: object = None) -> None:
         view = self._tune(muscle, float(self.muscles[muscle].pole.value), "Apply pole")
