@@ -1,14 +1,15 @@
 """The live panels on a live viser server (port 0), refreshed with frames of a real simulated
 session (the real app, virtual clock), their handles driven by assigning ``.value``.
 
-Each tab is a :class:`~tests.web.panel_tabs.Tab` (no browser); the frames come from the
+Each tab is a :class:`~tests.web.panel_tabs.SocketTab`: a real viser client without a
+browser, whose received notifications the tests read; the frames come from the
 station's ring (the last 10 s); events are the session's stored log, newest first.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from typing import Any
 
@@ -26,8 +27,8 @@ from server.station_service import StationStatus
 from tests import budgets
 from tests.server.station_api import HOLD, StationApi, station_api
 from tests.waiting import wait_until
-from tests.web.panel_tabs import WINDOW_TICKS, Camera, frame_of, tab
-from web.panel_context import LiveFrame
+from tests.web.panel_tabs import WINDOW_TICKS, SocketTab, context_of, frame_of
+from web.panel_context import LiveFrame, PanelContext
 from web.panels import arm_view, events, live_control, live_plots
 from web.panels.arm_view import recruitment_colour, yaw
 from web.panels.live_control import slider_bounds
@@ -49,6 +50,23 @@ def server() -> Iterator[viser.ViserServer]:
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     yield server
     server.stop()
+
+
+OpenTab = Callable[[Role], tuple[PanelContext, SocketTab]]
+
+
+@pytest.fixture
+def tab(api: StationApi, server: viser.ViserServer) -> Iterator[OpenTab]:
+    """Opens tabs on the server logged in as a role; closes them after the test."""
+    opened: list[SocketTab] = []
+
+    def open_tab(role: Role) -> tuple[PanelContext, SocketTab]:
+        opened.append(SocketTab(server))
+        return context_of(api, opened[-1], role), opened[-1]
+
+    yield open_tab
+    for socket_tab in opened:
+        socket_tab.close()
 
 
 @pytest.fixture(scope="module")
@@ -75,9 +93,9 @@ def runtime(api: StationApi) -> ControlRuntime:
 
 
 def test_live_plots_show_the_window_and_the_newest_numbers(
-    api: StationApi, server: viser.ViserServer, running: int
+    api: StationApi, tab: OpenTab, running: int
 ) -> None:
-    context, _ = tab(api, server, Role.VIEWER)
+    context, _ = tab(Role.VIEWER)
     panel = live_plots.build(context)
     frame = frame_of(api.station)
     panel.refresh(frame)
@@ -103,9 +121,9 @@ def test_live_plots_show_the_window_and_the_newest_numbers(
 
 
 def test_the_target_slider_holds_the_angle_along_the_nominal_response(
-    api: StationApi, server: viser.ViserServer, running: int
+    api: StationApi, tab: OpenTab, running: int
 ) -> None:
-    context, client = tab(api, server, Role.CLINICIAN)
+    context, client = tab(Role.CLINICIAN)
     panel = live_control.build(context)
     panel.refresh(frame_of(api.station))
     assert not panel.target.disabled
@@ -118,7 +136,7 @@ def test_the_target_slider_holds_the_angle_along_the_nominal_response(
     assert override.holding
     assert override.theta_target == TARGET
     assert panel.mode.content == "Setpoints: manual, θ_ref 0.100 rad, Tcc_d 0.050 rad/s²"
-    other_context, _ = tab(api, server, Role.CLINICIAN)  # another tab sees the hold
+    other_context, _ = tab(Role.CLINICIAN)  # another tab sees the hold
     other = live_control.build(other_context)
     other.refresh(frame_of(api.station))
     assert other.mode.content == panel.mode.content
@@ -139,13 +157,13 @@ def test_the_target_slider_holds_the_angle_along_the_nominal_response(
     assert panel.mode.content == "Setpoints: protocol"
     other.refresh(frame_of(api.station))
     assert other.mode.content == "Setpoints: protocol"
-    assert client.notifications == []
+    assert client.notifications() == []
 
 
 def test_apply_and_revert_of_a_pole_change_the_gain_and_back(
-    api: StationApi, server: viser.ViserServer, running: int
+    api: StationApi, tab: OpenTab, running: int
 ) -> None:
-    context, client = tab(api, server, Role.RESEARCHER)  # the session's creator
+    context, client = tab(Role.RESEARCHER)  # the session's creator
     panel = live_control.build(context)
     panel.refresh(frame_of(api.station))
     controls = panel.muscles[1]
@@ -175,13 +193,13 @@ def test_apply_and_revert_of_a_pole_change_the_gain_and_back(
     assert runtime(api).tick.pipeline.config.muscle(1).lambda_gain == pytest.approx(before)
     assert controls.revert.disabled
     assert runtime(api).tick.pipeline.config.muscle(2).lambda_gain == config.muscle(2).lambda_gain
-    assert client.notifications == []
+    assert client.notifications() == []
 
 
 def test_a_viewer_cannot_steer_and_a_refusal_is_a_notification(
-    api: StationApi, server: viser.ViserServer, running: int
+    api: StationApi, tab: OpenTab, running: int
 ) -> None:
-    context, client = tab(api, server, Role.VIEWER)
+    context, client = tab(Role.VIEWER)
     panel = live_control.build(context)
     panel.refresh(frame_of(api.station))
     handles = [panel.target, panel.cocontraction, panel.to_protocol]
@@ -195,15 +213,15 @@ def test_a_viewer_cannot_steer_and_a_refusal_is_a_notification(
 
     panel.target.value = TARGET  # type: ignore[misc]  # what a forged message would do: the service decides
     assert not runtime(api).setpoint_override.holding
-    [(title, body)] = client.notifications
+    [(title, body)] = client.notifications()
     assert title == "Setpoints: refused"
     assert body == "the viewer role may not set the setpoints of a session"
 
 
 def test_controls_grey_out_while_the_session_is_paused(
-    api: StationApi, server: viser.ViserServer, running: int
+    api: StationApi, tab: OpenTab, running: int
 ) -> None:
-    context, _ = tab(api, server, Role.CLINICIAN)
+    context, _ = tab(Role.CLINICIAN)
     panel = live_control.build(context)
     panel.refresh(frame_of(api.station))
     assert not panel.target.disabled
@@ -222,9 +240,9 @@ def stored_events(api: StationApi, session_id: int) -> list[dict[str, Any]]:
 
 
 def test_an_annotation_is_stored_and_the_log_reads_in_words(
-    api: StationApi, server: viser.ViserServer, running: int
+    api: StationApi, tab: OpenTab, running: int
 ) -> None:
-    context, client = tab(api, server, Role.CLINICIAN)
+    context, client = tab(Role.CLINICIAN)
     panel = events.build(context)
     wait_until(
         lambda: any(event["kind"] == "armed" for event in stored_events(api, running)),
@@ -246,15 +264,16 @@ def test_an_annotation_is_stored_and_the_log_reads_in_words(
     panel.refresh(replace(frame_of(api.station), events=stored_events(api, running)))
     assert panel.log.content.split("  \n")[0].endswith(" Note by clin — arm feels heavy")
     panel.add.value = True  # type: ignore[misc]  # an empty note is refused
-    assert client.notifications == [("Annotation: refused", "note: write a note first")]
+    assert client.notifications() == [("Annotation: refused", "note: write a note first")]
 
 
 def test_the_arm_view_follows_theta_and_the_recruitment(
-    api: StationApi, server: viser.ViserServer, running: int
+    api: StationApi, tab: OpenTab, running: int
 ) -> None:
-    context, client = tab(api, server, Role.VIEWER)
+    context, client = tab(Role.VIEWER)
     panel = arm_view.build(context)
-    assert client.camera == Camera(arm_view.CAMERA_POSITION, arm_view.CAMERA_LOOK_AT)
+    np.testing.assert_allclose(client.client.camera.position, arm_view.CAMERA_POSITION)
+    np.testing.assert_allclose(client.client.camera.look_at, arm_view.CAMERA_LOOK_AT)
     frame = frame_of(api.station)
     panel.refresh(frame)
     window = frame.window
@@ -270,9 +289,9 @@ def test_the_arm_view_follows_theta_and_the_recruitment(
 
 
 def test_before_any_session_the_panels_show_nothing_and_cannot_act(
-    api: StationApi, server: viser.ViserServer
+    api: StationApi, tab: OpenTab
 ) -> None:
-    context, client = tab(api, server, Role.CLINICIAN)
+    context, client = tab(Role.CLINICIAN)
     idle = LiveFrame(
         StationStatus("station-a", None, False, "disarmed", False, False, [], 0, None, None), {}
     )
@@ -290,14 +309,14 @@ def test_before_any_session_the_panels_show_nothing_and_cannot_act(
     assert log.log.content == "*No events yet.*"
     log.note.value = "a note"  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
     log.add.value = True  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
-    assert client.notifications == [("Annotation: refused", "no session to annotate yet")]
+    assert client.notifications() == [("Annotation: refused", "no session to annotate yet")]
 
 
 @pytest.mark.timing
 def test_a_live_plots_refresh_stays_within_its_budget(
-    api: StationApi, server: viser.ViserServer, running: int
+    api: StationApi, tab: OpenTab, running: int
 ) -> None:
-    context, _ = tab(api, server, Role.VIEWER)
+    context, _ = tab(Role.VIEWER)
     panel = live_plots.build(context)
     api.station.run_virtual(max_ticks=WINDOW_TICKS)  # a full 10 s window
     durations = []
