@@ -34,6 +34,7 @@ RANGE_POINTS = 33
 RELAXED = (190, 190, 190)
 RECRUITED = (220, 30, 30)
 ARM_COLOUR = (230, 200, 170)
+GHOST_COLOUR = (120, 160, 230)
 RANGE_COLOUR = (40, 160, 60)
 
 ROOT = "/arm_view"
@@ -105,7 +106,7 @@ class ArmView:
         for frame, opacity in ((f"{ROOT}/arm", None), (f"{ROOT}/ghost", 0.3)):
             scene.add_box(
                 f"{frame}/upper_arm",
-                color=ARM_COLOUR if opacity is None else (120, 160, 230),
+                color=ARM_COLOUR if opacity is None else GHOST_COLOUR,
                 dimensions=(UPPER_ARM_M, ARM_WIDTH_M, ARM_WIDTH_M),
                 position=(UPPER_ARM_M / 2, 0.0, 0.0),
                 opacity=opacity,
@@ -122,7 +123,8 @@ class ArmView:
         )
         self._range: tuple[viser.SceneNodeHandle, ...] = ()
         self._range_of: tuple[float, float] | None = None
-        self._shown: dict[str, float | None] = {}
+        self._shown: dict[str, float] = {}
+        self._colours = [RELAXED, RELAXED]
 
     def refresh(self, frame: LiveFrame) -> None:
         with self._client.atomic():  # the arm, its ghost and colours move together
@@ -140,12 +142,10 @@ class ArmView:
         if theta_ref is not None:
             self._ghost.wxyz = yaw(theta_ref)
         for muscle, deltoid in enumerate(self._deltoids, start=1):
-            field = f"lambda_hat{muscle}"
-            before = self._shown.get(field)
-            value = newest(window, field)
-            if value != before:
-                self._shown[field] = value
-                deltoid.color = recruitment_colour(value)
+            colour = recruitment_colour(newest(window, f"lambda_hat{muscle}"))
+            if colour != self._colours[muscle - 1]:  # sent only when it shows a change
+                self._colours[muscle - 1] = colour
+                deltoid.color = colour
 
     def _changed(self, window: Mapping[str, np.ndarray], field: str) -> float | None:
         """The newest value of ``field`` if it differs from the one shown (else None)."""
