@@ -63,7 +63,9 @@ def checked_note(text: str) -> str:
     if len(note) > MAX_NOTES_LENGTH:
         raise ParameterError("note", f"at most {MAX_NOTES_LENGTH} characters, got {len(note)}")
     if not is_storable_text(note):
-        raise ParameterError("note", "must be text without NUL characters")
+        raise ParameterError(
+            "note", "must be storable text (no NUL characters, no lone surrogates)"
+        )
     return note
 
 
