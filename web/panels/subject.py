@@ -1,0 +1,254 @@
+"""The subject panel: pick or register a subject; its record; its set-up's limits.
+
+Registering goes through the repository rule the REST API uses (a pseudonymous code); saving
+limits builds the same request model (:class:`~server.api.schemas.SetupCreate`) and saves a new
+set-up version as ``POST /subjects/{code}/setups`` does. A change that only lowers limits or
+narrows the range of motion is saved at once; one that raises anything opens a confirmation
+listing every value old -> new, and nothing is saved unless it is confirmed. Who may act is the
+REST API's rule: registering needs ``edit_subjects``, limits need ``edit_limits`` (clinicians);
+a viewer's inputs are disabled, and the service refuses anyway.
+"""
+
+from __future__ import annotations
+
+import viser
+from pydantic import ValidationError
+from sqlalchemy.orm import Session
+from viser._gui_handles import GuiModalHandle  # not exported by viser 1.1.1
+
+from server.api.schemas import SetupCreate
+from server.db import repository
+from server.db.models import User
+from server.db.repository import SUBJECT_CODE_RULE
+from server.protocol_schemas import parameter_error
+from server.security import Permission, has_permission, require_permission
+from web.panel_context import LiveFrame, PanelContext
+from web.panels.assign import assign
+from web.panels.limit_changes import ANGLE_MAX, ANGLE_MIN, LimitChange, channel_key, limit_changes
+from web.panels.subject_record import LIMIT_LABELS, record_markdown, setup_values, value_label
+
+NO_SUBJECT = "(choose a subject)"
+
+DEFAULT_CHANNELS = {1: "anterior_deltoid", 2: "posterior_deltoid"}
+"""The channels of a subject's first set-up: muscle 1 and muscle 2 of the station."""
+
+FIRST_LIMITS = {
+    "max_current_mA": 10.0,
+    "max_pulse_width_us": 200.0,
+    "max_charge_nC": 2000.0,
+    "max_current_slew_mA_per_pulse": 2.0,
+    "max_pulse_width_slew_us_per_pulse": 20.0,
+}
+"""What the form proposes for a first set-up; saving it is confirmed like any raise."""
+
+
+class SubjectPanel:
+    """The handles of one tab's subject panel and what its buttons do."""
+
+    def __init__(self, context: PanelContext) -> None:
+        self.context = context
+        role = context.user.role
+        self.may_register = has_permission(role, Permission.EDIT_SUBJECTS)
+        self.may_edit_limits = has_permission(role, Permission.EDIT_LIMITS)
+        gui = context.gui
+        self.folder = gui.add_folder("Subject")
+        with self.folder:
+            self.subject = gui.add_dropdown("Subject", (NO_SUBJECT,))
+            self.new_code = gui.add_text(
+                "New subject code", "", hint=SUBJECT_CODE_RULE, disabled=not self.may_register
+            )
+            self.register = gui.add_button("Register subject", disabled=not self.may_register)
+            self.record = gui.add_markdown("")
+            self.limits_folder = gui.add_folder("Set-up and limits")
+        self.inputs: dict[str, viser.GuiNumberHandle[float]] = {}
+        self.muscles: dict[int, str] = dict(DEFAULT_CHANNELS)
+        self.own_range: viser.GuiCheckboxHandle | None = None
+        self.save: viser.GuiButtonHandle | None = None
+        self.confirmation: GuiModalHandle | None = None
+        self.confirm: viser.GuiButtonHandle | None = None
+        self.confirmation_text: viser.GuiMarkdownHandle | None = None
+        self.cancel: viser.GuiButtonHandle | None = None
+        self._saved: dict[str, float | None] = {}
+        self.subject.on_update(lambda _: self.show())
+        self.register.on_click(lambda _: self.register_subject())
+        self.reload_codes()
+
+    # -- subjects ------------------------------------------------------------------------
+
+    @property
+    def code(self) -> str | None:
+        return None if self.subject.value == NO_SUBJECT else self.subject.value
+
+    def reload_codes(self, select: str | None = None) -> None:
+        codes = self.context.act(
+            "Subjects", lambda db: [s.code for s in repository.list_subjects(db)]
+        )
+        self.subject.options = (NO_SUBJECT, *(codes or []))
+        if select is not None:
+            assign(self.subject, select)
+
+    def register_subject(self) -> None:
+        code = self.new_code.value.strip()
+
+        def register(db: Session) -> str:
+            require_permission(self.context.user.role, Permission.EDIT_SUBJECTS)
+            user = db.get_one(User, self.context.user.actor.id)
+            return repository.create_subject(db, code=code, actor=user).code
+
+        if self.context.act("Register subject", register) is not None:
+            assign(self.new_code, "")
+            self.context.notify("Subject registered", f"{code} is registered.")
+            self.reload_codes(select=code)
+
+    # -- the record and the limits form ---------------------------------------------------
+
+    def show(self) -> None:
+        """Show the chosen subject's record and its limits in the form."""
+        code = self.code
+        if code is None:
+            self.record.content = ""
+            self._build_form(None)
+            return
+
+        def read(db: Session) -> tuple[str, dict[str, float | None], dict[int, str]]:
+            subject = repository.get_subject(db, code)
+            setup = repository.get_active_setup(db, subject)
+            muscles = (
+                dict(DEFAULT_CHANNELS)
+                if setup is None
+                else {row.channel: row.muscle for row in setup.channel_limits}
+            )
+            return record_markdown(db, code, list(muscles.values())), setup_values(setup), muscles
+
+        shown = self.context.act("Subject record", read)
+        if shown is None:
+            return
+        self.record.content, saved, self.muscles = shown
+        self._build_form(saved)
+
+    def _build_form(self, saved: dict[str, float | None] | None) -> None:
+        for handle in [*self.inputs.values(), self.own_range, self.save]:
+            if handle is not None:
+                handle.remove()
+        self.inputs, self.own_range, self.save = {}, None, None
+        if saved is None:
+            return
+        self._saved = saved
+        gui, locked = self.context.gui, not self.may_edit_limits
+        with self.limits_folder:
+            self.own_range = gui.add_checkbox(
+                "Own range of motion",
+                saved[ANGLE_MIN] is not None,
+                disabled=locked,
+                hint="Off: the model's safe range alone",
+            )
+            for key, default in ((ANGLE_MIN, -0.3), (ANGLE_MAX, 0.3)):
+                start = saved[key]
+                self.inputs[key] = gui.add_number(
+                    value_label(key),
+                    default if start is None else start,
+                    step=0.01,
+                    disabled=locked,
+                )
+            for channel, muscle in self.muscles.items():
+                for limit in LIMIT_LABELS:
+                    key = channel_key(channel, limit)
+                    value = saved.get(key)
+                    self.inputs[key] = gui.add_number(
+                        f"Channel {channel} ({muscle}): {LIMIT_LABELS[limit]}",
+                        FIRST_LIMITS[limit] if value is None else value,
+                        min=0.0,
+                        step=0.1,
+                        disabled=locked,
+                    )
+            self.save = gui.add_button("Save set-up", disabled=locked)
+        self.save.on_click(lambda _: self.save_setup())
+
+    def form_values(self) -> dict[str, float | None]:
+        """The set-up the form holds (as :func:`~web.panels.limit_changes.limit_changes` takes
+        it)."""
+        values: dict[str, float | None] = {
+            key: float(handle.value) for key, handle in self.inputs.items()
+        }
+        if self.own_range is None or not self.own_range.value:
+            return {**values, ANGLE_MIN: None, ANGLE_MAX: None}
+        return values
+
+    def save_setup(self) -> None:
+        """Save the form: at once if nothing is raised, else after the confirmation."""
+        values = self.form_values()
+        changes = limit_changes(self._saved, values)
+        if not changes:
+            self.context.notify("Set-up", "Nothing changed.")
+            return
+        raised = [change for change in changes if change.raises]
+        if raised:
+            self._confirm(changes, values)
+        else:
+            self._store(values)
+
+    def _confirm(self, changes: list[LimitChange], values: dict[str, float | None]) -> None:
+        lines = [
+            f"- {value_label(c.key)}: {c.describe()}" + (" **(raised)**" if c.raises else "")
+            for c in changes
+        ]
+        self.confirmation = self.context.gui.add_modal("Raise the limits?")
+        with self.confirmation:
+            self.confirmation_text = self.context.gui.add_markdown(
+                "These values allow more stimulation than the active set-up:\n\n" + "\n".join(lines)
+            )
+            self.confirm = self.context.gui.add_button("Confirm and save", color="red")
+            self.cancel = self.context.gui.add_button("Cancel")
+        self.confirm.on_click(lambda _: self._store(values))
+        self.cancel.on_click(lambda _: self._close_confirmation())
+
+    def _close_confirmation(self) -> None:
+        if self.confirmation is not None:
+            self.confirmation.close()
+        self.confirmation = self.confirm = self.confirmation_text = self.cancel = None
+
+    def _store(self, values: dict[str, float | None]) -> None:
+        self._close_confirmation()
+        code = self.code
+        if code is None:
+            return
+        body = {
+            "channel_limits": [
+                {
+                    "channel": channel,
+                    "muscle": muscle,
+                    **{limit: values[channel_key(channel, limit)] for limit in LIMIT_LABELS},
+                }
+                for channel, muscle in self.muscles.items()
+            ],
+            ANGLE_MIN: values[ANGLE_MIN],
+            ANGLE_MAX: values[ANGLE_MAX],
+        }
+
+        def store(db: Session) -> int:
+            require_permission(self.context.user.role, Permission.EDIT_LIMITS)
+            try:
+                request = SetupCreate.model_validate(body)
+            except ValidationError as error:
+                raise parameter_error(error) from None
+            setup = repository.create_setup_version(
+                db,
+                subject=repository.get_subject(db, code),
+                channel_limits=[limits.channel_setup() for limits in request.channel_limits],
+                actor=db.get_one(User, self.context.user.actor.id),
+                range_of_motion_rad=request.range_of_motion_rad(),
+            )
+            return setup.version
+
+        version = self.context.act("Save set-up", store)
+        if version is not None:
+            self.context.notify("Set-up saved", f"Set-up v{version} of {code} is now active.")
+            self.show()
+
+    def refresh(self, frame: LiveFrame) -> None:
+        """The record changes by actions, not by ticks: nothing to update per frame."""
+
+
+def build(context: PanelContext) -> SubjectPanel:
+    """The subject panel of one tab."""
+    return SubjectPanel(context)
