@@ -79,8 +79,8 @@ def test_a_registered_subject_is_in_the_database_and_chosen(
     assert context.errors == []
     with api.app.state.session_factory() as db:
         assert repository.get_subject(db, "P-017").code == "P-017"
-    assert panel.subject.value == "P-017"
-    assert "P-017" in panel.subject.options
+    assert panel.subject.dropdown.value == "P-017"
+    assert "P-017" in panel.subject.dropdown.options
     assert "**Set-up:** none yet" in panel.record.content
 
 

@@ -25,9 +25,8 @@ from server.security import Permission, has_permission, require_permission
 from web.panel_context import LiveFrame, PanelContext
 from web.panels.assign import assign
 from web.panels.limit_changes import ANGLE_MAX, ANGLE_MIN, LimitChange, channel_key, limit_changes
+from web.panels.subject_choice import SubjectChoice
 from web.panels.subject_record import LIMIT_LABELS, record_markdown, setup_values, value_label
-
-NO_SUBJECT = "(choose a subject)"
 
 DEFAULT_CHANNELS = {1: "anterior_deltoid", 2: "posterior_deltoid"}
 """The channels of a subject's first set-up: muscle 1 and muscle 2 of the station."""
@@ -53,7 +52,7 @@ class SubjectPanel:
         gui = context.gui
         self.folder = gui.add_folder("Subject")
         with self.folder:
-            self.subject = gui.add_dropdown("Subject", (NO_SUBJECT,))
+            self.subject = SubjectChoice(context, self.show)
             self.new_code = gui.add_text(
                 "New subject code", "", hint=SUBJECT_CODE_RULE, disabled=not self.may_register
             )
@@ -69,7 +68,6 @@ class SubjectPanel:
         self.confirmation_text: viser.GuiMarkdownHandle | None = None
         self.cancel: viser.GuiButtonHandle | None = None
         self._saved: dict[str, float | None] = {}
-        self.subject.on_update(lambda _: self.show())
         self.register.on_click(lambda _: self.register_subject())
         self.reload_codes()
 
@@ -77,15 +75,11 @@ class SubjectPanel:
 
     @property
     def code(self) -> str | None:
-        return None if self.subject.value == NO_SUBJECT else self.subject.value
+        return self.subject.code
 
     def reload_codes(self, select: str | None = None) -> None:
-        codes = self.context.act(
-            "Subjects", lambda db: [s.code for s in repository.list_subjects(db)]
-        )
-        self.subject.options = (NO_SUBJECT, *(codes or []))
-        if select is not None:
-            assign(self.subject, select)
+        """Read the subjects' codes again; choose ``select`` if given."""
+        self.subject.reload(select)
 
     def register_subject(self) -> None:
         code = self.new_code.value.strip()
