@@ -89,6 +89,30 @@ def test_a_viewer_sees_the_steps_but_cannot_start_one(api: StationApi) -> None:
         server.stop()
 
 
+def test_a_redone_calibration_is_a_new_session_and_a_newer_version(
+    api: StationApi, tab: Tab
+) -> None:
+    panel, _ = tab
+    code = api.subject("G-5")
+    panel.reload_codes(select=code)
+    first = panel.steps[CALIBRATE[1]]
+    click(first.start)
+    assert first.session_id is not None
+    run_created_session(api, first.session_id, panel)
+    assert needs(panel)[CALIBRATE[2]] == ["needs the calibration of muscle 1 accepted or redone"]
+    assert panel.steps[CALIBRATE[2]].start.disabled
+    earlier = first.session_id
+    click(first.redo)
+    assert first.session_id == earlier + 1
+    run_created_session(api, first.session_id, panel)
+    versions = api.ok(api.get(f"/subjects/{code}/calibrations/anterior_deltoid"))
+    assert versions["active_version"] == 2
+    sources = [v["raw_data"]["source_session_id"] for v in versions["versions"]]
+    assert sources == [earlier, first.session_id]
+    click(first.accept)
+    assert needs(panel)[CALIBRATE[2]] == []
+
+
 def test_a_steps_reference_is_previewed_tick_by_tick(tab: Tab) -> None:
     panel, context = tab
     reference = panel.reference

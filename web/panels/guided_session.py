@@ -19,7 +19,6 @@ ends the step reads the session's recording for its plot.
 from __future__ import annotations
 
 import math
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +33,7 @@ from server.db import repository
 from server.db.errors import NotFoundError
 from server.db.recording import Recording, read_recording
 from server.export import ExportFormat
-from server.export.archive import export_download
+from server.export.archive import export_directory, export_download
 from server.protocol_schemas import DEFAULT_PROCEDURE_TIMEOUT_S
 from server.security import Permission, has_permission, require_permission
 from server.services import session_queries
@@ -364,7 +363,7 @@ class GuidedSessionPanel:
         session_id = self.steps[CONTROL].session_id
         if session_id is None:
             return
-        with tempfile.TemporaryDirectory(prefix="fes-ui-export-") as directory:
+        with export_directory() as directory:
             path = self.context.act(
                 "Export",
                 lambda db: export_download(db, session_id, ExportFormat.CSV, Path(directory)),
