@@ -165,7 +165,21 @@ def run_created_session(api: StationApi, session_id: int, panel: GuidedSessionPa
     actor = Actor.of(clinician)
     sessions.arm(session_id, actor)
     sessions.start(session_id, actor)
-    panel.refresh(LiveFrame(api.station.status(), {}))
+    api.station.run_virtual(max_ticks=10)
+    step = next(s for s in panel.steps.values() if s.session_id == session_id)
+    latest = api.station.status().latest
+    assert latest is not None
+    window = {name: np.array([value]) for name, value in latest.items()}
+    panel.refresh(LiveFrame(api.station.status(), window))
+    assert step.status.content.startswith(f"Session {session_id} running: ")
+    assert f"muscle 1: v {latest['v1']:.3f}, {latest['stim_current_mA1']:.3f} mA" in (
+        step.status.content
+    )
+    if step.progress is not None:  # the ticks run of a procedure's 60 s timeout
+        ticks = api.station.status().ticks
+        assert ticks > 0
+        assert step.progress.visible
+        assert step.progress.value == pytest.approx(100.0 * ticks * SAMPLE_PERIOD_S / 60.0)
     api.station.run_virtual()
     api.wait_for_end(session_id)
     panel.refresh(LiveFrame(api.station.status(), {}))

@@ -388,13 +388,29 @@ class GuidedSessionPanel:
             self._live = step.session_id
             phase = (status.phase or "starting").replace("_", " ")
             elapsed = status.ticks * SAMPLE_PERIOD_S
-            step.status.content = f"Session {step.session_id} running: {phase}, {elapsed:.3f} s."
+            step.status.content = (
+                f"Session {step.session_id} running: {phase}, {elapsed:.3f} s."
+                + _latest_stimulation(frame)
+            )
             if step.progress is not None:
                 step.progress.visible = True
                 assign(step.progress, min(100.0, 100.0 * elapsed / DEFAULT_PROCEDURE_TIMEOUT_S))
         elif self._live is not None:
             self._live = None
             self.update()
+
+
+def _latest_stimulation(frame: LiveFrame) -> str:
+    """The intensity, current and λ̂ of each muscle at the window's last tick, in words."""
+    window = frame.window
+    if "v1" not in window or len(window["v1"]) == 0:
+        return ""
+    parts = [
+        f"muscle {m}: v {window[f'v{m}'][-1]:.3f}, {window[f'stim_current_mA{m}'][-1]:.3f} mA, "
+        f"λ̂ {window[f'lambda_hat{m}'][-1]:.3f}"
+        for m in MUSCLES
+    ]
+    return " Now " + "; ".join(parts) + "."
 
 
 def _needs_range(calibrated: dict[int, dict[str, Any]], muscles: Any) -> list[str]:
