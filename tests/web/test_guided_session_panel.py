@@ -99,7 +99,9 @@ def test_a_redone_calibration_is_a_new_session_and_a_newer_version(
     click(first.start)
     assert first.session_id is not None
     run_created_session(api, first.session_id, panel)
-    assert needs(panel)[CALIBRATE[2]] == ["needs the calibration of muscle 1 accepted or redone"]
+    assert needs(panel)[CALIBRATE[2]] == [
+        "needs the calibration of muscle 1 accepted (or redone, then accepted)"
+    ]
     assert panel.steps[CALIBRATE[2]].start.disabled
     earlier = first.session_id
     click(first.redo)

@@ -31,12 +31,14 @@ from viser._gui_handles import GuiProgressBarHandle  # not exported by viser 1.1
 from control_core.signals import SAMPLE_PERIOD_S
 from server.db import repository
 from server.db.errors import NotFoundError
+from server.db.models import SessionState, StimulationSetup
 from server.db.recording import Recording, read_recording
 from server.export import ExportFormat
 from server.export.archive import export_directory, export_download
 from server.protocol_schemas import DEFAULT_PROCEDURE_TIMEOUT_S
 from server.security import Permission, has_permission, require_permission
 from server.services import session_queries
+from server.services.session_queries import SessionView
 from server.services.session_snapshot import MUSCLES
 from web.panel_context import LiveFrame, PanelContext
 from web.panels.assign import assign
@@ -95,7 +97,9 @@ class SubjectFacts:
     """Active calibration values per muscle index (absent: none)."""
 
 
-def _muscles(subject_setup: Any, channels: tuple[int, int]) -> dict[int, str]:
+def _muscles(subject_setup: StimulationSetup | None, channels: tuple[int, int]) -> dict[int, str]:
+    """Each muscle's name in the set-up (muscle i is on the station's i-th channel), for the
+    muscles whose channel the set-up has."""
     if subject_setup is None:
         return {}
     by_channel = {row.channel: row.muscle for row in subject_setup.channel_limits}
@@ -248,7 +252,7 @@ class GuidedSessionPanel:
     def _pending(self, key: str) -> list[str]:
         step = self.steps[key]
         if step.session_id is not None and not step.accepted:
-            return [f"needs the {step.title} accepted or redone"]
+            return [f"needs the {step.title} accepted (or redone, then accepted)"]
         return []
 
     # -- running a step ------------------------------------------------------------------
@@ -308,7 +312,7 @@ class GuidedSessionPanel:
             return
         ended = f"Session {session_id} {view.state.value}: {view.end_reason}."
         if step.accept is not None:
-            step.accept.disabled = step.accepted or view.state.value != "finished"
+            step.accept.disabled = step.accepted or view.state is not SessionState.FINISHED
         if step.key == CONTROL:
             step.status.content = ended
             self._show_summary(session_id, view, recording)
@@ -331,7 +335,9 @@ class GuidedSessionPanel:
             v, measured, fitted = recruitment(recording, muscle, values)
             step.plot.data = (v, measured, fitted)
 
-    def _show_summary(self, session_id: int, view: Any, recording: Recording | None) -> None:
+    def _show_summary(
+        self, session_id: int, view: SessionView, recording: Recording | None
+    ) -> None:
         if recording is None:
             self.summary.content = f"Session {session_id} has no recording."
             return
@@ -443,7 +449,7 @@ def _state(step: Step) -> str:
     return "waiting: " + step.needs[0] if step.needs else "ready"
 
 
-def _ended(db: Session, session_id: int) -> tuple[Any, Recording | None]:
+def _ended(db: Session, session_id: int) -> tuple[SessionView, Recording | None]:
     view = session_queries.session_view(db, session_queries.get_session(db, session_id))
     if view.ended_at is None:
         return view, None
