@@ -4,6 +4,10 @@ The ScienceMode 2, framed-serial and Razor decoders never raise on line noise: b
 skip while resynchronising are gathered and reported as one error record per run of garbage
 (docs/safety.md: bad input gets a clear report), at most :data:`MAX_DISCARD_RECORD_BYTES` each, so
 a stream of noise cannot grow one record without bound.
+
+Decoding stays linear in its input however much arrives in one call: a decoder scans its buffer
+by offset, copies each skipped byte once (into its record, here) and deletes the consumed prefix
+once per ``feed``, never once per record.
 """
 
 from __future__ import annotations
@@ -25,14 +29,14 @@ class DiscardedBytes(Generic[R]):
         self._data = bytearray()
         self._reason = ""
 
-    def add(self, data: bytes, reason: str, out: list) -> None:
-        """Skip ``data``; a run's first reason names it. Full runs are reported into ``out``."""
-        while data:
+    def add(self, source: bytes | bytearray, start: int, end: int, reason: str, out: list) -> None:
+        """Skip ``source[start:end]``; a run's first reason names it. Full runs go into ``out``."""
+        while start < end:
             if not self._data:
                 self._reason = reason
-            room = MAX_DISCARD_RECORD_BYTES - len(self._data)
-            self._data += data[:room]
-            data = data[room:]
+            take = min(end - start, MAX_DISCARD_RECORD_BYTES - len(self._data))
+            self._data += source[start : start + take]
+            start += take
             if len(self._data) >= MAX_DISCARD_RECORD_BYTES:
                 self.flush(out)
 

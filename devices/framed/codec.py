@@ -387,37 +387,51 @@ class FrameDecoder:
             self._float = struct.Struct(f"{order}{len(spec.channel_names)}f")
 
     def feed(self, data: bytes) -> list[Frame | FrameDecodeError]:
-        """Add received bytes; return every frame and error record completed by them."""
-        self._buffer += data
+        """Add received bytes; return every frame and error record completed by them.
+
+        The scan runs by offset and drops the consumed bytes once per call, so one call costs
+        time linear in its input however much garbage it holds.
+        """
+        buf = self._buffer
+        buf += data
         out: list[Frame | FrameDecodeError] = []
-        sync, size = self.spec.sync, self.spec.frame_bytes
-        while self._buffer:
-            start = self._buffer.find(sync)
-            if start != 0:
+        sync, frame_size = self.spec.sync, self.spec.frame_bytes
+        position = 0
+        size = len(buf)
+        while position < size:
+            start = buf.find(sync, position)
+            if start != position:
                 # Keep a possible partial header at the end of the buffer.
-                end = start if start > 0 else max(0, len(self._buffer) - len(sync) + 1)
-                self._discard(end, "bytes outside a frame (no sync header)", out)
+                end = start if start >= 0 else max(position, size - len(sync) + 1)
+                reason = "bytes outside a frame (no sync header)"
+                self._discards.add(buf, position, end, reason, out)
+                position = end
                 if start < 0:
                     break
                 continue
             self._discards.flush(out)
-            if len(self._buffer) < size:
+            if size - position < frame_size:
                 break
-            frame = bytes(self._buffer[:size])
+            frame = bytes(buf[position : position + frame_size])
             reason = self._check(frame)
             if reason:
-                self._discard(1, reason, out)
+                self._discards.add(buf, position, position + 1, reason, out)
+                position += 1
                 continue
             out.append(self._parse(frame))
-            del self._buffer[:size]
+            position += frame_size
+        del buf[:position]
         return out
 
     def flush(self) -> list[FrameDecodeError]:
         """End of stream: report whatever is still buffered as discarded."""
-        out: list[Frame | FrameDecodeError] = []
-        self._discard(len(self._buffer), "incomplete frame at end of stream", out)
+        out: list[FrameDecodeError] = []
+        self._discards.add(
+            self._buffer, 0, len(self._buffer), "incomplete frame at end of stream", out
+        )
+        self._buffer.clear()
         self._discards.flush(out)
-        return [record for record in out if isinstance(record, FrameDecodeError)]
+        return out
 
     def _check(self, frame: bytes) -> str:
         """Reason why a complete candidate frame is invalid, or "" if it is valid."""
@@ -453,11 +467,6 @@ class FrameDecoder:
             if spec.trigger:
                 triggers.append(frame[offset + n_channels * width])
         return Frame(counter, tuple(samples), tuple(triggers) if spec.trigger else None, dropped)
-
-    def _discard(self, count: int, reason: str, out: list[Frame | FrameDecodeError]) -> None:
-        data = bytes(self._buffer[:count])
-        del self._buffer[:count]
-        self._discards.add(data, reason, out)
 
 
 # --- Specs from TOML files --------------------------------------------------------------------

@@ -181,9 +181,9 @@ class ParseError:
 Sample = Angles | AnglesAndMotion | SensorVector | Synch | FirmwareError | ErrorCounts
 
 
-def _is_partial(buf: bytearray, prefix: bytes, complete_length: int) -> bool:
-    """True if ``buf`` may still become a complete ``prefix``-led item of ``complete_length``."""
-    return len(buf) < complete_length and prefix.startswith(bytes(buf[: len(prefix)]))
+def _is_partial(buf: bytearray, at: int, prefix: bytes, complete_length: int) -> bool:
+    """True if ``buf[at:]`` may still become a complete ``prefix``-led item of that length."""
+    return len(buf) - at < complete_length and prefix.startswith(bytes(buf[at : at + len(prefix)]))
 
 
 class _MalformedError(Exception):
@@ -265,6 +265,8 @@ class RazorParser:
         self._buffer = bytearray()
         self._synced = output.frame_bytes == 0
         self._discards: DiscardedBytes[ParseError] = DiscardedBytes(ParseError)
+        #: Bytes at the buffer's start already parsed in the current :meth:`feed`.
+        self._consumed = 0
 
     @property
     def output(self) -> RazorOutput:
@@ -276,64 +278,78 @@ class RazorParser:
         return self._synced
 
     def feed(self, data: bytes) -> list[Sample | ParseError]:
-        """Add received bytes; return every sample and error record completed by them."""
-        self._buffer += data
+        """Add received bytes; return every sample and error record completed by them.
+
+        The scan runs by offset (a line is searched for its newline over at most
+        :data:`MAX_LINE_BYTES` bytes) and drops the consumed bytes once per call, so one call
+        costs time linear in its input.
+        """
+        buf = self._buffer
+        buf += data
         out: list[Sample | ParseError] = []
         binary = self._output.frame_bytes > 0
-        while self._buffer:
-            buf = self._buffer
-            if _is_partial(buf, SYNCH_PREFIX, _SYNCH_REPLY_BYTES):
+        position: int | None = 0
+        while position is not None and position < len(buf):
+            if _is_partial(buf, position, SYNCH_PREFIX, _SYNCH_REPLY_BYTES):
                 break
-            if buf.startswith(SYNCH_PREFIX):
-                self._synch_reply(out)
+            if buf.startswith(SYNCH_PREFIX, position):
+                position = self._synch_reply(position, out)
             elif binary and not self._synced:
-                if not self._skip_to_synch(out):
-                    break
-            elif binary and _is_partial(buf, _ERROR_PREFIX, len(_ERROR_PREFIX)):
+                position = self._skip_to_synch(position, out)
+            elif binary and _is_partial(buf, position, _ERROR_PREFIX, len(_ERROR_PREFIX)):
                 break
-            elif binary and not buf.startswith(_ERROR_PREFIX):
-                if not self._binary_frame(out):
-                    break
-            elif not self._text_line(out):
-                break
+            elif binary and not buf.startswith(_ERROR_PREFIX, position):
+                position = self._binary_frame(position, out)
+            else:
+                position = self._text_line(position, out)
+        del buf[: self._consumed]
+        self._consumed = 0
         return out
 
     def flush(self) -> list[ParseError]:
         """End of stream: report whatever is still buffered."""
         out: list[Sample | ParseError] = []
-        self._discard(bytes(self._buffer), out)
+        self._discard(0, len(self._buffer), out)
         self._buffer.clear()
         self._discards.flush(out)
         return [record for record in out if isinstance(record, ParseError)]
 
-    def _synch_reply(self, out: list[Sample | ParseError]) -> None:
-        """Consume the complete synch reply at the buffer start."""
+    def _consume(self, end: int) -> int:
+        """Mark ``buffer[:end]`` consumed (deleted at the end of :meth:`feed`); returns ``end``."""
+        self._consumed = end
+        return end
+
+    def _synch_reply(self, at: int, out: list[Sample | ParseError]) -> int:
+        """Consume the complete synch reply at offset ``at``."""
         self._discards.flush(out)
-        reply = bytes(self._buffer[:_SYNCH_REPLY_BYTES])
-        del self._buffer[:_SYNCH_REPLY_BYTES]
+        reply = bytes(self._buffer[at : at + _SYNCH_REPLY_BYTES])
         if reply.endswith(_LINE_END):
             out.append(Synch(reply[len(SYNCH_PREFIX) : len(SYNCH_PREFIX) + 2]))
             self._synced = True
         else:
             out.append(ParseError("synch reply not ended by \\r\\n", reply))
+        return self._consume(at + _SYNCH_REPLY_BYTES)
 
-    def _skip_to_synch(self, out: list[Sample | ParseError]) -> bool:
+    def _skip_to_synch(self, at: int, out: list[Sample | ParseError]) -> int | None:
         """Unsynchronised binary stream: drop bytes up to the next synch reply, if any."""
-        position = self._buffer.find(SYNCH_PREFIX, 1)
+        buf = self._buffer
+        position = buf.find(SYNCH_PREFIX, at + 1)
         # Keep a possible partial "#SYNCH" at the end of the buffer for the next feed.
-        keep_from = position if position >= 0 else max(1, len(self._buffer) - len(SYNCH_PREFIX))
-        self._discard(bytes(self._buffer[:keep_from]), out)
-        del self._buffer[:keep_from]
-        return position >= 0
+        keep_from = position if position >= 0 else max(at + 1, len(buf) - len(SYNCH_PREFIX))
+        self._discard(at, keep_from, out)
+        self._consume(keep_from)
+        return keep_from if position >= 0 else None
 
-    def _discard(self, data: bytes, out: list[Sample | ParseError]) -> None:
-        self._discards.add(data, "binary stream outside synch (no synch reply yet)", out)
+    def _discard(self, start: int, end: int, out: list[Sample | ParseError]) -> None:
+        self._discards.add(
+            self._buffer, start, end, "binary stream outside synch (no synch reply yet)", out
+        )
 
-    def _binary_frame(self, out: list[Sample | ParseError]) -> bool:
+    def _binary_frame(self, at: int, out: list[Sample | ParseError]) -> int | None:
         size = self._output.frame_bytes
-        if len(self._buffer) < size:
-            return False
-        frame = bytes(self._buffer[:size])
+        if len(self._buffer) - at < size:
+            return None
+        frame = bytes(self._buffer[at : at + size])
         values = struct.unpack(f"<{size // 4}f", frame)
         try:
             if not all(math.isfinite(v) for v in values):
@@ -352,27 +368,25 @@ class RazorParser:
         except _MalformedError as error:
             out.append(ParseError(f"synch lost, implausible binary frame: {error}", frame))
             self._synced = False
-            del self._buffer[:size]
-            return True
+            return self._consume(at + size)
         out.extend(samples)
-        del self._buffer[:size]
-        return True
+        return self._consume(at + size)
 
-    def _text_line(self, out: list[Sample | ParseError]) -> bool:
-        end = self._buffer.find(b"\n")
+    def _text_line(self, at: int, out: list[Sample | ParseError]) -> int | None:
+        buf = self._buffer
+        end = buf.find(b"\n", at, at + MAX_LINE_BYTES + 1)
         if end < 0:
-            if len(self._buffer) > MAX_LINE_BYTES:
-                out.append(ParseError("line too long", bytes(self._buffer[:MAX_LINE_BYTES])))
-                del self._buffer[:MAX_LINE_BYTES]
-                return True
-            return False
-        raw = bytes(self._buffer[: end + 1])
-        del self._buffer[: end + 1]
+            if len(buf) - at > MAX_LINE_BYTES:
+                out.append(ParseError("line too long", bytes(buf[at : at + MAX_LINE_BYTES])))
+                return self._consume(at + MAX_LINE_BYTES)
+            return None
+        raw = bytes(buf[at : end + 1])
+        self._consume(end + 1)
         line = raw.rstrip(b"\r\n")
         try:
             result = _parse_line(line)
         except _MalformedError as error:
             out.append(ParseError(str(error), raw))
-            return True
+            return end + 1
         out.append(result)
-        return True
+        return end + 1

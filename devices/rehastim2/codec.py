@@ -39,7 +39,6 @@ STOP_BYTE = 0x0F
 STUFFING_BYTE = 0x81
 STUFFING_KEY = 0x55
 SPECIAL_BYTES = frozenset({START_BYTE, STOP_BYTE, STUFFING_BYTE, STUFFING_KEY})
-_ESCAPED_SPECIALS = frozenset(value ^ STUFFING_KEY for value in SPECIAL_BYTES)
 #: "data < 61 bytes" (SM2-PDF §2.2).
 MAX_DATA_BYTES = 60
 #: Packet number and command plus data, every byte stuffed in the worst case.
@@ -539,7 +538,6 @@ def parse_single_pulse(data: bytes) -> SinglePulse:
 # --- Incremental decoder ----------------------------------------------------------------------
 
 _WAIT = "wait"
-#: Discarded bytes are reported in records of at most this size (bounded memory on a flood).
 
 
 class PacketDecoder:
@@ -553,6 +551,12 @@ class PacketDecoder:
     bytes are reported as one record, with the reason of the first failure, when the next start
     byte (or :meth:`flush`) ends the run, so packets and records together account for every byte
     exactly once and the output does not depend on how the stream is split into chunks.
+
+    Liberal in what it accepts: the byte after a stuffing byte is un-stuffed by the key whatever
+    it is, so a client that escapes more bytes than the four special ones (pyScienceMode also
+    escapes 0x0A as ``81 5F``) is understood; :func:`stuff` escapes exactly the four. The scan
+    runs by offset and drops the consumed bytes once per call, so one call costs time linear in
+    its input.
     """
 
     def __init__(self) -> None:
@@ -561,85 +565,87 @@ class PacketDecoder:
 
     def feed(self, data: bytes) -> list[Packet | DecodeError]:
         """Add received bytes; return every packet and error record completed by them."""
-        self._buffer += data
+        buf = self._buffer
+        buf += data
         out: list[Packet | DecodeError] = []
-        while self._buffer:
-            start = self._buffer.find(START_BYTE)
-            if start != 0:
-                end = len(self._buffer) if start < 0 else start
-                self._discard(end, "bytes outside a packet (no start byte 0xF0)", out)
+        position = 0
+        size = len(buf)
+        while position < size:
+            start = buf.find(START_BYTE, position)
+            if start != position:
+                end = size if start < 0 else start
+                self._discards.add(
+                    buf, position, end, "bytes outside a packet (no start byte 0xF0)", out
+                )
+                position = end
                 continue
             self._discards.flush(out)
-            verdict = self._examine()
+            verdict = self._examine(position)
             if verdict == _WAIT:
                 break
             if isinstance(verdict, str):
-                self._discard(1, verdict, out)
+                self._discards.add(buf, position, position + 1, verdict, out)
+                position += 1
             else:
                 packet, length = verdict
                 out.append(packet)
-                del self._buffer[:length]
+                position += length
+        del buf[:position]
         return out
 
     def flush(self) -> list[DecodeError]:
         """End of stream: report whatever is still buffered as discarded."""
-        out: list[Packet | DecodeError] = []
-        self._discard(len(self._buffer), "incomplete packet at end of stream", out)
+        out: list[DecodeError] = []
+        self._discards.add(
+            self._buffer, 0, len(self._buffer), "incomplete packet at end of stream", out
+        )
+        self._buffer.clear()
         self._discards.flush(out)
-        return [record for record in out if isinstance(record, DecodeError)]
+        return out
 
-    def _discard(self, count: int, reason: str, out: list[Packet | DecodeError]) -> None:
-        data = bytes(self._buffer[:count])
-        del self._buffer[:count]
-        self._discards.add(data, reason, out)
-
-    def _examine(self) -> str | tuple[Packet, int]:
-        """Judge the candidate packet at the buffer start (which is a start byte).
+    def _examine(self, at: int) -> str | tuple[Packet, int]:
+        """Judge the candidate packet at offset ``at`` of the buffer (a start byte).
 
         Returns ``"wait"`` when more bytes are needed, the reason why the candidate is invalid,
         or ``(packet, length in bytes)``. Checks run in stream order, so the verdict does not
         depend on how much of a longer stream is already buffered.
         """
         buf = self._buffer
-        if len(buf) < 1 + _HEADER_BYTES:
-            if (len(buf) > 1 and buf[1] != STUFFING_BYTE) or (
-                len(buf) > 3 and buf[3] != STUFFING_BYTE
+        size = len(buf)
+        if size - at < 1 + _HEADER_BYTES:
+            if (size - at > 1 and buf[at + 1] != STUFFING_BYTE) or (
+                size - at > 3 and buf[at + 3] != STUFFING_BYTE
             ):
                 return "header without stuffing byte 0x81 at its fixed positions"
             return _WAIT
-        if buf[1] != STUFFING_BYTE or buf[3] != STUFFING_BYTE:
+        if buf[at + 1] != STUFFING_BYTE or buf[at + 3] != STUFFING_BYTE:
             return "header without stuffing byte 0x81 at its fixed positions"
-        length = buf[4] ^ STUFFING_KEY
+        length = buf[at + 4] ^ STUFFING_KEY
         if not 2 <= length <= MAX_STUFFED_BODY:
             return f"length {length} outside 2…{MAX_STUFFED_BODY}"
-        body_end = 1 + _HEADER_BYTES + length
-        available = min(body_end, len(buf))
-        position = 1 + _HEADER_BYTES
+        body_end = at + 1 + _HEADER_BYTES + length
+        available = min(body_end, size)
+        position = at + 1 + _HEADER_BYTES
         while position < available:
             byte = buf[position]
             if byte == STUFFING_BYTE:
                 if position + 1 >= body_end:
                     return "stuffing byte 0x81 at the end of the body"
-                if position + 1 >= available:
-                    return _WAIT
-                if buf[position + 1] not in _ESCAPED_SPECIALS:
-                    return f"0x81 0x{buf[position + 1]:02X} escapes no special byte"
                 position += 2
                 continue
             if byte in SPECIAL_BYTES:
                 return f"unescaped special byte 0x{byte:02X} in the body"
             position += 1
-        if len(buf) <= body_end:
+        if size <= body_end:
             return _WAIT
         if buf[body_end] != STOP_BYTE:
             return f"no stop byte 0x0F after {length} body bytes"
-        frame = bytes(buf[: body_end + 1])
-        body = frame[1 + _HEADER_BYTES : body_end]
-        if crc8(body) != frame[2] ^ STUFFING_KEY:
+        body = bytes(buf[at + 1 + _HEADER_BYTES : body_end])
+        if crc8(body) != buf[at + 2] ^ STUFFING_KEY:
             return "CRC mismatch"
         content = _unstuff(body)
         if len(content) < 2:
             return "packet without a command byte"
         if len(content) - 2 > MAX_DATA_BYTES:
             return f"more than {MAX_DATA_BYTES} data bytes"
-        return Packet(content[0], content[1], content[2:]), len(frame)
+        return Packet(content[0], content[1], content[2:]), body_end + 1 - at

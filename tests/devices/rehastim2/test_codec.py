@@ -241,6 +241,15 @@ def test_crc_error_is_reported_and_the_next_packet_survives() -> None:
     ]
 
 
+def test_any_escaped_byte_is_unstuffed_by_the_key_and_the_encoder_stays_strict() -> None:
+    # 0x81 0x11 escapes 0x44, which needs no escape; a liberal decoder accepts it.
+    body = b"\x01\x04\x81\x11"
+    stream = bytes((0xF0, 0x81, sm2.crc8(body) ^ 0x55, 0x81, len(body) ^ 0x55)) + body + b"\x0f"
+    assert _decode_all(stream) == [sm2.Packet(1, sm2.Command.WATCHDOG, b"\x44")]
+    assert sm2.stuff(b"\x44\x0a") == b"\x44\x0a"
+    assert sm2.stuff(b"\x55") == b"\x81\x00"
+
+
 @pytest.mark.parametrize(
     ("stream", "reason"),
     [
@@ -248,7 +257,6 @@ def test_crc_error_is_reported_and_the_next_packet_survives() -> None:
         (b"\xf0\x81\x5c\x81\x54\x01\x0f", "length 1 outside"),
         (b"\xf0\x81\x5c\x81\x57\x01\x55\x0f", "unescaped special byte 0x55"),
         (b"\xf0\x81\x5c\x81\x57\x01\x81\x0f", "0x81 at the end of the body"),
-        (b"\xf0\x81\x5c\x81\x58\x01\x81\x11\x0f", "escapes no special byte"),
         (b"\xf0\x81\x5c\x81\x57\x01\x04\x00", "no stop byte"),
         (b"\xf0\x81\xf6\x81\x57\x81\x00\x0f", "packet without a command byte"),
     ],
