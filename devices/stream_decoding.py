@@ -31,6 +31,11 @@ class DiscardedBytes(Generic[R]):
 
     def add(self, source: bytes | bytearray, start: int, end: int, reason: str, out: list) -> None:
         """Skip ``source[start:end]``; a run's first reason names it. Full runs go into ``out``."""
+        if not self._data:
+            self._reason = reason
+        if end - start < MAX_DISCARD_RECORD_BYTES - len(self._data):
+            self._data += source[start:end]  # the common case: the run's record is not full
+            return
         while start < end:
             if not self._data:
                 self._reason = reason

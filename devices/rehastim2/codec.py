@@ -584,8 +584,11 @@ class PacketDecoder:
             if verdict == _WAIT:
                 break
             if isinstance(verdict, str):
-                self._discards.add(buf, position, position + 1, verdict, out)
-                position += 1
+                # Abandon the start byte only; the bytes up to the next one join its record.
+                following = buf.find(START_BYTE, position + 1)
+                end = size if following < 0 else following
+                self._discards.add(buf, position, end, verdict, out)
+                position = end
             else:
                 packet, length = verdict
                 out.append(packet)

@@ -1,0 +1,127 @@
+"""Throughput of the incremental decoders on garbage handed over in one call, before and after.
+
+Each decoder gets one ``feed`` of ``--mb`` megabytes of the noise that makes it work hardest
+(ScienceMode 2: random bytes, a start byte every 256 on average; framed EMG: random bytes, and a
+false sync header every half frame, each candidate costing a CRC; Razor text: random bytes without a newline; Razor binary: random bytes before
+any synch reply). The same measurement runs on the decoders of ``--baseline`` (a git revision;
+its ``devices/`` package is extracted to a temporary folder and measured in a subprocess) and
+the table prints both in MB/s and their ratio.
+
+    .venv/bin/python bench/decoding.py [--mb 4] [--baseline REV | --baseline none]
+
+The default baseline is the revision before the decoders scanned by offset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_BASELINE = "3db6eda"
+MB = 1 << 20
+
+
+def _noise(size: int, seed: int) -> bytes:
+    return np.random.default_rng(seed).integers(0, 256, size, dtype=np.uint8).tobytes()
+
+
+def _workloads() -> dict[str, tuple[Callable[[], Any], Callable[[int], bytes]]]:
+    """Imported late, so that a subprocess measures whichever ``devices`` is on its path."""
+    from devices.framed.codec import EMG_INT24_2CH_4KHZ, FrameDecoder
+    from devices.razor.codec import RazorOutput, RazorParser
+    from devices.rehastim2.codec import PacketDecoder
+
+    def false_syncs(size: int) -> bytes:
+        noise = bytearray(_noise(size, 2))
+        for at in range(0, size - 1, EMG_INT24_2CH_4KHZ.frame_bytes // 2):
+            noise[at : at + 2] = EMG_INT24_2CH_4KHZ.sync
+        return bytes(noise)
+
+    return {
+        "ScienceMode 2, noise": (PacketDecoder, lambda size: _noise(size, 1)),
+        "framed EMG, noise": (
+            lambda: FrameDecoder(EMG_INT24_2CH_4KHZ),
+            lambda size: _noise(size, 2),
+        ),
+        "framed EMG, false syncs": (lambda: FrameDecoder(EMG_INT24_2CH_4KHZ), false_syncs),
+        "Razor text, no newline": (
+            RazorParser,
+            lambda size: _noise(size, 3).replace(b"\n", b"x"),
+        ),
+        "Razor binary, before synch": (
+            lambda: RazorParser(RazorOutput.BINARY_SENSORS_CALIBRATED),
+            lambda size: _noise(size, 4),
+        ),
+    }
+
+
+def measure(size: int) -> dict[str, float]:
+    """MB/s of one feed call of ``size`` bytes, per workload."""
+    rates = {}
+    for name, (make, workload) in _workloads().items():
+        stream = workload(size)
+        decoder = make()
+        start = time.perf_counter()
+        decoder.feed(stream)
+        rates[name] = size / MB / (time.perf_counter() - start)
+    return rates
+
+
+def measure_revision(revision: str, size: int) -> dict[str, float]:
+    """:func:`measure` on the ``devices`` package of a git revision, in a subprocess."""
+    with tempfile.TemporaryDirectory() as folder:
+        archive = subprocess.run(
+            ["git", "-C", str(ROOT), "archive", revision, "devices"],
+            check=True,
+            capture_output=True,
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", folder], input=archive, check=True)
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join((folder, str(ROOT)))}
+        output = subprocess.run(
+            [sys.executable, __file__, "--measure-only", "--mb", str(size / MB)],
+            check=True,
+            capture_output=True,
+            text=True,
+            env=env,
+            cwd=folder,
+        ).stdout
+    return dict(json.loads(output))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--mb", type=float, default=4.0, help="megabytes per feed call")
+    parser.add_argument("--baseline", default=DEFAULT_BASELINE, help="git revision, or 'none'")
+    parser.add_argument("--measure-only", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    size = int(args.mb * MB)
+    if args.measure_only:
+        print(json.dumps(measure(size)))
+        return
+    after = measure(size)
+    before = None if args.baseline == "none" else measure_revision(args.baseline, size)
+    print(f"one feed call of {args.mb:g} MB of garbage, MB/s")
+    header = f"{'decoder':<28} {'now':>9}"
+    if before is not None:
+        header += f" {args.baseline:>9} {'ratio':>7}"
+    print(header)
+    for name, rate in after.items():
+        line = f"{name:<28} {rate:9.1f}"
+        if before is not None:
+            line += f" {before[name]:9.2f} {rate / before[name]:6.1f}×"
+        print(line)
+
+
+if __name__ == "__main__":
+    main()
