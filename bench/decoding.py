@@ -1,11 +1,12 @@
 """Throughput of the incremental decoders on garbage handed over in one call, before and after.
 
 Each decoder gets one ``feed`` of ``--mb`` megabytes of the noise that makes it work hardest
-(ScienceMode 2: random bytes, a start byte every 256 on average; framed EMG: random bytes, and a
-false sync header every half frame, each candidate costing a CRC; Razor text: random bytes without a newline; Razor binary: random bytes before
-any synch reply). The same measurement runs on the decoders of ``--baseline`` (a git revision;
-its ``devices/`` package is extracted to a temporary folder and measured in a subprocess) and
-the table prints both in MB/s and their ratio.
+(ScienceMode 2: random bytes, a start byte every 256 on average; framed EMG: random bytes, and
+a false sync header every half frame, each candidate costing a CRC; Razor text: random bytes
+without a newline; Razor binary: random bytes before any synch reply). The same measurement
+runs on the decoders of ``--baseline``, a git revision whose ``devices/`` package is extracted
+to a temporary folder that a subprocess imports first; the table prints both in MB/s and their
+ratio.
 
     .venv/bin/python bench/decoding.py [--mb 4] [--baseline REV | --baseline none]
 
@@ -27,6 +28,10 @@ from typing import Any
 
 import numpy as np
 
+from devices.framed.codec import EMG_INT24_2CH_4KHZ, FrameDecoder
+from devices.razor.codec import RazorOutput, RazorParser
+from devices.rehastim2.codec import PacketDecoder
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_BASELINE = "3db6eda"
 MB = 1 << 20
@@ -36,40 +41,34 @@ def _noise(size: int, seed: int) -> bytes:
     return np.random.default_rng(seed).integers(0, 256, size, dtype=np.uint8).tobytes()
 
 
-def _workloads() -> dict[str, tuple[Callable[[], Any], Callable[[int], bytes]]]:
-    """Imported late, so that a subprocess measures whichever ``devices`` is on its path."""
-    from devices.framed.codec import EMG_INT24_2CH_4KHZ, FrameDecoder
-    from devices.razor.codec import RazorOutput, RazorParser
-    from devices.rehastim2.codec import PacketDecoder
+def _false_syncs(size: int) -> bytes:
+    noise = bytearray(_noise(size, 2))
+    for at in range(0, size - 1, EMG_INT24_2CH_4KHZ.frame_bytes // 2):
+        noise[at : at + 2] = EMG_INT24_2CH_4KHZ.sync
+    return bytes(noise)
 
-    def false_syncs(size: int) -> bytes:
-        noise = bytearray(_noise(size, 2))
-        for at in range(0, size - 1, EMG_INT24_2CH_4KHZ.frame_bytes // 2):
-            noise[at : at + 2] = EMG_INT24_2CH_4KHZ.sync
-        return bytes(noise)
 
-    return {
-        "ScienceMode 2, noise": (PacketDecoder, lambda size: _noise(size, 1)),
-        "framed EMG, noise": (
-            lambda: FrameDecoder(EMG_INT24_2CH_4KHZ),
-            lambda size: _noise(size, 2),
-        ),
-        "framed EMG, false syncs": (lambda: FrameDecoder(EMG_INT24_2CH_4KHZ), false_syncs),
-        "Razor text, no newline": (
-            RazorParser,
-            lambda size: _noise(size, 3).replace(b"\n", b"x"),
-        ),
-        "Razor binary, before synch": (
-            lambda: RazorParser(RazorOutput.BINARY_SENSORS_CALIBRATED),
-            lambda size: _noise(size, 4),
-        ),
-    }
+def _emg() -> FrameDecoder:
+    return FrameDecoder(EMG_INT24_2CH_4KHZ)
+
+
+def _razor_binary() -> RazorParser:
+    return RazorParser(RazorOutput.BINARY_SENSORS_CALIBRATED)
+
+
+WORKLOADS: dict[str, tuple[Callable[[], Any], Callable[[int], bytes]]] = {
+    "ScienceMode 2, noise": (PacketDecoder, lambda size: _noise(size, 1)),
+    "framed EMG, noise": (_emg, lambda size: _noise(size, 2)),
+    "framed EMG, false syncs": (_emg, _false_syncs),
+    "Razor text, no newline": (RazorParser, lambda size: _noise(size, 3).replace(b"\n", b"x")),
+    "Razor binary, before synch": (_razor_binary, lambda size: _noise(size, 4)),
+}
 
 
 def measure(size: int) -> dict[str, float]:
     """MB/s of one feed call of ``size`` bytes, per workload."""
     rates = {}
-    for name, (make, workload) in _workloads().items():
+    for name, (make, workload) in WORKLOADS.items():
         stream = workload(size)
         decoder = make()
         start = time.perf_counter()
