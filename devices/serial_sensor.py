@@ -40,6 +40,7 @@ from devices.interfaces import (
     DeviceTimeout,
     WrongDevice,
 )
+from devices.serial_port import open_port
 
 #: Read timeout of the reader thread: bounds how long ``stop`` waits for it (pyserial also
 #: offers ``cancel_read``, which we call, but not every URL handler implements it).
@@ -244,20 +245,17 @@ class SerialSensor:
     # --- internals ---------------------------------------------------------------------------
 
     def _open(self) -> serial.SerialBase:
+        settings = {
+            "baudrate": self.baud_rate,
+            "timeout": READ_POLL_S,
+            "write_timeout": READ_POLL_S * 10,
+            **self._serial_options,
+        }
         try:
-            port = serial.serial_for_url(
-                self.port,
-                baudrate=self.baud_rate,
-                timeout=READ_POLL_S,
-                write_timeout=READ_POLL_S * 10,
-                **self._serial_options,
-            )
-        except (OSError, ValueError, serial.SerialException) as error:
+            port = open_port(self.port, settings, self.device_label)
+        except DeviceAbsent:
             self._set_state(DeviceState.ABSENT)
-            raise DeviceAbsent(
-                f"cannot open {self.port}: {error} — is the {self.device_label} plugged in, "
-                "is the port name right, and may this user open it (group dialout)?"
-            ) from None
+            raise
         self._serial = port
         return port
 

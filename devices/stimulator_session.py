@@ -44,6 +44,7 @@ from devices.interfaces import (
     DeviceTimeout,
     WrongDevice,
 )
+from devices.serial_port import PORT_ERRORS, open_port
 from devices.stimulator_limits import StimulatorLimits
 
 #: How long one ``read`` of the session thread blocks: bounds how late a queued command, a
@@ -231,13 +232,10 @@ class SerialStimulatorSession:
             raise DeviceError(f"{self.device_name} on {self.url} is already connected")
         self._link_state = DeviceState.CONNECTING
         try:
-            port = serial.serial_for_url(self.url, **self._open_settings())
-        except (serial.SerialException, OSError, ValueError) as error:
+            port = open_port(self.url, self._open_settings(), self.device_name)
+        except DeviceAbsent:
             self._link_state = DeviceState.ABSENT
-            raise DeviceAbsent(
-                f"Cannot open {self.url} for the {self.device_name} ({error}). Check that it is "
-                "switched on, that the USB cable is plugged in and that the port is right."
-            ) from error
+            raise
         # The FTDI latency timer adds up to 16 ms per read; not available on ptys (docs/devices.md).
         with contextlib.suppress(AttributeError, NotImplementedError, OSError, ValueError):
             port.set_low_latency_mode(True)
@@ -249,9 +247,10 @@ class SerialStimulatorSession:
             )
             port.close()
             raise
-        except (serial.SerialException, OSError) as error:
+        except PORT_ERRORS as error:
             self._link_state = DeviceState.ABSENT
-            port.close()
+            with contextlib.suppress(*PORT_ERRORS):
+                port.close()
             raise DeviceAbsent(
                 f"The link to the {self.device_name} on {self.url} failed while connecting "
                 f"({error}). Check the USB cable."

@@ -144,7 +144,7 @@ port = "/dev/does-not-exist"
         captured.err.splitlines()[1],
     ]
     assert captured.err.splitlines()[1].startswith(
-        "angle_encoder: absent: cannot open /dev/does-not-exist"
+        "angle_encoder: absent: Cannot open /dev/does-not-exist"
     )
     assert "stimulator: simulated" in captured.out
 

@@ -474,6 +474,6 @@ def test_a_disconnect_latches_faulted_with_the_reason(
 @pytest.mark.parametrize("case", EVERY_SERIAL_SENSOR, ids=[c.name for c in EVERY_SERIAL_SENSOR])
 def test_an_unopenable_port_is_absent(case: EmulatedSensor) -> None:
     sensor = case.driver("/dev/does-not-exist")
-    with pytest.raises(DeviceAbsent, match="cannot open /dev/does-not-exist"):
+    with pytest.raises(DeviceAbsent, match="Cannot open /dev/does-not-exist"):
         sensor.start(0.5)
     assert sensor.state is DeviceState.ABSENT
