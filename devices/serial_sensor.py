@@ -32,6 +32,7 @@ from typing import Any, Generic, TypeVar
 
 import serial
 
+from devices.decode_error_limit import DecodeErrorLimit
 from devices.interfaces import (
     DeviceAbsent,
     DeviceError,
@@ -125,6 +126,7 @@ class SerialSensor:
         self._stop_reader = threading.Event()
         self._last_valid_s: float | None = None
         self._valid_event = threading.Event()
+        self._decode_limit = DecodeErrorLimit()
         self.bytes_received = 0
 
     # --- public lifecycle --------------------------------------------------------------------
@@ -193,6 +195,7 @@ class SerialSensor:
         self._reader = None
         self._stop_reader = threading.Event()
         self._last_valid_s = None
+        self._decode_limit = DecodeErrorLimit()
         self._valid_event.clear()
         self._fault = None
         self._set_state(DeviceState.ABSENT)
@@ -220,7 +223,20 @@ class SerialSensor:
 
     def _mark_valid(self, t_s: float) -> None:
         self._last_valid_s = t_s
+        self._decode_limit.valid()
         self._valid_event.set()
+
+    def _decode_error(self, t_s: float) -> None:
+        """Reader thread: a received stretch formed no sample. Once the device has streamed,
+        too many (:mod:`devices.decode_error_limit`) latch FAULTED: the link is not trusted.
+        Before the first sample, garbage is what start() reports as the wrong device."""
+        if self._last_valid_s is None:
+            return
+        reason = self._decode_limit.error(t_s)
+        if reason is not None:
+            self._latch_fault(
+                DeviceFault(f"the link is corrupt: {reason} — is it still the {self.device_label}?")
+            )
 
     def _write(self, data: bytes) -> None:
         """Write a command (handshake or reader thread); a failure latches FAULTED."""
@@ -289,6 +305,8 @@ class SerialSensor:
             if data:
                 self.bytes_received += len(data)
                 self._decode(data, time.monotonic())
+                if self._fault is not None:
+                    return  # FAULTED is latched until stop(): no samples from a corrupt link
 
     def _latch_fault(self, error: BaseException) -> None:
         with self._lock:

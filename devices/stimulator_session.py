@@ -34,6 +34,7 @@ from typing import Any, Self
 import serial
 
 from control_core.signals import PulseCommand
+from devices.decode_error_limit import DecodeErrorLimit
 from devices.errors import ArgumentRangeError
 from devices.interfaces import (
     DeviceAbsent,
@@ -172,6 +173,7 @@ class SerialStimulatorSession:
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self._finalizer: weakref.finalize | None = None
+        self._decode_limit = DecodeErrorLimit()
 
     # --- protocol hooks ------------------------------------------------------------------------
 
@@ -371,6 +373,7 @@ class SerialStimulatorSession:
         self._stalled = self._initialised = self._stimulating = False
         self._link_state = DeviceState.ABSENT
         self._closing = threading.Event()
+        self._decode_limit = DecodeErrorLimit()
 
     def __enter__(self) -> Self:
         return self
@@ -405,6 +408,26 @@ class SerialStimulatorSession:
             self._initialised = False
         for request in pending:
             self._finish(request, error=fault)
+
+    def _decode_error(self) -> None:
+        """Session thread: a received stretch formed no frame. Too many (the limit of
+        :mod:`devices.decode_error_limit`) and the link is not trusted: Stop, then FAULTED."""
+        self.counters.decode_errors += 1
+        reason = self._decode_limit.error(self._now())
+        if reason is None or self._fault is not None:
+            return
+        with contextlib.suppress(DeviceError):
+            self._priority_stop("stop after decode errors")
+        self._latch_fault(
+            "decode_errors",
+            f"The link to the {self.device_name} is corrupt: {reason}. Stop was sent. Check the "
+            "USB cable and that the port is this device's, then reconnect. "
+            + self._link_lost_hint(),
+        )
+
+    def _decoded(self) -> None:
+        """Session thread: a valid frame arrived (ends a run of decode errors)."""
+        self._decode_limit.valid()
 
     def _take_inflight(self, match: Callable[[Request], bool]) -> Request | None:
         """Remove and return the oldest in-flight request the ack answers, or count it."""

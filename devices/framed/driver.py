@@ -94,6 +94,7 @@ class FramedSensor(SerialSensor):
             if isinstance(record, FrameDecodeError):
                 self.decode_errors += 1
                 self.discarded_bytes += len(record.data)
+                self._decode_error(t_s)
                 continue
             self.dropped_frames += record.dropped_frames
             self._mark_valid(t_s)

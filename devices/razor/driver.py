@@ -176,6 +176,7 @@ class RazorImu(SerialSensor):
         for record in self._parser.feed(data):
             if isinstance(record, ParseError):
                 self.parse_errors += 1
+                self._decode_error(t_s)
             elif isinstance(record, Synch):
                 self.resyncs += 1
                 self._synch_sent_s = None

@@ -339,8 +339,9 @@ class RehaStim1Session(SerialStimulatorSession):
             try:
                 ack = sm1.decode_ack(byte)
             except FrameError:
-                self.counters.decode_errors += 1  # not an ack: noise or corruption
+                self._decode_error()  # not an ack: noise or corruption
                 continue
+            self._decoded()
             request = self._take_inflight(lambda r, command=ack.command: r.key == command)  # type: ignore[misc]  # mypy infers no lambda with a default
             if request is None:
                 continue

@@ -186,8 +186,9 @@ class RehaStim2Session(SerialStimulatorSession):
     def _on_bytes(self, data: bytes) -> None:
         for item in self._decoder.feed(data):
             if isinstance(item, sm2.DecodeError):
-                self.counters.decode_errors += 1  # resync is the decoder's job
+                self._decode_error()  # resync is the decoder's job
             else:
+                self._decoded()
                 self._on_packet(item)
 
     def _stop_request(self, name: str) -> Request:
