@@ -41,6 +41,7 @@ from devices.interfaces import (
     DeviceTimeout,
     WrongDevice,
 )
+from devices.reconnect import retry_open
 from devices.serial_port import open_port
 
 #: Read timeout of the reader thread: bounds how long ``stop`` waits for it (pyserial also
@@ -173,6 +174,12 @@ class SerialSensor:
             self.stop()
             raise
         self._set_state(DeviceState.READY)
+
+    def reconnect(self, timeout_s: float) -> None:
+        """Stop, then start again under the bounded retry policy of :mod:`devices.reconnect`
+        (e.g. after a FAULTED link, once the device is back under the same port name)."""
+        self.stop()
+        retry_open(self.start, timeout_s, f"the {self.device_label} on {self.port}")
 
     def stop(self) -> None:
         """Stop the reader, close the port; idempotent. The state returns to ABSENT."""

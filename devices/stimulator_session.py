@@ -45,6 +45,7 @@ from devices.interfaces import (
     DeviceTimeout,
     WrongDevice,
 )
+from devices.reconnect import retry_open
 from devices.serial_port import PORT_ERRORS, open_port
 from devices.stimulator_limits import StimulatorLimits
 
@@ -174,6 +175,8 @@ class SerialStimulatorSession:
         self._thread: threading.Thread | None = None
         self._finalizer: weakref.finalize | None = None
         self._decode_limit = DecodeErrorLimit()
+        self._reopen_on_init = False
+        """A fault closed the link and no re-open has succeeded yet: ``init`` tries again."""
 
     # --- protocol hooks ------------------------------------------------------------------------
 
@@ -269,19 +272,38 @@ class SerialStimulatorSession:
         self._thread.start()
 
     def init(self, channels: Sequence[int], period_s: float, timeout_s: float) -> float:
-        """Channel-list mode on ``channels`` at the main time nearest ``period_s``; returns it."""
+        """Channel-list mode on ``channels`` at the main time nearest ``period_s``; returns it.
+
+        After a fault this is the explicit re-arm: the faulted link is closed and opened again
+        (:mod:`devices.reconnect`), within ``timeout_s`` together with the initialisation.
+        """
+        deadline = time.monotonic() + timeout_s
+        if self._fault is not None or self._reopen_on_init:
+            self._reconnect(timeout_s)
         self._require_link("init")
         if self._stimulating:
             raise DeviceError(
                 f"The {self.device_name} is stimulating; stop it before initialising again."
             )
         active = tuple(sorted(channels))
-        request, actual_period_s = self._init_request(active, period_s, timeout_s)
-        self._call(request, timeout_s)
+        remaining_s = max(0.0, deadline - time.monotonic())
+        request, actual_period_s = self._init_request(active, period_s, remaining_s)
+        self._call(request, remaining_s)
         with self._lock:
             self._channels = active
             self._initialised = True
         return actual_period_s
+
+    def _reconnect(self, timeout_s: float) -> None:
+        if self._fault is not None:
+            self._add_event("reconnecting", f"Re-opening {self.url} after: {self._fault}")
+            self.close()  # Stop (best effort), thread joined, port closed, fault cleared
+        else:
+            self._add_event("reconnecting", f"Re-opening {self.url} again.")
+        self._reopen_on_init = True
+        retry_open(self.connect, timeout_s, f"the {self.device_name} on {self.url}")
+        self._reopen_on_init = False
+        self._add_event("reconnected", f"The {self.device_name} on {self.url} answers again.")
 
     def update(self, pulses: Mapping[int, PulseCommand], timeout_s: float) -> None:
         """Set every initialised channel's next pulses; Stop is sent if this raises."""
@@ -374,6 +396,7 @@ class SerialStimulatorSession:
         self._link_state = DeviceState.ABSENT
         self._closing = threading.Event()
         self._decode_limit = DecodeErrorLimit()
+        self._reopen_on_init = False
 
     def __enter__(self) -> Self:
         return self
