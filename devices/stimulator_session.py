@@ -95,6 +95,8 @@ class SessionCounters:
     unmatched_acks: int = 0
     """Valid acks that answered nothing in flight (late, duplicated, or for another command)."""
     keepalives_sent: int = 0
+    reconnects: int = 0
+    """Links re-opened by ``init`` after a fault (devices.reconnect)."""
 
 
 class Request:
@@ -295,15 +297,14 @@ class SerialStimulatorSession:
         return actual_period_s
 
     def _reconnect(self, timeout_s: float) -> None:
+        # No DeviceEvent: every event is an error report the supervisor latches on
+        # (devices.interfaces); the fault that closed the link was reported when it latched.
         if self._fault is not None:
-            self._add_event("reconnecting", f"Re-opening {self.url} after: {self._fault}")
             self.close()  # Stop (best effort), thread joined, port closed, fault cleared
-        else:
-            self._add_event("reconnecting", f"Re-opening {self.url} again.")
         self._reopen_on_init = True
         retry_open(self.connect, timeout_s, f"the {self.device_name} on {self.url}")
         self._reopen_on_init = False
-        self._add_event("reconnected", f"The {self.device_name} on {self.url} answers again.")
+        self.counters.reconnects += 1
 
     def update(self, pulses: Mapping[int, PulseCommand], timeout_s: float) -> None:
         """Set every initialised channel's next pulses; Stop is sent if this raises."""

@@ -57,9 +57,9 @@ def test_a_stimulator_rearms_on_a_restarted_device_under_the_same_port_name(
         session.init([1, 2], PERIOD_S, TIMEOUT_S)
         session.update(case.pulses, TIMEOUT_S)
         assert session.state is DeviceState.STIMULATING
-        kinds = [event.kind for event in session.events()]
-        assert kinds.count("reconnecting") == 2
-        assert kinds[-1] == "reconnected"
+        assert session.counters.reconnects == 1
+        # The link's loss is reported once; re-opening it is no error report.
+        assert [event.kind for event in session.events()] == ["link_lost"]
     finally:
         session.close()
         first.stop()
