@@ -9,6 +9,10 @@ one type:
 - :class:`FrameError` — bytes *received* from a device (or handed to a decoder) do not form a valid
   frame. Incremental decoders never raise it: they return error records instead, because line
   noise is an expected event on a serial link, not an exception.
+
+Link errors are the device interfaces' (:mod:`devices.interfaces`): every error opening or
+configuring a port is ``DeviceAbsent`` (:mod:`devices.serial_port`), too many decode errors on a
+running link are ``FAULTED`` (:mod:`devices.decode_error_limit`).
 """
 
 from __future__ import annotations

@@ -203,7 +203,8 @@ def stuff(data: bytes) -> bytes:
 
 
 def _unstuff(body: bytes) -> bytes:
-    """Inverse of :func:`stuff` for a body already checked by the decoder's scan."""
+    """Inverse of :func:`stuff`, liberal: the byte after any 0x81 is XORed with the key (the
+    body was already checked by the decoder's scan)."""
     out = bytearray()
     escaped = False
     for byte in body:
