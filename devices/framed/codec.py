@@ -49,6 +49,7 @@ enums by name, ``sync`` as an array of byte values; unknown keys are errors that
 
 from __future__ import annotations
 
+import binascii
 import dataclasses
 import math
 import struct
@@ -82,7 +83,6 @@ def _crc_table(polynomial: int, width: int) -> tuple[int, ...]:
 
 
 _CRC8_TABLE = _crc_table(0x07, 8)
-_CRC16_TABLE = _crc_table(0x1021, 16)
 
 
 def crc8_07(data: bytes) -> int:
@@ -94,11 +94,9 @@ def crc8_07(data: bytes) -> int:
 
 
 def crc16_xmodem(data: bytes) -> int:
-    """CRC-16/XMODEM: polynomial 0x1021, init 0, no reflection ("123456789" → 0x31C3)."""
-    crc = 0
-    for byte in data:
-        crc = ((crc << 8) & 0xFFFF) ^ _CRC16_TABLE[(crc >> 8) ^ byte]
-    return crc
+    """CRC-16/XMODEM: polynomial 0x1021, init 0, no reflection ("123456789" → 0x31C3); the
+    standard library's CRC-CCITT with initial value 0 is exactly this one, in C."""
+    return binascii.crc_hqx(data, 0)
 
 
 def xor8(data: bytes) -> int:
