@@ -1,8 +1,9 @@
 """Throughput of the incremental decoders on garbage handed over in one call, before and after.
 
 Each decoder gets one ``feed`` of ``--mb`` megabytes of the noise that makes it work hardest
-(ScienceMode 2: random bytes, a start byte every 256 on average; framed EMG: random bytes, and
-a false sync header every half frame, each candidate costing a CRC; Razor text: random bytes
+(ScienceMode 2: random bytes, a start byte every 256 on average, and zeros, one run of garbage;
+framed EMG: random bytes, zeros, and a false sync header every half frame, each candidate
+costing a CRC; Razor text: random bytes
 without a newline; Razor binary: random bytes before any synch reply). The same measurement
 runs on the decoders of ``--baseline``, a git revision whose ``devices/`` package is extracted
 to a temporary folder that a subprocess imports first; the table prints both in MB/s and their
@@ -58,7 +59,9 @@ def _razor_binary() -> RazorParser:
 
 WORKLOADS: dict[str, tuple[Callable[[], Any], Callable[[int], bytes]]] = {
     "ScienceMode 2, noise": (PacketDecoder, lambda size: _noise(size, 1)),
+    "ScienceMode 2, no start byte": (PacketDecoder, bytes),
     "framed EMG, noise": (_emg, lambda size: _noise(size, 2)),
+    "framed EMG, no sync": (_emg, bytes),
     "framed EMG, false syncs": (_emg, _false_syncs),
     "Razor text, no newline": (RazorParser, lambda size: _noise(size, 3).replace(b"\n", b"x")),
     "Razor binary, before synch": (_razor_binary, lambda size: _noise(size, 4)),

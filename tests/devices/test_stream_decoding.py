@@ -16,7 +16,7 @@ import pytest
 from devices.framed.codec import EMG_INT24_2CH_4KHZ, FrameDecoder
 from devices.razor.codec import RazorOutput, RazorParser
 from devices.rehastim2.codec import PacketDecoder
-from devices.stream_decoding import MAX_DISCARD_RECORD_BYTES
+from devices.stream_decoding import MAX_DISCARD_RECORD_BYTES, DiscardedBytes
 
 SIZE = 256 << 10
 """The smaller input; the larger one is four times as long."""
@@ -74,6 +74,8 @@ def _razor_binary_unsynced(size: int) -> bytes:
 
 DECODERS: dict[str, tuple[Callable[[], Any], Callable[[int], bytes]]] = {
     "sm2 noise": (PacketDecoder, _sm2_noise),
+    "sm2 zeros": (PacketDecoder, bytes),
+    "framed emg zeros": (lambda: FrameDecoder(EMG_INT24_2CH_4KHZ), bytes),
     "framed emg false syncs": (lambda: FrameDecoder(EMG_INT24_2CH_4KHZ), _emg_false_syncs),
     "razor text without newlines": (RazorParser, _razor_text_without_newlines),
     "razor binary before synch": (
@@ -101,3 +103,13 @@ def test_one_call_of_four_times_the_bytes_costs_four_times_the_work(name: str) -
     # passes per input byte at most.
     assert large <= 4.5 * small
     assert large <= 8 * 4 * SIZE
+
+
+def test_one_long_run_of_garbage_is_copied_once_into_its_records() -> None:
+    source = CountingBuffer(bytes(4 * SIZE))  # zeros: no start byte, no sync, one long run
+    records: list = []
+    discards = DiscardedBytes(lambda reason, data: (reason, data))
+    discards.add(source, 0, len(source), "garbage", records)
+    assert source.work == len(source)  # each byte sliced once, never the remainder per record
+    assert len(records) == 4 * SIZE // MAX_DISCARD_RECORD_BYTES
+    assert {len(data) for _, data in records} == {MAX_DISCARD_RECORD_BYTES}
