@@ -32,6 +32,7 @@ from typing import Any, Generic, TypeVar
 
 import serial
 
+from devices.decode_error_limit import DecodeErrorLimit
 from devices.interfaces import (
     DeviceAbsent,
     DeviceError,
@@ -40,6 +41,8 @@ from devices.interfaces import (
     DeviceTimeout,
     WrongDevice,
 )
+from devices.reconnect import retry_open
+from devices.serial_port import open_port
 
 #: Read timeout of the reader thread: bounds how long ``stop`` waits for it (pyserial also
 #: offers ``cancel_read``, which we call, but not every URL handler implements it).
@@ -124,6 +127,7 @@ class SerialSensor:
         self._stop_reader = threading.Event()
         self._last_valid_s: float | None = None
         self._valid_event = threading.Event()
+        self._decode_limit = DecodeErrorLimit()
         self.bytes_received = 0
 
     # --- public lifecycle --------------------------------------------------------------------
@@ -171,6 +175,12 @@ class SerialSensor:
             raise
         self._set_state(DeviceState.READY)
 
+    def reconnect(self, timeout_s: float) -> None:
+        """Stop, then start again under the bounded retry policy of :mod:`devices.reconnect`
+        (e.g. after a FAULTED link, once the device is back under the same port name)."""
+        self.stop()
+        retry_open(self.start, timeout_s, f"the {self.device_label} on {self.port}")
+
     def stop(self) -> None:
         """Stop the reader, close the port; idempotent. The state returns to ABSENT."""
         self._stop_reader.set()
@@ -192,6 +202,7 @@ class SerialSensor:
         self._reader = None
         self._stop_reader = threading.Event()
         self._last_valid_s = None
+        self._decode_limit = DecodeErrorLimit()
         self._valid_event.clear()
         self._fault = None
         self._set_state(DeviceState.ABSENT)
@@ -219,7 +230,20 @@ class SerialSensor:
 
     def _mark_valid(self, t_s: float) -> None:
         self._last_valid_s = t_s
+        self._decode_limit.valid()
         self._valid_event.set()
+
+    def _decode_error(self, t_s: float) -> None:
+        """Reader thread: a received stretch formed no sample. Once the device has streamed,
+        too many (:mod:`devices.decode_error_limit`) latch FAULTED: the link is not trusted.
+        Before the first sample, garbage is what start() reports as the wrong device."""
+        if self._last_valid_s is None:
+            return
+        reason = self._decode_limit.error(t_s)
+        if reason is not None:
+            self._latch_fault(
+                DeviceFault(f"the link is corrupt: {reason} — is it still the {self.device_label}?")
+            )
 
     def _write(self, data: bytes) -> None:
         """Write a command (handshake or reader thread); a failure latches FAULTED."""
@@ -244,20 +268,17 @@ class SerialSensor:
     # --- internals ---------------------------------------------------------------------------
 
     def _open(self) -> serial.SerialBase:
+        settings = {
+            "baudrate": self.baud_rate,
+            "timeout": READ_POLL_S,
+            "write_timeout": READ_POLL_S * 10,
+            **self._serial_options,
+        }
         try:
-            port = serial.serial_for_url(
-                self.port,
-                baudrate=self.baud_rate,
-                timeout=READ_POLL_S,
-                write_timeout=READ_POLL_S * 10,
-                **self._serial_options,
-            )
-        except (OSError, ValueError, serial.SerialException) as error:
+            port = open_port(self.port, settings, self.device_label)
+        except DeviceAbsent:
             self._set_state(DeviceState.ABSENT)
-            raise DeviceAbsent(
-                f"cannot open {self.port}: {error} — is the {self.device_label} plugged in, "
-                "is the port name right, and may this user open it (group dialout)?"
-            ) from None
+            raise
         self._serial = port
         return port
 
@@ -291,6 +312,8 @@ class SerialSensor:
             if data:
                 self.bytes_received += len(data)
                 self._decode(data, time.monotonic())
+                if self._fault is not None:
+                    return  # FAULTED is latched until stop(): no samples from a corrupt link
 
     def _latch_fault(self, error: BaseException) -> None:
         with self._lock:

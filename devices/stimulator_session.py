@@ -34,6 +34,7 @@ from typing import Any, Self
 import serial
 
 from control_core.signals import PulseCommand
+from devices.decode_error_limit import DecodeErrorLimit
 from devices.errors import ArgumentRangeError
 from devices.interfaces import (
     DeviceAbsent,
@@ -44,6 +45,8 @@ from devices.interfaces import (
     DeviceTimeout,
     WrongDevice,
 )
+from devices.reconnect import retry_open
+from devices.serial_port import PORT_ERRORS, open_port
 from devices.stimulator_limits import StimulatorLimits
 
 #: How long one ``read`` of the session thread blocks: bounds how late a queued command, a
@@ -92,6 +95,8 @@ class SessionCounters:
     unmatched_acks: int = 0
     """Valid acks that answered nothing in flight (late, duplicated, or for another command)."""
     keepalives_sent: int = 0
+    reconnects: int = 0
+    """Links re-opened by ``init`` after a fault (devices.reconnect)."""
 
 
 class Request:
@@ -171,6 +176,9 @@ class SerialStimulatorSession:
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self._finalizer: weakref.finalize | None = None
+        self._decode_limit = DecodeErrorLimit()
+        self._reopen_on_init = False
+        """A fault closed the link and no re-open has succeeded yet: ``init`` tries again."""
 
     # --- protocol hooks ------------------------------------------------------------------------
 
@@ -231,13 +239,10 @@ class SerialStimulatorSession:
             raise DeviceError(f"{self.device_name} on {self.url} is already connected")
         self._link_state = DeviceState.CONNECTING
         try:
-            port = serial.serial_for_url(self.url, **self._open_settings())
-        except (serial.SerialException, OSError, ValueError) as error:
+            port = open_port(self.url, self._open_settings(), self.device_name)
+        except DeviceAbsent:
             self._link_state = DeviceState.ABSENT
-            raise DeviceAbsent(
-                f"Cannot open {self.url} for the {self.device_name} ({error}). Check that it is "
-                "switched on, that the USB cable is plugged in and that the port is right."
-            ) from error
+            raise
         # The FTDI latency timer adds up to 16 ms per read; not available on ptys (docs/devices.md).
         with contextlib.suppress(AttributeError, NotImplementedError, OSError, ValueError):
             port.set_low_latency_mode(True)
@@ -249,9 +254,10 @@ class SerialStimulatorSession:
             )
             port.close()
             raise
-        except (serial.SerialException, OSError) as error:
+        except PORT_ERRORS as error:
             self._link_state = DeviceState.ABSENT
-            port.close()
+            with contextlib.suppress(*PORT_ERRORS):
+                port.close()
             raise DeviceAbsent(
                 f"The link to the {self.device_name} on {self.url} failed while connecting "
                 f"({error}). Check the USB cable."
@@ -268,19 +274,37 @@ class SerialStimulatorSession:
         self._thread.start()
 
     def init(self, channels: Sequence[int], period_s: float, timeout_s: float) -> float:
-        """Channel-list mode on ``channels`` at the main time nearest ``period_s``; returns it."""
+        """Channel-list mode on ``channels`` at the main time nearest ``period_s``; returns it.
+
+        After a fault this is the explicit re-arm: the faulted link is closed and opened again
+        (:mod:`devices.reconnect`), within ``timeout_s`` together with the initialisation.
+        """
+        deadline = time.monotonic() + timeout_s
+        if self._fault is not None or self._reopen_on_init:
+            self._reconnect(timeout_s)
         self._require_link("init")
         if self._stimulating:
             raise DeviceError(
                 f"The {self.device_name} is stimulating; stop it before initialising again."
             )
         active = tuple(sorted(channels))
-        request, actual_period_s = self._init_request(active, period_s, timeout_s)
-        self._call(request, timeout_s)
+        remaining_s = max(0.0, deadline - time.monotonic())
+        request, actual_period_s = self._init_request(active, period_s, remaining_s)
+        self._call(request, remaining_s)
         with self._lock:
             self._channels = active
             self._initialised = True
         return actual_period_s
+
+    def _reconnect(self, timeout_s: float) -> None:
+        # No DeviceEvent: every event is an error report the supervisor latches on
+        # (devices.interfaces); the fault that closed the link was reported when it latched.
+        if self._fault is not None:
+            self.close()  # Stop (best effort), thread joined, port closed, fault cleared
+        self._reopen_on_init = True
+        retry_open(self.connect, timeout_s, f"the {self.device_name} on {self.url}")
+        self._reopen_on_init = False
+        self.counters.reconnects += 1
 
     def update(self, pulses: Mapping[int, PulseCommand], timeout_s: float) -> None:
         """Set every initialised channel's next pulses; Stop is sent if this raises."""
@@ -372,6 +396,8 @@ class SerialStimulatorSession:
         self._stalled = self._initialised = self._stimulating = False
         self._link_state = DeviceState.ABSENT
         self._closing = threading.Event()
+        self._decode_limit = DecodeErrorLimit()
+        self._reopen_on_init = False
 
     def __enter__(self) -> Self:
         return self
@@ -406,6 +432,26 @@ class SerialStimulatorSession:
             self._initialised = False
         for request in pending:
             self._finish(request, error=fault)
+
+    def _decode_error(self) -> None:
+        """Session thread: a received stretch formed no frame. Too many (the limit of
+        :mod:`devices.decode_error_limit`) and the link is not trusted: Stop, then FAULTED."""
+        self.counters.decode_errors += 1
+        reason = self._decode_limit.error(self._now())
+        if reason is None or self._fault is not None:
+            return
+        with contextlib.suppress(DeviceError):
+            self._priority_stop("stop after decode errors")
+        self._latch_fault(
+            "decode_errors",
+            f"The link to the {self.device_name} is corrupt: {reason}. Stop was sent. Check the "
+            "USB cable and that the port is this device's, then reconnect. "
+            + self._link_lost_hint(),
+        )
+
+    def _decoded(self) -> None:
+        """Session thread: a valid frame arrived (ends a run of decode errors)."""
+        self._decode_limit.valid()
 
     def _take_inflight(self, match: Callable[[Request], bool]) -> Request | None:
         """Remove and return the oldest in-flight request the ack answers, or count it."""

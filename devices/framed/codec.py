@@ -49,6 +49,7 @@ enums by name, ``sync`` as an array of byte values; unknown keys are errors that
 
 from __future__ import annotations
 
+import binascii
 import dataclasses
 import math
 import struct
@@ -82,7 +83,6 @@ def _crc_table(polynomial: int, width: int) -> tuple[int, ...]:
 
 
 _CRC8_TABLE = _crc_table(0x07, 8)
-_CRC16_TABLE = _crc_table(0x1021, 16)
 
 
 def crc8_07(data: bytes) -> int:
@@ -94,11 +94,9 @@ def crc8_07(data: bytes) -> int:
 
 
 def crc16_xmodem(data: bytes) -> int:
-    """CRC-16/XMODEM: polynomial 0x1021, init 0, no reflection ("123456789" → 0x31C3)."""
-    crc = 0
-    for byte in data:
-        crc = ((crc << 8) & 0xFFFF) ^ _CRC16_TABLE[(crc >> 8) ^ byte]
-    return crc
+    """CRC-16/XMODEM: polynomial 0x1021, init 0, no reflection ("123456789" → 0x31C3); the
+    standard library's CRC-CCITT with initial value 0 is exactly this one, in C."""
+    return binascii.crc_hqx(data, 0)
 
 
 def xor8(data: bytes) -> int:
@@ -387,37 +385,51 @@ class FrameDecoder:
             self._float = struct.Struct(f"{order}{len(spec.channel_names)}f")
 
     def feed(self, data: bytes) -> list[Frame | FrameDecodeError]:
-        """Add received bytes; return every frame and error record completed by them."""
-        self._buffer += data
+        """Add received bytes; return every frame and error record completed by them.
+
+        The scan runs by offset and drops the consumed bytes once per call, so one call costs
+        time linear in its input however much garbage it holds.
+        """
+        buf = self._buffer
+        buf += data
         out: list[Frame | FrameDecodeError] = []
-        sync, size = self.spec.sync, self.spec.frame_bytes
-        while self._buffer:
-            start = self._buffer.find(sync)
-            if start != 0:
+        sync, frame_size = self.spec.sync, self.spec.frame_bytes
+        position = 0
+        size = len(buf)
+        while position < size:
+            start = buf.find(sync, position)
+            if start != position:
                 # Keep a possible partial header at the end of the buffer.
-                end = start if start > 0 else max(0, len(self._buffer) - len(sync) + 1)
-                self._discard(end, "bytes outside a frame (no sync header)", out)
+                end = start if start >= 0 else max(position, size - len(sync) + 1)
+                reason = "bytes outside a frame (no sync header)"
+                self._discards.add(buf, position, end, reason, out)
+                position = end
                 if start < 0:
                     break
                 continue
             self._discards.flush(out)
-            if len(self._buffer) < size:
+            if size - position < frame_size:
                 break
-            frame = bytes(self._buffer[:size])
+            frame = bytes(buf[position : position + frame_size])
             reason = self._check(frame)
             if reason:
-                self._discard(1, reason, out)
+                self._discards.add(buf, position, position + 1, reason, out)
+                position += 1
                 continue
             out.append(self._parse(frame))
-            del self._buffer[:size]
+            position += frame_size
+        del buf[:position]
         return out
 
     def flush(self) -> list[FrameDecodeError]:
         """End of stream: report whatever is still buffered as discarded."""
-        out: list[Frame | FrameDecodeError] = []
-        self._discard(len(self._buffer), "incomplete frame at end of stream", out)
+        out: list[FrameDecodeError] = []
+        self._discards.add(
+            self._buffer, 0, len(self._buffer), "incomplete frame at end of stream", out
+        )
+        self._buffer.clear()
         self._discards.flush(out)
-        return [record for record in out if isinstance(record, FrameDecodeError)]
+        return out
 
     def _check(self, frame: bytes) -> str:
         """Reason why a complete candidate frame is invalid, or "" if it is valid."""
@@ -453,11 +465,6 @@ class FrameDecoder:
             if spec.trigger:
                 triggers.append(frame[offset + n_channels * width])
         return Frame(counter, tuple(samples), tuple(triggers) if spec.trigger else None, dropped)
-
-    def _discard(self, count: int, reason: str, out: list[Frame | FrameDecodeError]) -> None:
-        data = bytes(self._buffer[:count])
-        del self._buffer[:count]
-        self._discards.add(data, reason, out)
 
 
 # --- Specs from TOML files --------------------------------------------------------------------
