@@ -1,18 +1,19 @@
-"""Run the station: the REST/WebSocket API (uvicorn) and the status page (viser).
+"""Run the station: the REST/WebSocket API (uvicorn) and the clinician UI (viser).
 
 The composition root, above both ``server`` and ``web``: ``fes-station serve``
 (:mod:`fes_station.serve_command`) starts the app, whose lifespan migrates the database, and
 once the API listens builds the station's devices (all simulated by default) on a thread of
 their own (:mod:`server.station_startup`: until they are ready the health check answers 503
 ``starting`` and sessions are refused), then hands them to the app, which runs sessions on them,
-and starts the viser status page on its own port (the device stack and viser take a second or
+and starts the clinician UI (:mod:`web.clinician_ui`) on its own host and port, with the app's
+services (the device stack and viser take a second or
 more to import and start: the API answers first). A station that fails to build stops the
 server and its error is raised. SIGINT and SIGTERM first latch stimulation off
 (:meth:`StationStartup.shut_down`: a station still being built never starts; a ready one's
 runtime stops and no new one begins), before
 uvicorn's graceful drain, which may wait long for open requests; then uvicorn shuts down as
 usual: the lifespan ends the running session (the recording and the audit flushed), the
-station's devices are closed and the page stopped. Stimulation is also switched off at
+station's devices are closed and the UI stopped. Stimulation is also switched off at
 interpreter exit, whatever else happens (ScienceMode 1 has no watchdog, so the host must
 stop it on every exit path).
 """
@@ -29,6 +30,7 @@ from types import FrameType
 from typing import TYPE_CHECKING, TextIO
 
 import uvicorn
+from fastapi import FastAPI
 
 from devices.station import StationConfig
 from server.api import create_app
@@ -37,7 +39,7 @@ from server.station_service import Station
 from server.station_startup import StationStartup
 
 if TYPE_CHECKING:
-    from web.status import StatusPage
+    from web.clinician_ui import ClinicianUi
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -94,35 +96,41 @@ class StationServer(uvicorn.Server):
         super().handle_exit(sig, frame)
 
 
-class LateStatusPage:
-    """The status page, imported and started on a thread of its own by :meth:`start` (once the
-    station is ready); a page that fails to start asks the API server to exit, and :meth:`stop`
-    raises its error."""
+class LateClinicianUi:
+    """The clinician UI, imported and started on a thread of its own by :meth:`start` (once the
+    station is ready and attached to ``app``, whose services it uses); a UI that fails to start
+    asks the API server to exit, and :meth:`stop` raises its error."""
 
-    def __init__(self, settings: Settings, out: TextIO) -> None:
-        self.settings = settings
+    def __init__(self, app: FastAPI, out: TextIO) -> None:
+        self.app = app
         self.out = out
-        self._page: StatusPage | None = None
+        self._ui: ClinicianUi | None = None
         self._error: BaseException | None = None
         self._thread: threading.Thread | None = None
 
     def start(self, server: uvicorn.Server, station: Station) -> None:
         self._thread = threading.Thread(
-            target=self._run, args=(server, station), name="status-page-start", daemon=True
+            target=self._run, args=(server, station), name="clinician-ui-start", daemon=True
         )
         self._thread.start()
 
     def _run(self, server: uvicorn.Server, station: Station) -> None:
+        state = self.app.state
         try:
-            from web.status import StatusPage  # noqa: PLC0415 - viser only once the API answers
+            # viser only once the API answers
+            from web.clinician_ui import ClinicianUi  # noqa: PLC0415
+            from web.panel_context import UiServices  # noqa: PLC0415
 
-            self._page = StatusPage(station, host=self.settings.host, port=self.settings.viser_port)
+            services = UiServices(state.settings, state.session_factory, state.sessions, station)
+            self._ui = ClinicianUi(
+                services, throttle=state.login_throttle, directory=state.users, live=state.live
+            )
         except BaseException as error:
             self._error = error
             server.should_exit = True
             return
         print(
-            f"Status page: http://{self.settings.host}:{self._page.port}/",
+            f"Clinician UI: http://{state.settings.ui_host}:{self._ui.port}/",
             file=self.out,
             flush=True,
         )
@@ -130,8 +138,8 @@ class LateStatusPage:
     def stop(self) -> None:
         if self._thread is not None:
             self._thread.join()
-        if self._page is not None:
-            self._page.stop()
+        if self._ui is not None:
+            self._ui.stop()
         if self._error is not None:
             raise self._error
 
@@ -152,7 +160,7 @@ def serve(settings: Settings, devices: StationConfig, *, out: TextIO = sys.stdou
     for stop_signal in STOP_SIGNALS:
         signal.signal(stop_signal, _stop_requested)
     app = create_app(settings, station_startup=station)
-    page = LateStatusPage(settings, out)
+    page = LateClinicianUi(app, out)
     server = StationServer(
         uvicorn.Config(
             app, host=settings.host, port=settings.http_port, log_level="warning", lifespan="on"

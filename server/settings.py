@@ -114,6 +114,23 @@ class Settings(BaseSettings):
     host: str = Field("127.0.0.1", min_length=1, description="Interface the servers bind to.")
     http_port: int = _port_field(8000, "Port of the REST/WebSocket API.")
     viser_port: int = _port_field(8080, "Port of the viser clinician UI.")
+    ui_host: str = Field(
+        "127.0.0.1",
+        min_length=1,
+        description="Interface the clinician UI binds to (apart from the API's host: viser has "
+        "no authentication of its own, so it stays on loopback unless a proxy fronts it).",
+    )
+    ui_allowed_origins: tuple[str, ...] = Field(
+        (),
+        description="Further browser origins (scheme://host:port) whose pages may open the "
+        "UI's socket, e.g. a reverse proxy's; its own loopback and ui_host origins always may.",
+    )
+    ui_idle_logout_s: float = Field(
+        900.0,
+        ge=10.0,
+        le=24 * 3600.0,
+        description="A logged-in UI tab with no interaction for this long is logged out.",
+    )
     recording_grace_s: float = Field(
         DEFAULT_RECORDING_GRACE_S,
         gt=0.0,

@@ -71,8 +71,8 @@ def _reachable(start: str) -> set[str]:
 
 def test_the_graph_sees_the_imports_it_judges() -> None:
     graph = import_graph()
-    assert "web.status" in graph["fes_station.serve"]  # lazy, inside a method
-    assert "server.station_service" in graph["web.status"]
+    assert "web.clinician_ui" in graph["fes_station.serve"]  # lazy, inside a method
+    assert "server.services.login" in graph["web.ui_tab"]
     assert "control_core.pipeline" in graph["server.runtime.tick"]
     assert {_package(module) for module in graph} == set(LAYERS)
 

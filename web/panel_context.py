@@ -111,9 +111,7 @@ class PanelContext:
 
     def notify(self, title: str, body: str, *, error: bool = False) -> None:
         """A notification in this tab only."""
-        self.client.add_notification(
-            title, body, color="red" if error else None, auto_close_seconds=None if error else 5.0
-        )
+        notify(self.client, title, body, error=error)
 
     def act(self, what: str, action: Callable[[Session], Result]) -> Result | None:
         """Run ``action`` in a database session of its own and commit; a refusal (the REST
@@ -127,6 +125,13 @@ class PanelContext:
                 self.notify(f"{what}: refused", str(refusal), error=True)
                 return None
         return result
+
+
+def notify(client: viser.ClientHandle, title: str, body: str, *, error: bool = False) -> None:
+    """A notification in ``client``'s tab only: an error stays until closed."""
+    client.add_notification(
+        title, body, color="red" if error else None, auto_close_seconds=None if error else 5.0
+    )
 
 
 PanelBuilder = Callable[[PanelContext], Panel]

@@ -14,14 +14,22 @@ field by field in docs/live-stream.md and, as JSON Schemas, by ``GET /api/v1/liv
 (:mod:`server.api.live_messages`). Each poll sends, in this order: the new rows (one ``ticks``
 message), the new events (one ``events`` message), then the status if it changed. Event times
 are session time and UTC wall time (:mod:`server.session_clock`), never the runtime's clock.
+
+The same thread feeds the clinician UI: at every poll each listener (:meth:`LivePublisher.listen`)
+is handed one :class:`~server.services.live_window.LiveSnapshot` (the last 10 s of ticks, the
+status, the events newest first), built once for all of them; a listener only hands it on, so
+the UI's tabs never slow the WebSocket clients. Polls run on a fixed schedule (not a pause after
+each), so the rate is the poll rate whatever a poll costs, and a late poll is not made up for.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import math
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -31,8 +39,9 @@ from server.code_legends import legends_document
 from server.json_values import json_ready
 from server.runtime.runtime import RUNTIME_RECORD_FIELDS
 from server.safety.events import SafetyEvent
+from server.services.live_window import LiveListener, LiveWindow
 from server.session_clock import SessionClock
-from server.station_service import Station
+from server.station_service import LiveView, Station, StationStatus
 
 DECIMATION = 3
 """Every 3rd tick: ≈ 9.3 Hz at Ta = 36 ms, smooth for a plot, a third of the bandwidth."""
@@ -44,6 +53,8 @@ CLIENT_QUEUE_MESSAGES = 64
 """Messages a client may fall behind (≈ 6 s) before its oldest are dropped."""
 
 FIELDS = ("seq", *RUNTIME_RECORD_FIELDS)
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(eq=False)
@@ -116,6 +127,18 @@ class LivePublisher:
         """The last status message (a new client gets it after the schema)."""
         self.messages = 0
         """Messages published so far (to all clients)."""
+        self.window = LiveWindow()
+        self._listeners: list[LiveListener] = []
+
+    def listen(self, listener: LiveListener) -> None:
+        """Call ``listener`` with a snapshot at every poll from now on (on this thread)."""
+        with self._lock:
+            self._listeners.append(listener)
+
+    def unlisten(self, listener: LiveListener) -> None:
+        with self._lock:
+            if listener in self._listeners:
+                self._listeners.remove(listener)
 
     def subscribe(self, loop: asyncio.AbstractEventLoop) -> Subscription:
         """A new client on ``loop`` (its queue receives every message from now on)."""
@@ -140,7 +163,14 @@ class LivePublisher:
             self._thread.join()
 
     def _run(self) -> None:
-        while not self._stopping.wait(self.poll_interval_s):
+        deadline = time.monotonic()
+        while True:
+            deadline += self.poll_interval_s
+            now = time.monotonic()
+            if now > deadline:  # a late poll: the next one on the schedule, none made up
+                deadline += (now - deadline) // self.poll_interval_s * self.poll_interval_s
+            if self._stopping.wait(max(0.0, deadline - now)):
+                return
             self.publish_once()
 
     def publish_once(self) -> None:
@@ -149,12 +179,18 @@ class LivePublisher:
         # The status before the rows: if it says the runtime stopped, every row it wrote is
         # read below.
         status = self.station.status()
-        if view is None or status.session_id != view.session_id:
-            return  # a session began in between: its view next time
+        if view is not None and status.session_id == view.session_id:
+            self._publish_view(view, status)
+        # else a session began in between: its view next time
+        self._notify(status)
+
+    def _publish_view(self, view: LiveView, status: StationStatus) -> None:
         if view.ring is not self._ring:
             self._ring, self._next = view.ring, 0  # a new session: its ticks from 0
+            self.window.restart(view.session_id)
         batch = view.ring.read(self._next)
         self._next = batch.next
+        self.window.add_rows(batch.rows)
         rows = [
             [float(seq), *(_number(float(x)) for x in row)]
             for seq, row in enumerate(batch.rows, start=batch.first)
@@ -167,8 +203,9 @@ class LivePublisher:
                 event_message(view.events.popleft(), view.session_clock)
                 for _ in range(len(view.events))
             ]
+            self.window.add_events(events)
             self._send({"type": "events", "session_id": view.session_id, "events": events})
-        current = {
+        current: dict[str, object] = {
             "type": "status",
             "session_id": status.session_id,
             "running": status.running,
@@ -179,6 +216,18 @@ class LivePublisher:
         if current != self._status:
             self._status = current
             self.status_text = self._send(current)
+
+    def _notify(self, status: StationStatus) -> None:
+        with self._lock:
+            listeners = list(self._listeners)
+        if not listeners:
+            return
+        snapshot = self.window.snapshot(status)
+        for listener in listeners:
+            try:
+                listener(snapshot)
+            except Exception:  # a listener's bug must not stop the live stream
+                logger.exception("live listener %r failed", listener)
 
     def _send(self, message: dict[str, object]) -> str:
         text = json.dumps(message, allow_nan=False)

@@ -1,0 +1,40 @@
+"""A simulated station's API for the module and a clinician UI on it (port 0, its own clock)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+from sqlalchemy.engine import URL
+from websockets.sync.client import ClientConnection
+
+from tests.server.station_api import StationApi, station_api
+from tests.web.ui_harness import FakeClock, ui_on
+from web.clinician_ui import ClinicianUi
+
+
+@pytest.fixture(scope="module")
+def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[StationApi]:
+    url = URL.create("sqlite", database=str(tmp_path_factory.mktemp("s") / "fes.sqlite3"))
+    yield from station_api(url, tmp_path_factory.mktemp("data"), "station-ui")
+
+
+@pytest.fixture
+def clock() -> FakeClock:
+    return FakeClock()
+
+
+@pytest.fixture
+def ui(api: StationApi, clock: FakeClock) -> Iterator[ClinicianUi]:
+    """The UI on the station's services; fed by the test (``ui.publish``), not the publisher."""
+    ui = ui_on(api, clock, live=False)
+    yield ui
+    ui.stop()
+
+
+@pytest.fixture
+def sockets() -> Iterator[list[ClientConnection]]:
+    opened: list[ClientConnection] = []
+    yield opened
+    for socket in opened:
+        socket.close()

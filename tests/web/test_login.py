@@ -1,0 +1,113 @@
+"""Login per tab: before it only the login form; the REST login's passwords, roles and throttle;
+the Log out button and the idle logout; a page of another origin is refused."""
+
+from __future__ import annotations
+
+import pytest
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import ClientConnection
+
+from server.security import Role
+from server.services.live_window import LiveSnapshot
+from tests.server.api_settings import PASSWORD
+from tests.server.station_api import USERS, StationApi
+from tests.web.ui_harness import FakeClock
+from tests.web.viser_clients import click, labels, log_in, open_socket, open_tab
+from web.clinician_ui import FOREIGN_ORIGIN_CLOSE_CODE, ClinicianUi
+from web.panels.emergency_stop import EmergencyStopPanel
+from web.panels.session_control import SessionControlPanel
+
+LOGIN_FORM = ["Username", "Password", "Log in"]
+
+
+def test_an_unauthenticated_tab_has_the_login_form_only(
+    ui: ClinicianUi, sockets: list[ClientConnection]
+) -> None:
+    tab = open_tab(ui, sockets)
+    assert labels(tab) == LOGIN_FORM
+    assert tab.user is None
+    assert tab.panels == []
+    # The GUI every client shares holds nothing (no status, no session, no subject).
+    assert ui.server.gui._container_handle_from_uuid["root"]._children == {}
+
+
+def test_a_clinician_logs_in_sees_the_panels_and_logs_out(
+    ui: ClinicianUi, sockets: list[ClientConnection]
+) -> None:
+    tab = open_tab(ui, sockets)
+    log_in(tab, USERS[Role.CLINICIAN], PASSWORD)
+    assert tab.user is not None
+    assert tab.user.role is Role.CLINICIAN
+    shown = labels(tab)
+    assert shown[0] == "EMERGENCY STOP"  # on top, outside every folder
+    assert {"Log out", "Arm", "Start", "Pause", "Resume", "Stop", "θ (rad)"} <= set(shown)
+    assert not {"Username", "Password", "Log in"} & set(shown)
+    assert [type(panel) for panel in tab.panels] == [EmergencyStopPanel, SessionControlPanel]
+    click(tab, "Log out")
+    assert tab.user is None
+    assert labels(tab) == LOGIN_FORM
+
+
+def test_a_wrong_password_is_refused_and_the_tab_stays_on_the_login_form(
+    ui: ClinicianUi, sockets: list[ClientConnection]
+) -> None:
+    tab = open_tab(ui, sockets)
+    assert tab.log_in(USERS[Role.CLINICIAN], "not the password") is False
+    assert tab.user is None
+    assert labels(tab) == LOGIN_FORM
+
+
+def test_repeated_failures_are_throttled_with_the_wait_shown(
+    api: StationApi,
+    ui: ClinicianUi,
+    sockets: list[ClientConnection],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    tab = open_tab(ui, sockets)
+    shown: list[tuple[str, str]] = []
+    monkeypatch.setattr(tab, "notify", lambda title, body, error=False: shown.append((title, body)))
+    free = api.app.state.settings.login_free_failures_per_user
+    for _ in range(free + 1):
+        assert tab.log_in(USERS[Role.RESEARCHER], "wrong") is False
+    # Throttled now: even the right password waits, and the wait is named.
+    assert tab.log_in(USERS[Role.RESEARCHER], PASSWORD) is False
+    title, body = shown[-1]
+    assert title == "Log in refused"
+    assert "too many failed logins" in body
+    assert "try again in" in body
+    assert tab.user is None
+    # The throttle is the REST login's: the REST API refuses the same username now.
+    response = api.client.post(
+        "/api/v1/auth/token", data={"username": USERS[Role.RESEARCHER], "password": PASSWORD}
+    )
+    assert response.status_code == 429
+
+
+def test_an_idle_tab_is_logged_out_after_the_setting(
+    api: StationApi, ui: ClinicianUi, clock: FakeClock, sockets: list[ClientConnection]
+) -> None:
+    tab = open_tab(ui, sockets)
+    log_in(tab, USERS[Role.VIEWER], PASSWORD)
+    idle_s = api.app.state.settings.ui_idle_logout_s
+    assert idle_s == 900.0
+    frame = api.app.state.station.status()
+    clock.now += idle_s - 1.0
+    ui.publish(LiveSnapshot(frame, {}))
+    assert tab.user is not None
+    tab.touch()  # an interaction: the idle time starts again
+    clock.now += idle_s - 1.0
+    ui.publish(LiveSnapshot(frame, {}))
+    assert tab.user is not None
+    clock.now += 2.0
+    ui.publish(LiveSnapshot(frame, {}))
+    assert tab.user is None
+    assert labels(tab) == LOGIN_FORM
+
+
+@pytest.mark.parametrize("origin", ["http://evil.example", "http://127.0.0.1:1"])
+def test_a_page_of_another_origin_is_refused(ui: ClinicianUi, origin: str) -> None:
+    with open_socket(ui, origin) as socket, pytest.raises(ConnectionClosed) as closed:
+        socket.recv(timeout=5.0)
+    assert closed.value.rcvd is not None
+    assert closed.value.rcvd.code == FOREIGN_ORIGIN_CLOSE_CODE
+    assert ui.tabs == {}

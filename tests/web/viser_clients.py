@@ -1,0 +1,94 @@
+"""Browser tabs without a browser: a websocket that speaks viser's handshake, and the GUI
+handles of the tab it becomes, found by label."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import msgspec
+import viser
+from viser._messages import ViewerCameraMessage
+from websockets.sync.client import ClientConnection, connect
+
+from tests.waiting import wait_until
+from web.clinician_ui import ClinicianUi
+from web.ui_tab import UiTab
+
+SUBPROTOCOL = f"viser-v{viser.__version__}"
+
+
+def _camera() -> bytes:
+    """The first message a viser client sends: the server registers the tab on it."""
+    message = ViewerCameraMessage(
+        wxyz=(1.0, 0.0, 0.0, 0.0),
+        position=(0.0, 0.0, 1.0),
+        fov=1.0,
+        near=0.01,
+        far=100.0,
+        image_height=480,
+        image_width=640,
+        look_at=(0.0, 0.0, 0.0),
+        up_direction=(0.0, 0.0, 1.0),
+    )
+    return msgspec.msgpack.encode(message.as_serializable_dict())
+
+
+def own_origin(ui: ClinicianUi) -> str:
+    return f"http://127.0.0.1:{ui.port}"
+
+
+def open_socket(ui: ClinicianUi, origin: str | None) -> ClientConnection:
+    return connect(
+        f"ws://127.0.0.1:{ui.port}",
+        subprotocols=[SUBPROTOCOL],  # type: ignore[list-item]
+        origin=origin,  # type: ignore[arg-type]
+    )
+
+
+def open_tab(ui: ClinicianUi, socket_list: list[ClientConnection]) -> UiTab:
+    """A new tab of ``ui`` (its socket kept in ``socket_list``, to close)."""
+    before = set(ui.tabs)
+    socket = open_socket(ui, own_origin(ui))
+    socket_list.append(socket)
+    socket.send(_camera())
+    wait_until(lambda: bool(set(ui.tabs) - before), what="the tab to connect")
+    [client_id] = set(ui.tabs) - before
+    return ui.tabs[client_id]
+
+
+def _walk(container: Any) -> Iterator[Any]:
+    for child in list(container._children.values()):
+        yield child
+        if hasattr(child, "_children"):
+            yield from _walk(child)
+
+
+def handles(tab: UiTab) -> list[Any]:
+    """Every GUI handle of the tab, in folders too, and in open modals."""
+    gui = tab.client.gui
+    found = list(_walk(gui._container_handle_from_uuid["root"]))
+    for modal in list(gui._modal_handle_from_uuid.values()):
+        found.extend(_walk(modal))
+    return found
+
+
+def labels(tab: UiTab) -> list[str]:
+    return [label for handle in handles(tab) if (label := getattr(handle, "label", None))]
+
+
+def handle(tab: UiTab, label: str) -> Any:
+    """The tab's one handle labelled ``label``."""
+    [found] = [h for h in handles(tab) if getattr(h, "label", None) == label]
+    return found
+
+
+def click(tab: UiTab, label: str) -> None:
+    """Press the button labelled ``label`` (its callbacks run before this returns)."""
+    handle(tab, label).value = True
+
+
+def log_in(tab: UiTab, username: str, password: str) -> None:
+    handle(tab, "Username").value = username
+    handle(tab, "Password").value = password
+    click(tab, "Log in")
