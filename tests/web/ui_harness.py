@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from tests.server.station_api import StationApi
 from web.clinician_ui import ClinicianUi
-from web.panel_context import UiServices
+from web.panel_context import PanelBuilder, UiServices
+from web.panels import PANELS
 
 
 @dataclass
@@ -22,7 +24,9 @@ def services_of(api: StationApi) -> UiServices:
     return UiServices(state.settings, state.session_factory, state.sessions, state.station)
 
 
-def ui_on(api: StationApi, clock: FakeClock, *, live: bool) -> ClinicianUi:
+def ui_on(
+    api: StationApi, clock: FakeClock, *, live: bool, panels: Sequence[PanelBuilder] = PANELS
+) -> ClinicianUi:
     state = api.app.state
     return ClinicianUi(
         services_of(api),
@@ -31,4 +35,5 @@ def ui_on(api: StationApi, clock: FakeClock, *, live: bool) -> ClinicianUi:
         live=state.live if live else None,
         port=0,
         clock=clock,
+        panels=panels,
     )
