@@ -1,4 +1,4 @@
-"""``fes-station serve``: the station's API and status page on simulated or real devices."""
+"""``fes-station serve``: the station's API and clinician UI on simulated or real devices."""
 
 from __future__ import annotations
 
@@ -9,14 +9,17 @@ from pathlib import Path
 def register(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser(
         "serve",
-        help="run the station's API and status page",
-        description="Run the REST/WebSocket API and the viser status page of this station "
+        help="run the station's API and clinician UI",
+        description="Run the REST/WebSocket API and the viser clinician UI of this station "
         "until SIGINT or SIGTERM (which stop stimulation first). The database is migrated on "
         "start. Devices are all simulated unless --devices names a station file.",
     )
-    parser.add_argument("--host", help="interface to bind both servers to (default 127.0.0.1)")
+    parser.add_argument("--host", help="interface to bind the API to (default 127.0.0.1)")
     parser.add_argument("--port", type=int, help="port of the API (default 8000)")
-    parser.add_argument("--ui-port", type=int, help="port of the status page (default 8080)")
+    parser.add_argument(
+        "--ui-host", help="interface to bind the clinician UI to (default 127.0.0.1)"
+    )
+    parser.add_argument("--ui-port", type=int, help="port of the clinician UI (default 8080)")
     parser.add_argument(
         "--data-dir", type=Path, help="data directory (default: FES_DATA_DIR, else ./var)"
     )
@@ -50,6 +53,7 @@ def run_serve_command(args: argparse.Namespace) -> int:
         settings = settings_from_cli(
             {
                 "host": args.host,
+                "ui_host": args.ui_host,
                 "http_port": args.port,
                 "viser_port": args.ui_port,
                 "data_dir": args.data_dir,

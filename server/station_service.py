@@ -71,7 +71,7 @@ class LiveView:
 
 @dataclass(frozen=True, slots=True)
 class StationStatus:
-    """What the status page and the live statistics show (JSON-ready)."""
+    """What the clinician UI and the live statistics show (JSON-ready)."""
 
     station_id: str
     session_id: int | None
@@ -256,7 +256,7 @@ class Station:
         return {} if view is None else view.runtime.timing_statistics()
 
     def status(self) -> StationStatus:
-        """A snapshot for the status page and the live statistics."""
+        """A snapshot for the clinician UI and the live statistics."""
         view = self._view
         if view is None:
             return StationStatus(

@@ -71,7 +71,7 @@ def serving(tmp_path: Path, station_id: str) -> Iterator[Served]:
 
     threading.Thread(target=read_stdout, daemon=True).start()
     try:
-        wait_until(lambda: served.printed("Status page:"), START_DEADLINE_S, what="serve to start")
+        wait_until(lambda: served.printed("Clinician UI:"), START_DEADLINE_S, what="serve to start")
 
         def answers() -> bool:
             try:
@@ -89,7 +89,8 @@ def serving(tmp_path: Path, station_id: str) -> Iterator[Served]:
 
 def test_serve_has_help() -> None:
     help_text = build_parser()._subparsers._group_actions[0].choices["serve"].format_help()
-    for option in ("--host", "--port", "--ui-port", "--data-dir", "--database-url", "--devices"):
+    options = ("--host", "--port", "--ui-host", "--ui-port", "--data-dir", "--database-url")
+    for option in (*options, "--devices"):
         assert option in help_text
 
 
@@ -99,7 +100,7 @@ def test_serve_answers_on_both_ports_and_stops_cleanly_on_sigterm(tmp_path: Path
         startup_s = time.monotonic() - started
         api_port, ui_port = served.api_port, served.ui_port
         assert f"API:         http://127.0.0.1:{api_port}/api/v1\n" in served.lines
-        assert f"Status page: http://127.0.0.1:{ui_port}/\n" in served.lines
+        assert f"Clinician UI: http://127.0.0.1:{ui_port}/\n" in served.lines
         health = httpx.get(f"http://127.0.0.1:{api_port}/api/v1/health", timeout=1.0)
         assert health.status_code == 200, health.text
         assert health.json()["station_id"] == "serve-test"
@@ -224,4 +225,4 @@ def test_a_station_that_cannot_start_stops_serve_with_its_error(tmp_path: Path) 
     )
     assert result.returncode == 1
     assert "DeviceAbsent: Cannot open /nonexistent/ttyUSB9 for the RehaStim 2" in result.stderr
-    assert "Status page:" not in result.stdout
+    assert "Clinician UI:" not in result.stdout
