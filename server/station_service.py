@@ -7,7 +7,7 @@ docs/architecture.md: one station, one set of devices, at most one runtime ticki
 session's model, calibrations, clinician limits and safe angle range, all fixed at
 construction, so nothing can change them mid-session by accident),
 and keeps the last one after it stopped, so that the health check, the live view and the
-status page still show its timing and its final ticks. It knows nothing of the database: the
+clinician UI still show its timing and its final ticks. It knows nothing of the database: the
 session layer (:mod:`server.services.sessions`) decides what runs and records it.
 
 Two executors, chosen once: the wall clock (``virtual=False``: the runtime ticks
