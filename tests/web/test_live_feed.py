@@ -9,19 +9,22 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
+import numpy as np
 import pytest
 from websockets.sync.client import ClientConnection
 
+from server.runtime.runtime import RUNTIME_RECORD_FIELDS
 from server.security import Role
 from server.services.live import POLL_INTERVAL_S
-from server.services.live_window import LiveSnapshot
+from server.services.live_window import WINDOW_TICKS, LiveSnapshot
 from tests.server.api_settings import PASSWORD
 from tests.server.station_api import USERS, StationApi
 from tests.waiting import wait_until
 from tests.web.ui_harness import FakeClock, ui_on
-from tests.web.viser_clients import log_in, open_tab
+from tests.web.viser_clients import handle, log_in, open_tab
 from web.clinician_ui import ClinicianUi
 from web.panel_context import LiveFrame, PanelContext
+from web.panels import PANELS
 from web.panels.emergency_stop import EmergencyStopPanel
 
 
@@ -130,5 +133,38 @@ def test_the_publisher_feeds_the_ui_at_its_poll_rate_not_faster(
         assert frames <= elapsed / POLL_INTERVAL_S + 1
         # Panels refresh on the tab's own thread, never the publisher's (nor the control's).
         assert panel.threads == {f"ui-tab-{tab.client.client_id}"}
+    finally:
+        ui.stop()
+
+
+def test_the_station_state_reaches_a_tab_through_the_publisher(
+    api: StationApi, clock: FakeClock, sockets: list[ClientConnection]
+) -> None:
+    RECORDERS.clear()
+    ui = ui_on(api, clock, live=True, panels=[*PANELS, recording_panel])
+    try:
+        tab = open_tab(ui, sockets)
+        log_in(tab, USERS[Role.CLINICIAN], PASSWORD)
+        [recorder] = RECORDERS
+        recorder.release.set()
+        session_id = api.armed_and_started(api.subject())
+        station = api.app.state.station
+        [stop] = [panel for panel in tab.panels if isinstance(panel, EmergencyStopPanel)]
+        wait_until(lambda: "armed" in stop.state.content, what="the armed state in the tab")
+        station.run_virtual(max_ticks=WINDOW_TICKS + 20)  # the virtual clock: 10 s and more
+        api.ok(api.post(f"/sessions/{session_id}/stop", Role.CLINICIAN))
+        api.wait_for_end(session_id)
+        ticks = station.status().ticks
+        wait_until(
+            lambda: len(recorder.frames[-1].window.get("t", ())) == WINDOW_TICKS,
+            what="the session's last ticks in the tab's frame",
+        )
+        window = recorder.frames[-1].window
+        assert set(window) == set(RUNTIME_RECORD_FIELDS)
+        assert (np.diff(window["t"]) > 0).all()  # oldest first
+        latest = station.status().latest
+        assert latest is not None
+        assert window["theta"][-1] == latest["theta"]
+        assert handle(tab, "θ (rad)").value == round(latest["theta"], 3)
     finally:
         ui.stop()

@@ -11,8 +11,9 @@ from server.security import Role
 from server.services.live_window import LiveSnapshot
 from tests.server.api_settings import PASSWORD
 from tests.server.station_api import USERS, StationApi
+from tests.waiting import wait_until
 from tests.web.ui_harness import FakeClock
-from tests.web.viser_clients import click, labels, log_in, open_socket, open_tab
+from tests.web.viser_clients import click, handle, labels, log_in, open_socket, open_tab, send_edit
 from web.clinician_ui import FOREIGN_ORIGIN_CLOSE_CODE, ClinicianUi
 from web.panels.emergency_stop import EmergencyStopPanel
 from web.panels.session_control import SessionControlPanel
@@ -98,7 +99,13 @@ def test_an_idle_tab_is_logged_out_after_the_setting(
     clock.now += idle_s - 1.0
     ui.publish(LiveSnapshot(frame, {}))
     assert tab.user is not None
+    # What the browser sends when the user edits an input counts as an interaction too.
     clock.now += 2.0
+    send_edit(sockets[-1], handle(tab, "θ (rad)"), 0.5)
+    wait_until(lambda: tab.idle_for() == 0.0, what="the edit to reach the UI")
+    ui.publish(LiveSnapshot(frame, {}))
+    assert tab.user is not None
+    clock.now += idle_s + 1.0
     ui.publish(LiveSnapshot(frame, {}))
     assert tab.user is None
     assert labels(tab) == LOGIN_FORM

@@ -8,7 +8,7 @@ from typing import Any
 
 import msgspec
 import viser
-from viser._messages import ViewerCameraMessage
+from viser._messages import GuiUpdateMessage, Message, ViewerCameraMessage
 from websockets.sync.client import ClientConnection, connect
 
 from tests.waiting import wait_until
@@ -16,6 +16,15 @@ from web.clinician_ui import ClinicianUi
 from web.ui_tab import UiTab
 
 SUBPROTOCOL = f"viser-v{viser.__version__}"
+
+
+def _encoded(message: Message) -> bytes:
+    return msgspec.msgpack.encode(message.as_serializable_dict())
+
+
+def send_edit(socket: ClientConnection, edited: Any, value: object) -> None:
+    """What a browser sends when its user edits the input ``edited``."""
+    socket.send(_encoded(GuiUpdateMessage(edited._impl.uuid, {"value": value})))
 
 
 def _camera() -> bytes:
@@ -31,7 +40,7 @@ def _camera() -> bytes:
         look_at=(0.0, 0.0, 0.0),
         up_direction=(0.0, 0.0, 1.0),
     )
-    return msgspec.msgpack.encode(message.as_serializable_dict())
+    return _encoded(message)
 
 
 def own_origin(ui: ClinicianUi) -> str:
