@@ -13,8 +13,8 @@ so this module adds what the UI needs around it:
 - the live publisher's thread (:class:`server.services.live.LivePublisher`, the one that feeds
   the WebSocket clients) hands it a snapshot at every poll; :meth:`ClinicianUi.publish` builds
   one :class:`~web.panel_context.LiveFrame` of it for every logged-in tab, drops it in each
-  tab's mailbox (never blocking), and logs out the tabs idle for longer than
-  ``ui_idle_logout_s``.
+  tab's mailbox (never blocking); a tab idle for longer than ``ui_idle_logout_s`` logs itself
+  out when it takes its next frame.
 """
 
 from __future__ import annotations
@@ -130,6 +130,7 @@ class ClinicianUi:
             address=self._addresses.pop(client.client_id, "unknown"),
             panels=self.panels,
             clock=self.clock,
+            idle_logout_s=self.idle_logout_s,
         )
 
         async def touched(_client_id: int, _message: _messages.GuiUpdateMessage) -> None:
@@ -149,14 +150,10 @@ class ClinicianUi:
 
     def publish(self, snapshot: LiveSnapshot) -> None:
         """One frame for every logged-in tab (on the publisher's thread; never blocks on a
-        tab); tabs idle for too long are logged out first."""
+        tab: each takes it on its own thread, and logs itself out there if idle too long)."""
         frame = LiveFrame(snapshot.status, snapshot.window, snapshot.events)
         with self._lock:
             tabs = list(self.tabs.values())
         for tab in tabs:
-            if tab.user is None:
-                continue
-            if tab.idle_for() > self.idle_logout_s:
-                tab.log_out(f"no activity for {self.idle_logout_s:.0f} s")
-                continue
-            tab.offer(frame)
+            if tab.user is not None:
+                tab.offer(frame)

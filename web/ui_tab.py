@@ -58,6 +58,7 @@ class UiTab:
         address: str,
         panels: Sequence[PanelBuilder],
         clock: Callable[[], float],
+        idle_logout_s: float,
     ) -> None:
         self.client = client
         self.services = services
@@ -66,6 +67,7 @@ class UiTab:
         self.address = address
         self.panel_builders = panels
         self.clock = clock
+        self.idle_logout_s = idle_logout_s
         self.user: UiUser | None = None
         self.panels: list[Panel] = []
         self.last_interaction = clock()
@@ -96,10 +98,11 @@ class UiTab:
             username = gui.add_text(USERNAME_LABEL, "")
             password = gui.add_text(PASSWORD_LABEL, "")
             button = gui.add_button(LOG_IN_LABEL)
-            button.on_click(lambda _: self._log_in_from(username.value, password.value))
+            button.on_click(lambda _: self._log_in_from(username, password))
 
-    def _log_in_from(self, username: str, password: str) -> None:
-        self.log_in(username, password)
+    def _log_in_from(self, username: viser.GuiTextHandle, password: viser.GuiTextHandle) -> None:
+        if not self.log_in(username.value, password.value):
+            password.value = ""  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
 
     def log_in(self, username: str, password: str) -> bool:
         """Check the password as the REST login does; on success build the panels."""
@@ -185,9 +188,13 @@ class UiTab:
                 self.refresh(frame)
 
     def refresh(self, frame: LiveFrame) -> None:
-        """Refresh every panel of the tab with ``frame`` (nothing before login)."""
+        """Refresh every panel of the tab with ``frame`` (nothing before login); a tab idle for
+        longer than ``idle_logout_s`` is logged out instead."""
         with self._lock:
             if self.user is None:
+                return
+            if self.idle_for() > self.idle_logout_s:
+                self.log_out(f"no activity for {self.idle_logout_s:.0f} s")
                 return
             for panel in self.panels:
                 key = id(panel)

@@ -15,6 +15,7 @@ from tests.waiting import wait_until
 from tests.web.ui_harness import FakeClock
 from tests.web.viser_clients import click, handle, labels, log_in, open_socket, open_tab, send_edit
 from web.clinician_ui import FOREIGN_ORIGIN_CLOSE_CODE, ClinicianUi
+from web.panel_context import LiveFrame
 from web.panels.emergency_stop import EmergencyStopPanel
 from web.panels.session_control import SessionControlPanel
 
@@ -91,23 +92,24 @@ def test_an_idle_tab_is_logged_out_after_the_setting(
     log_in(tab, USERS[Role.VIEWER], PASSWORD)
     idle_s = api.app.state.settings.ui_idle_logout_s
     assert idle_s == 900.0
-    frame = api.app.state.station.status()
+    frame = LiveFrame(api.app.state.station.status(), {})
     clock.now += idle_s - 1.0
-    ui.publish(LiveSnapshot(frame, {}))
+    tab.refresh(frame)
     assert tab.user is not None
     tab.touch()  # an interaction: the idle time starts again
     clock.now += idle_s - 1.0
-    ui.publish(LiveSnapshot(frame, {}))
+    tab.refresh(frame)
     assert tab.user is not None
     # What the browser sends when the user edits an input counts as an interaction too.
     clock.now += 2.0
     send_edit(sockets[-1], handle(tab, "θ (rad)"), 0.5)
     wait_until(lambda: tab.idle_for() == 0.0, what="the edit to reach the UI")
-    ui.publish(LiveSnapshot(frame, {}))
+    tab.refresh(frame)
     assert tab.user is not None
+    # Idle too long: the next frame the publisher hands the tab logs it out (on its thread).
     clock.now += idle_s + 1.0
-    ui.publish(LiveSnapshot(frame, {}))
-    assert tab.user is None
+    ui.publish(LiveSnapshot(frame.status, {}))
+    wait_until(lambda: tab.user is None, what="the idle logout")
     assert labels(tab) == LOGIN_FORM
 
 
