@@ -3,18 +3,23 @@ the Log out button and the idle logout; a page of another origin is refused."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
+from pydantic import ValidationError
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection
 
 from server.security import Role
 from server.services.live_window import LiveSnapshot
+from server.settings import Settings
 from tests.server.api_settings import PASSWORD
 from tests.server.station_api import USERS, StationApi
 from tests.waiting import wait_until
 from tests.web.ui_harness import FakeClock
 from tests.web.viser_clients import click, handle, labels, log_in, open_socket, open_tab, send_edit
 from web.clinician_ui import FOREIGN_ORIGIN_CLOSE_CODE, ClinicianUi
+from web.origin import allowed_origins, origin_allowed
 from web.panel_context import LiveFrame
 from web.panels.emergency_stop import EmergencyStopPanel
 from web.panels.session_control import SessionControlPanel
@@ -120,3 +125,26 @@ def test_a_page_of_another_origin_is_refused(ui: ClinicianUi, origin: str) -> No
     assert closed.value.rcvd is not None
     assert closed.value.rcvd.code == FOREIGN_ORIGIN_CLOSE_CODE
     assert ui.tabs == {}
+
+
+def test_the_ui_settings_default_to_loopback_and_fifteen_minutes(tmp_path: Path) -> None:
+    settings = Settings(data_dir=tmp_path, host="0.0.0.0")
+    assert settings.ui_host == "127.0.0.1"  # not the API's host
+    assert settings.ui_idle_logout_s == 900.0
+    assert settings.ui_allowed_origins == ()
+    with pytest.raises(ValidationError, match="ui_idle_logout_s"):
+        Settings(data_dir=tmp_path, ui_idle_logout_s=1.0)
+
+
+def test_the_allowed_origins_are_the_uis_own_and_the_configured_ones() -> None:
+    allowed = allowed_origins("10.0.0.5", 8080, ["https://Station.Clinic.example/"])
+    assert origin_allowed("http://127.0.0.1:8080", allowed)
+    assert origin_allowed("http://localhost:8080", allowed)
+    assert origin_allowed("http://10.0.0.5:8080", allowed)
+    assert origin_allowed("https://station.clinic.example", allowed)
+    assert origin_allowed(None, allowed)  # not a web page: a login is still needed
+    assert not origin_allowed("http://127.0.0.1:8081", allowed)
+    assert not origin_allowed("http://evil.example:8080", allowed)
+    assert not origin_allowed("null", allowed)
+    # A wildcard bind names no host of its own: loopback and the configured origins only.
+    assert not origin_allowed("http://0.0.0.0:8080", allowed_origins("0.0.0.0", 8080))
