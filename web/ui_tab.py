@@ -116,10 +116,7 @@ class UiTab:
                 password=password,
                 address=self.address,
             )
-        except LoginThrottledError as throttled:
-            self.notify("Log in refused", str(throttled), error=True)
-            return False
-        except AuthenticationError as refused:
+        except (LoginThrottledError, AuthenticationError) as refused:  # the text names any wait
             self.notify("Log in refused", str(refused), error=True)
             return False
         self._build(UiUser(Actor(user.id, user.username), Role.parse(user.role)))
@@ -216,5 +213,6 @@ class UiTab:
 
 
 def _name(thing: object) -> str:
-    kind = thing if callable(thing) and not hasattr(thing, "refresh") else type(thing)
-    return getattr(kind, "__module__", "?").rsplit(".", 1)[-1]
+    """The panel module a builder or a panel comes from (``session_control``), for messages."""
+    module = getattr(thing, "__module__", None) or type(thing).__module__
+    return module.rsplit(".", 1)[-1]

@@ -52,9 +52,9 @@ def build(context: PanelContext) -> EmergencyStopPanel:
     button = gui.add_button(LABEL, color="red", icon=viser.Icon.ALERT_OCTAGON, order=-1000.0)
     state = gui.add_markdown("Stimulation: (waiting for the station)", order=-999.0)
     panel = EmergencyStopPanel(context, button, state)
-    button.on_click(lambda _: _ignore(panel.press()))
+
+    @button.on_click
+    def _(_: object) -> None:
+        panel.press()
+
     return panel
-
-
-def _ignore(_result: object) -> None:
-    """viser's callbacks return None: the stop's view is for tests and callers."""

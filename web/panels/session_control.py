@@ -163,7 +163,11 @@ def build(context: PanelContext) -> SessionControlPanel:
             for action, permission in ACTIONS.items()
         }
     panel = SessionControlPanel(context, summary, supervisor, theta, buttons)
-    buttons["Arm"].on_click(lambda _: _ignore(panel.confirm_arm()))
+
+    @buttons["Arm"].on_click
+    def _(_: object) -> None:
+        panel.confirm_arm()
+
     for action in ("Start", "Pause", "Resume", "Stop"):
         buttons[action].on_click(_pressing(panel, action))
     panel.look_up()
@@ -171,8 +175,7 @@ def build(context: PanelContext) -> SessionControlPanel:
 
 
 def _pressing(panel: SessionControlPanel, action: str) -> Callable[[object], None]:
-    return lambda _: _ignore(panel.act(action))
+    def press(_: object) -> None:
+        panel.act(action)
 
-
-def _ignore(_result: object) -> None:
-    """viser's callbacks return None: what an action returns is for tests and callers."""
+    return press
