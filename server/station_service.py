@@ -7,7 +7,7 @@ docs/architecture.md: one station, one set of devices, at most one runtime ticki
 session's model, calibrations, clinician limits and safe angle range, all fixed at
 construction, so nothing can change them mid-session by accident),
 and keeps the last one after it stopped, so that the health check, the live view and the
-status page still show its timing and its final ticks. It knows nothing of the database: the
+clinician UI still show its timing and its final ticks. It knows nothing of the database: the
 session layer (:mod:`server.services.sessions`) decides what runs and records it.
 
 Two executors, chosen once: the wall clock (``virtual=False``: the runtime ticks
@@ -71,7 +71,7 @@ class LiveView:
 
 @dataclass(frozen=True, slots=True)
 class StationStatus:
-    """What the status page and the live statistics show (JSON-ready)."""
+    """What the clinician UI and the live statistics show (JSON-ready)."""
 
     station_id: str
     session_id: int | None
@@ -256,7 +256,7 @@ class Station:
         return {} if view is None else view.runtime.timing_statistics()
 
     def status(self) -> StationStatus:
-        """A snapshot for the status page and the live statistics."""
+        """A snapshot for the clinician UI and the live statistics."""
         view = self._view
         if view is None:
             return StationStatus(

@@ -13,7 +13,7 @@ from devices.decode_error_limit import (
 from devices.interfaces import DeviceState
 from devices.razor.driver import SENSOR_OUTPUT, RazorImu, RazorMode
 from devices.serial_sensor import SerialSensor
-from tests.devices.test_conformance import (
+from tests.devices.emulated_devices import (
     DETECT_BOUND_S,
     EVERY_SERIAL_SENSOR,
     EVERY_SESSION,

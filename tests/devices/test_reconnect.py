@@ -13,7 +13,7 @@ import pytest
 
 from devices.interfaces import DeviceAbsent, DeviceState
 from devices.reconnect import RECONNECT_ATTEMPTS
-from tests.devices.test_conformance import (
+from tests.devices.emulated_devices import (
     DETECT_BOUND_S,
     EVERY_SERIAL_SENSOR,
     EVERY_SESSION,

@@ -16,7 +16,7 @@ from devices import serial_port
 from devices.interfaces import DeviceAbsent, DeviceState
 from devices.rehastim2.session import RehaStim2Session
 from devices.serial_port import open_port
-from tests.devices.test_conformance import (
+from tests.devices.emulated_devices import (
     EVERY_SERIAL_SENSOR,
     EVERY_SESSION,
     PERIOD_S,

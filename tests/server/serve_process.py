@@ -69,7 +69,7 @@ def serving(tmp_path: Path, station_id: str) -> Iterator[Served]:
 
     threading.Thread(target=read_stdout, daemon=True).start()
     try:
-        wait_until(lambda: served.printed("Status page:"), START_DEADLINE_S, what="serve to start")
+        wait_until(lambda: served.printed("Clinician UI:"), START_DEADLINE_S, what="serve to start")
 
         def answers() -> bool:
             try:

@@ -107,8 +107,9 @@ def test_live_plots_show_the_window_and_the_newest_numbers(
         assert chart.data[0][-1] == 0.0
         np.testing.assert_array_equal(chart.data[1], frame.window[fields[0]])
     numbers = {series.title: number for number, series in panel._numbers}
-    assert numbers["θ (rad)"].value == round(float(frame.window["theta"][-1]), 3)
-    assert numbers["θ (rad)"].step == 0.001  # three decimals
+    assert "θ (rad)" not in numbers  # the session-control panel's live number
+    assert numbers["θ_ref (rad)"].value == round(float(frame.window["theta_ref"][-1]), 3)
+    assert numbers["θ_ref (rad)"].step == 0.001  # three decimals
     assert numbers["current ch 1 (mA)"].value == round(
         float(frame.window["stim_current_mA1"][-1]), 3
     )

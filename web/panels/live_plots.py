@@ -31,6 +31,8 @@ class Series:
     label: str
     unit: str
     colour: str
+    has_number: bool = True
+    """Whether the newest value is also shown as a number below the chart."""
 
     @property
     def title(self) -> str:
@@ -48,7 +50,8 @@ PLOTS: tuple[Plot, ...] = (
     Plot(
         "Angle",
         (
-            Series("theta", "θ", "rad", "#d62728"),
+            # θ's number is the session-control panel's `θ (rad)`: one control of that name a tab.
+            Series("theta", "θ", "rad", "#d62728", has_number=False),
             Series("theta_ref", "θ_ref", "rad", "#1f77b4"),
             Series("theta_nom", "θ_nom", "rad", "#7f7f7f"),
         ),
@@ -137,7 +140,7 @@ class LivePlots:
                     aspect=2.0,
                 )
                 self._charts.append((chart, fields))
-                for series in plot.series:
+                for series in (s for s in plot.series if s.has_number):
                     number = gui.add_number(
                         series.title, initial_value=0.0, step=0.001, disabled=True
                     )
