@@ -17,7 +17,16 @@ from tests.server.api_settings import PASSWORD
 from tests.server.station_api import USERS, StationApi
 from tests.waiting import wait_until
 from tests.web.ui_harness import FakeClock
-from tests.web.viser_clients import click, handle, labels, log_in, open_socket, open_tab, send_edit
+from tests.web.viser_clients import (
+    click,
+    handle,
+    labels,
+    log_in,
+    open_socket,
+    open_tab,
+    received_until,
+    send_edit,
+)
 from web.clinician_ui import FOREIGN_ORIGIN_CLOSE_CODE, ClinicianUi
 from web.origin import allowed_origins, origin_allowed
 from web.panel_context import LiveFrame
@@ -36,6 +45,30 @@ def test_an_unauthenticated_tab_has_the_login_form_only(
     assert tab.panels == []
     # The GUI every client shares holds nothing (no status, no session, no subject).
     assert ui.server.gui._container_handle_from_uuid["root"]._children == {}
+
+
+def test_an_unauthenticated_socket_receives_the_login_form_and_nothing_else(
+    api: StationApi, ui: ClinicianUi, sockets: list[ClientConnection]
+) -> None:
+    watcher = open_tab(ui, sockets)
+    clinician = open_tab(ui, sockets)
+    log_in(clinician, USERS[Role.CLINICIAN], PASSWORD)
+    code = api.subject()
+    session_id = api.session(code)
+    try:
+        ui.publish(LiveSnapshot(api.app.state.station.status(), {}))
+        wait_until(lambda: clinician.refreshes > 0, what="the clinician's tab to refresh")
+        [control] = [p for p in clinician.panels if isinstance(p, SessionControlPanel)]
+        assert code in control.summary.content  # the logged-in tab shows the subject
+        watcher.notify("end of test", "marker")  # after everything the other tab was sent
+        received = repr(received_until(sockets[0], "end of test"))
+    finally:
+        api.ok(api.post(f"/sessions/{session_id}/stop", Role.CLINICIAN))
+    assert "'label': 'Username'" in received
+    assert "'label': 'Password'" in received
+    assert "'label': 'Log in'" in received
+    for secret in (code, "EMERGENCY STOP", "θ", "Session", "Supervisor", "Logged in as"):
+        assert secret not in received, secret
 
 
 def test_a_clinician_logs_in_sees_the_panels_and_logs_out(

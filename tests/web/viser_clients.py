@@ -8,6 +8,7 @@ from typing import Any
 
 import msgspec
 import viser
+import zstandard
 from viser._messages import GuiUpdateMessage, Message, ViewerCameraMessage
 from websockets.sync.client import ClientConnection, connect
 
@@ -101,3 +102,24 @@ def log_in(tab: UiTab, username: str, password: str) -> None:
     handle(tab, "Username").value = username
     handle(tab, "Password").value = password
     click(tab, "Log in")
+
+
+def _decoded(frame: bytes) -> list[dict[str, Any]]:
+    """The messages of one frame viser sent (its header, then zstd-compressed msgpack)."""
+    size = int.from_bytes(frame[:8], "little")
+    compressed = int.from_bytes(frame[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(frame[16 : 16 + compressed], size)
+    messages: list[dict[str, Any]] = msgspec.msgpack.decode(inner)["messages"]
+    return messages
+
+
+def received_until(socket: ClientConnection, marker: str) -> list[dict[str, Any]]:
+    """Every message the socket received up to the first one whose text holds ``marker``."""
+    received: list[dict[str, Any]] = []
+    while True:
+        frame = socket.recv(timeout=10.0)
+        assert isinstance(frame, bytes)
+        for message in _decoded(frame):
+            received.append(message)
+            if marker in repr(message):
+                return received
