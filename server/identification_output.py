@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +26,15 @@ REQUIRED_COLUMNS = ("theta", "r_lambda1", "r_lambda2", "lambda_hat1", "lambda_ha
 OPTIONAL_COLUMNS = ("t", "theta_dot", "lambda_valid1", "lambda_valid2", "closed_loop")
 
 
+def identification_columns(source: Path | str, names: Sequence[str]) -> list[str]:
+    """The columns of ``names`` the identification reads (an InputError names a missing
+    required one; ``source`` names the recording in it)."""
+    for name in REQUIRED_COLUMNS:
+        if name not in names:
+            raise InputError(source, "missing column", line=1, field=name)
+    return [name for name in (*REQUIRED_COLUMNS, *OPTIONAL_COLUMNS) if name in names]
+
+
 def read_recording_csv(path: Path) -> dict[str, np.ndarray]:
     """The identification's columns of a session CSV (``nan`` = a lost tick), by name."""
     try:
@@ -34,14 +43,7 @@ def read_recording_csv(path: Path) -> dict[str, np.ndarray]:
         raise InputError(path, f"cannot read the file: {error}") from None
     reader = csv.reader(text.splitlines())
     header = [name.strip() for name in next(reader, [])]
-    for name in REQUIRED_COLUMNS:
-        if name not in header:
-            raise InputError(path, "missing column", line=1, field=name)
-    wanted = {
-        name: header.index(name)
-        for name in (*REQUIRED_COLUMNS, *OPTIONAL_COLUMNS)
-        if name in header
-    }
+    wanted = {name: header.index(name) for name in identification_columns(path, header)}
     values: dict[str, list[float]] = {name: [] for name in wanted}
     for line, row in enumerate(reader, start=2):
         if not row:
@@ -78,13 +80,14 @@ def _longest_run(mask: np.ndarray) -> tuple[int, int]:
 
 
 def select_rows(
-    path: Path,
+    path: Path | str,
     columns: Mapping[str, np.ndarray],
     *,
     start_s: float | None = None,
     end_s: float | None = None,
 ) -> SelectedRows:
-    """The identification record of the recording's rows (module docstring)."""
+    """The identification record of the recording's rows (module docstring); ``path`` names
+    the recording in an InputError, whose line is that of the session's CSV export."""
     n = columns["theta"].size
     mask = np.ones(n, dtype=bool)
     if "closed_loop" in columns:

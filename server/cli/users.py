@@ -14,10 +14,10 @@ import getpass
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 from control_core.errors import ParameterError
+from server.cli.database import add_database_options, station_database
 from server.password_lengths import MIN_PASSWORD_LENGTH
 from server.roles import Role
 
@@ -45,7 +45,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     create.add_argument(
         "--role", required=True, choices=[role.value for role in Role], help="what the user may do"
     )
-    _add_database_options(create)
+    add_database_options(create)
     create.set_defaults(run=run_create_command)
 
     reactivate = actions.add_parser(
@@ -55,7 +55,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         "deactivation stay revoked). Audited as done by the station.",
     )
     reactivate.add_argument("--username", required=True, help="login name")
-    _add_database_options(reactivate)
+    add_database_options(reactivate)
     reactivate.set_defaults(run=run_reactivate_command)
 
     set_password = actions.add_parser(
@@ -71,48 +71,26 @@ def register(commands: argparse._SubParsersAction) -> None:
         action="store_true",
         help="read the new password from the first line of standard input instead",
     )
-    _add_database_options(set_password)
+    add_database_options(set_password)
     set_password.set_defaults(run=run_set_password_command)
-
-
-def _add_database_options(command: argparse.ArgumentParser) -> None:
-    command.add_argument(
-        "--data-dir", type=Path, help="data directory of the station (default: FES_DATA_DIR)"
-    )
-    command.add_argument(
-        "--database-url",
-        help="SQLAlchemy URL of the database (default: FES_DATABASE_URL, else data-dir's SQLite)",
-    )
 
 
 @contextmanager
 def _database(args: argparse.Namespace) -> Iterator[Session]:
-    """One transaction on the station's database (migrated first), committed on success; a
-    service's error names the option, not the field, as the shell user knows it."""
-    from pydantic import ValidationError
-
-    from server.db import make_engine, make_session_factory, migrate
+    """One transaction on the station's database (:func:`station_database`); a service's error
+    names the option, not the field, as the shell user knows it."""
     from server.db.errors import AlreadyExistsError, NotFoundError
-    from server.settings import settings_from_cli
 
     try:
-        settings = settings_from_cli({"data_dir": args.data_dir, "database_url": args.database_url})
-    except ValidationError as error:
-        first = error.errors()[0]
-        field = ".".join(str(part) for part in first["loc"]) or "settings"
-        raise ParameterError(f"--{field.replace('_', '-')}", first["msg"]) from None
-    migrate(settings.database_url)
-    engine = make_engine(settings.database_url)
-    try:
-        with make_session_factory(engine).begin() as db:
+        with station_database(args) as db:
             yield db
     except (AlreadyExistsError, NotFoundError) as error:
         raise ParameterError("--username", str(error)) from None
     except ParameterError as error:
+        if error.field.startswith("--"):
+            raise
         option = "password" if error.field == "new_password" else error.field
         raise ParameterError(f"--{option}", error.reason) from None
-    finally:
-        engine.dispose()
 
 
 def run_create_command(args: argparse.Namespace) -> int:

@@ -309,14 +309,17 @@ def create_version(
     actor: User,
     content: Mapping[str, Any],
     audited: Mapping[str, Any] | None = None,
+    *,
+    active: bool = True,
 ) -> VersionedRowT:
     """Save ``content`` as the next version of ``subject``'s line ``key`` and make it the active
-    one; ``audited`` adds to the audit entry's ``after``."""
+    one (``active=False``: saved only, the active version stays); ``audited`` adds to the audit
+    entry's ``after``."""
     version = _next_version(db, line.model.version, *line.where(key))
     row = line.model(**key, version=version, created_by_id=actor.id, **content)
     db.add(row)
     _flush_version(db, f"{line.noun} v{version} of {line.label(subject, key)}")
-    _activate(db, line, subject, row, actor, action="create", audited=audited)
+    _activate(db, line, subject, row, actor, action="create", audited=audited, pointer=active)
     return row
 
 
@@ -380,24 +383,29 @@ def _activate(
     *,
     action: str,
     audited: Mapping[str, Any] | None = None,
+    pointer: bool = True,
 ) -> None:
+    """Point the line's active pointer at ``row`` (not with ``pointer=False``: the audit entry
+    then says ``"active": false``) and audit ``<line>.<action>``."""
     key = {column: getattr(row, column) for column in line.key_columns}
-    before = _move_pointer(
-        db,
-        line.pointer,
-        key,
-        line.pointer_column,
-        row,
-        actor,
-        f"the active {line.noun} of {line.label(subject, key)}",
-    )
+    before = None
+    if pointer:
+        before = _move_pointer(
+            db,
+            line.pointer,
+            key,
+            line.pointer_column,
+            row,
+            actor,
+            f"the active {line.noun} of {line.label(subject, key)}",
+        )
     append_audit(
         db,
         actor=actor,
         action=f"{line.action}.{action}",
         target=line.audit_target(subject, key),
         before=before,
-        after={**_version_ref(row), **(audited or {})},
+        after={**_version_ref(row), **({} if pointer else {"active": False}), **(audited or {})},
     )
 
 
@@ -462,11 +470,13 @@ def create_identification_version(
     fit_metrics: dict[str, Any],
     provenance: dict[str, Any],
     actor: User,
+    active: bool = True,
 ) -> ModelIdentification:
-    """Save a new identified parameter set of ``subject`` and make it the active one."""
+    """Save a new identified parameter set of ``subject`` and make it the active one (unless
+    ``active`` is False: then a clinician activates it later)."""
     content = {"parameters": parameters, "fit_metrics": fit_metrics, "provenance": provenance}
     return create_version(
-        db, IDENTIFICATIONS, IDENTIFICATIONS.key(subject), subject, actor, content
+        db, IDENTIFICATIONS, IDENTIFICATIONS.key(subject), subject, actor, content, active=active
     )
 
 

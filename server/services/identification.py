@@ -51,8 +51,9 @@ def create_identification(
     fit_metrics: dict[str, float],
     provenance: dict[str, Any],
     actor: User,
+    active: bool = True,
 ) -> ModelIdentification:
-    """Save a new active identification of ``subject``.
+    """Save a new identification of ``subject``, the active one unless ``active`` is False.
 
     ``parameters`` must pass :func:`plausible_parameter_set` (field names of Table I, the
     plausible ranges); it is stored complete, with the defaults (Ta, controller) filled in, so
@@ -67,6 +68,7 @@ def create_identification(
         fit_metrics=fit_metrics,
         provenance=provenance,
         actor=actor,
+        active=active,
     )
 
 
