@@ -22,6 +22,7 @@ import pytest
 
 from control_core.parameters import parameter_set_from_mapping
 from fes_station.cli import main
+from server.api.identification_schemas import STORED_EXAMPLE
 from server.security import Role
 from server.services import session_identification
 from server.services.health import package_version
@@ -111,6 +112,10 @@ def test_a_recorded_session_gives_an_inactive_version_close_to_the_subject(
     for name in ("d", "Tr", "s1", "s2"):
         assert parameters[name] == before["versions"][0]["parameters"][name]
 
+    # The OpenAPI example shows what is stored.
+    assert set(stored["parameters"]) == set(STORED_EXAMPLE["parameters"])
+    assert set(stored["provenance"]) == set(STORED_EXAMPLE["provenance"])
+    assert set(stored["provenance"]["quality"]) == set(STORED_EXAMPLE["provenance"]["quality"])
     provenance = stored["provenance"]
     assert provenance["source_session_ids"] == [session_id]
     assert provenance["software_version"] == package_version()

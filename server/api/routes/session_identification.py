@@ -11,7 +11,7 @@ from __future__ import annotations
 from fastapi import APIRouter, status
 
 from server.api.deps import ModelIdentifier, SessionDep
-from server.api.identification_schemas import SessionIdentificationCreate
+from server.api.identification_schemas import STORED_EXAMPLE, SessionIdentificationCreate
 from server.api.routes.sessions import SessionId
 from server.api.schemas import IdentificationRead
 from server.db.models import ModelIdentification
@@ -24,6 +24,9 @@ router = APIRouter(prefix="/sessions", tags=["identifications"])
     "/{session_id}/identification",
     response_model=IdentificationRead,
     status_code=status.HTTP_201_CREATED,
+    responses={
+        status.HTTP_201_CREATED: {"content": {"application/json": {"example": STORED_EXAMPLE}}}
+    },
 )
 def identify_recorded_session(
     session_id: SessionId,
