@@ -35,6 +35,7 @@ from web.panel_context import (
     UiUser,
     notify,
 )
+from web.panels.assign import assign
 from web.panels.emergency_stop import build as build_emergency_stop
 
 logger = logging.getLogger(__name__)
@@ -102,7 +103,7 @@ class UiTab:
 
     def _log_in_from(self, username: viser.GuiTextHandle, password: viser.GuiTextHandle) -> None:
         if not self.log_in(username.value, password.value):
-            password.value = ""  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+            assign(password, "")
 
     def log_in(self, username: str, password: str) -> bool:
         """Check the password as the REST login does; on success build the panels."""

@@ -6,9 +6,9 @@ from collections.abc import Iterator
 
 import pytest
 from sqlalchemy.engine import URL
-from websockets.sync.client import ClientConnection
 
 from tests.server.station_api import StationApi, station_api
+from tests.web.socket_tab import SocketTab
 from tests.web.ui_harness import FakeClock, ui_on
 from web.clinician_ui import ClinicianUi
 
@@ -33,8 +33,8 @@ def ui(api: StationApi, clock: FakeClock) -> Iterator[ClinicianUi]:
 
 
 @pytest.fixture
-def sockets() -> Iterator[list[ClientConnection]]:
-    opened: list[ClientConnection] = []
+def sockets() -> Iterator[list[SocketTab]]:
+    opened: list[SocketTab] = []
     yield opened
     for socket in opened:
         socket.close()

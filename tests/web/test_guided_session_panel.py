@@ -19,7 +19,8 @@ from server.db import repository
 from server.security import Role
 from server.services.actor import Actor
 from tests.server.station_api import USERS, StationApi, station_api
-from tests.web.viser_tab import RecordingContext, connected_tab, context_for
+from tests.web.app_context import RecordingContext, context_for
+from tests.web.socket_tab import SocketTab
 from web.panel_context import LiveFrame
 from web.panels import guided_session
 from web.panels.assign import assign
@@ -39,8 +40,8 @@ def api(tmp_path: Path) -> Iterator[StationApi]:
 def tab(api: StationApi) -> Iterator[Tab]:
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
-        with connected_tab(server) as client:
-            context = context_for(api.app, client, Role.CLINICIAN)
+        with SocketTab(server) as socket:
+            context = context_for(api.app, socket.client, Role.CLINICIAN)
             yield guided_session.build(context), context
     finally:
         server.stop()
@@ -80,8 +81,8 @@ def test_a_viewer_sees_the_steps_but_cannot_start_one(api: StationApi) -> None:
     code = api.subject("G-3")
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
-        with connected_tab(server) as client:
-            panel = guided_session.build(context_for(api.app, client, Role.VIEWER))
+        with SocketTab(server) as socket:
+            panel = guided_session.build(context_for(api.app, socket.client, Role.VIEWER))
             panel.reload_codes(select=code)
             assert needs(panel)[CALIBRATE[1]] == ["needs a role that runs protocols"]
             assert panel.steps[CALIBRATE[1]].start.disabled

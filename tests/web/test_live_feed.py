@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
-from websockets.sync.client import ClientConnection
 
 from server.runtime.runtime import RUNTIME_RECORD_FIELDS
 from server.security import Role
@@ -20,8 +19,8 @@ from server.services.live_window import WINDOW_TICKS, LiveSnapshot
 from tests.server.api_settings import PASSWORD
 from tests.server.station_api import USERS, StationApi
 from tests.waiting import wait_until
-from tests.web.ui_harness import FakeClock, ui_on
-from tests.web.viser_clients import handle, log_in, open_tab
+from tests.web.socket_tab import SocketTab
+from tests.web.ui_harness import FakeClock, handle, log_in, open_tab, ui_on
 from web.clinician_ui import ClinicianUi
 from web.panel_context import LiveFrame, PanelContext
 from web.panels import PANELS
@@ -74,7 +73,7 @@ def _snapshot(api: StationApi) -> LiveSnapshot:
 
 
 def test_every_tab_gets_the_same_frame_and_a_slow_one_only_the_latest(
-    api: StationApi, test_ui: ClinicianUi, sockets: list[ClientConnection]
+    api: StationApi, test_ui: ClinicianUi, sockets: list[SocketTab]
 ) -> None:
     slow, quick = open_tab(test_ui, sockets), open_tab(test_ui, sockets)
     for tab in (slow, quick):
@@ -100,7 +99,7 @@ def test_every_tab_gets_the_same_frame_and_a_slow_one_only_the_latest(
 def test_a_panel_that_raises_is_shown_once_and_the_others_refresh(
     api: StationApi,
     test_ui: ClinicianUi,
-    sockets: list[ClientConnection],
+    sockets: list[SocketTab],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     tab = open_tab(test_ui, sockets)
@@ -117,7 +116,7 @@ def test_a_panel_that_raises_is_shown_once_and_the_others_refresh(
 
 
 def test_the_publisher_feeds_the_ui_at_its_poll_rate_not_faster(
-    api: StationApi, clock: FakeClock, sockets: list[ClientConnection]
+    api: StationApi, clock: FakeClock, sockets: list[SocketTab]
 ) -> None:
     ui = ui_on(api, clock, live=True, panels=[recording_panel])
     RECORDERS.clear()
@@ -138,7 +137,7 @@ def test_the_publisher_feeds_the_ui_at_its_poll_rate_not_faster(
 
 
 def test_the_station_state_reaches_a_tab_through_the_publisher(
-    api: StationApi, clock: FakeClock, sockets: list[ClientConnection]
+    api: StationApi, clock: FakeClock, sockets: list[SocketTab]
 ) -> None:
     RECORDERS.clear()
     ui = ui_on(api, clock, live=True, panels=[*PANELS, recording_panel])

@@ -1,7 +1,7 @@
 """The live panels on a live viser server (port 0), refreshed with frames of a real simulated
 session (the real app, virtual clock), their handles driven by assigning ``.value``.
 
-Each tab is a :class:`~tests.web.panel_tabs.SocketTab`: a real viser client without a
+Each tab is a :class:`~tests.web.socket_tab.SocketTab`: a real viser client without a
 browser, whose received notifications the tests read; the frames come from the
 station's ring (the last 10 s); events are the session's stored log, newest first.
 """
@@ -23,11 +23,13 @@ from control_core.joint_angle import design_angle_controller
 from control_core.reference_shaping import NominalResponseShaper
 from server.runtime.runtime import ControlRuntime
 from server.security import Role
+from server.services.live_window import WINDOW_TICKS
 from server.station_service import StationStatus
 from tests import budgets
 from tests.server.station_api import HOLD, StationApi, station_api
 from tests.waiting import wait_until
-from tests.web.panel_tabs import WINDOW_TICKS, SocketTab, context_of, frame_of
+from tests.web.app_context import context_for, frame_of
+from tests.web.socket_tab import SocketTab
 from web.panel_context import LiveFrame, PanelContext
 from web.panels import arm_view, events, live_control, live_plots
 from web.panels.arm_view import recruitment_colour, yaw
@@ -62,7 +64,7 @@ def tab(api: StationApi, server: viser.ViserServer) -> Iterator[OpenTab]:
 
     def open_tab(role: Role) -> tuple[PanelContext, SocketTab]:
         opened.append(SocketTab(server))
-        return context_of(api, opened[-1], role), opened[-1]
+        return context_for(api.app, opened[-1].client, role), opened[-1]
 
     yield open_tab
     for socket_tab in opened:

@@ -8,7 +8,6 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 from websockets.exceptions import ConnectionClosed
-from websockets.sync.client import ClientConnection
 
 from server.security import Role
 from server.services.live_window import LiveSnapshot
@@ -16,17 +15,8 @@ from server.settings import Settings
 from tests.server.api_settings import PASSWORD
 from tests.server.station_api import USERS, StationApi
 from tests.waiting import wait_until
-from tests.web.ui_harness import FakeClock
-from tests.web.viser_clients import (
-    click,
-    handle,
-    labels,
-    log_in,
-    open_socket,
-    open_tab,
-    received_until,
-    send_edit,
-)
+from tests.web.socket_tab import SocketTab, open_socket
+from tests.web.ui_harness import FakeClock, click, handle, labels, log_in, open_tab
 from web.clinician_ui import FOREIGN_ORIGIN_CLOSE_CODE, ClinicianUi
 from web.origin import allowed_origins, origin_allowed
 from web.panel_context import LiveFrame
@@ -38,7 +28,7 @@ LOGIN_FORM = ["Username", "Password", "Log in"]
 
 
 def test_an_unauthenticated_tab_has_the_login_form_only(
-    ui: ClinicianUi, sockets: list[ClientConnection]
+    ui: ClinicianUi, sockets: list[SocketTab]
 ) -> None:
     tab = open_tab(ui, sockets)
     assert labels(tab) == LOGIN_FORM
@@ -49,7 +39,7 @@ def test_an_unauthenticated_tab_has_the_login_form_only(
 
 
 def test_an_unauthenticated_socket_receives_the_login_form_and_nothing_else(
-    api: StationApi, ui: ClinicianUi, sockets: list[ClientConnection]
+    api: StationApi, ui: ClinicianUi, sockets: list[SocketTab]
 ) -> None:
     watcher = open_tab(ui, sockets)
     clinician = open_tab(ui, sockets)
@@ -62,7 +52,7 @@ def test_an_unauthenticated_socket_receives_the_login_form_and_nothing_else(
         [control] = [p for p in clinician.panels if isinstance(p, SessionControlPanel)]
         assert code in control.summary.content  # the logged-in tab shows the subject
         watcher.notify("end of test", "marker")  # after everything the other tab was sent
-        received = repr(received_until(sockets[0], "end of test"))
+        received = repr(sockets[0].received_until("end of test"))
     finally:
         api.ok(api.post(f"/sessions/{session_id}/stop", Role.CLINICIAN))
     assert "'label': 'Username'" in received
@@ -73,7 +63,7 @@ def test_an_unauthenticated_socket_receives_the_login_form_and_nothing_else(
 
 
 def test_a_clinician_logs_in_sees_the_panels_and_logs_out(
-    ui: ClinicianUi, sockets: list[ClientConnection]
+    ui: ClinicianUi, sockets: list[SocketTab]
 ) -> None:
     tab = open_tab(ui, sockets)
     log_in(tab, USERS[Role.CLINICIAN], PASSWORD)
@@ -92,7 +82,7 @@ def test_a_clinician_logs_in_sees_the_panels_and_logs_out(
 
 
 def test_a_wrong_password_is_refused_and_the_tab_stays_on_the_login_form(
-    ui: ClinicianUi, sockets: list[ClientConnection]
+    ui: ClinicianUi, sockets: list[SocketTab]
 ) -> None:
     tab = open_tab(ui, sockets)
     assert tab.log_in(USERS[Role.CLINICIAN], "not the password") is False
@@ -103,7 +93,7 @@ def test_a_wrong_password_is_refused_and_the_tab_stays_on_the_login_form(
 def test_repeated_failures_are_throttled_with_the_wait_shown(
     api: StationApi,
     ui: ClinicianUi,
-    sockets: list[ClientConnection],
+    sockets: list[SocketTab],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     tab = open_tab(ui, sockets)
@@ -127,7 +117,7 @@ def test_repeated_failures_are_throttled_with_the_wait_shown(
 
 
 def test_an_idle_tab_is_logged_out_after_the_setting(
-    api: StationApi, ui: ClinicianUi, clock: FakeClock, sockets: list[ClientConnection]
+    api: StationApi, ui: ClinicianUi, clock: FakeClock, sockets: list[SocketTab]
 ) -> None:
     tab = open_tab(ui, sockets)
     log_in(tab, USERS[Role.VIEWER], PASSWORD)
@@ -143,7 +133,7 @@ def test_an_idle_tab_is_logged_out_after_the_setting(
     assert tab.user is not None
     # What the browser sends when the user edits an input counts as an interaction too.
     clock.now += 2.0
-    send_edit(sockets[-1], handle(tab, "θ (rad)"), 0.5)
+    sockets[-1].send_edit(handle(tab, "θ (rad)"), 0.5)
     wait_until(lambda: tab.idle_for() == 0.0, what="the edit to reach the UI")
     tab.refresh(frame)
     assert tab.user is not None
@@ -156,7 +146,7 @@ def test_an_idle_tab_is_logged_out_after_the_setting(
 
 @pytest.mark.parametrize("origin", ["http://evil.example", "http://127.0.0.1:1"])
 def test_a_page_of_another_origin_is_refused(ui: ClinicianUi, origin: str) -> None:
-    with open_socket(ui, origin) as socket, pytest.raises(ConnectionClosed) as closed:
+    with open_socket(ui.server, origin) as socket, pytest.raises(ConnectionClosed) as closed:
         socket.recv(timeout=5.0)
     assert closed.value.rcvd is not None
     assert closed.value.rcvd.code == FOREIGN_ORIGIN_CLOSE_CODE

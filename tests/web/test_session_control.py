@@ -6,13 +6,13 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
-from websockets.sync.client import ClientConnection
 
 from server.security import Role
 from tests.server.api_settings import PASSWORD
 from tests.server.station_api import USERS, StationApi
 from tests.waiting import wait_until
-from tests.web.viser_clients import click, handle, handles, log_in, open_tab
+from tests.web.socket_tab import SocketTab
+from tests.web.ui_harness import click, handle, handles, log_in, open_tab
 from web.clinician_ui import ClinicianUi
 from web.panel_context import LiveFrame
 from web.panels.emergency_stop import EmergencyStopPanel
@@ -35,7 +35,7 @@ def _state(api: StationApi, session_id: int) -> str:
     return api.ok(api.get(f"/sessions/{session_id}"))["state"]
 
 
-def _tab(ui: ClinicianUi, sockets: list[ClientConnection], role: Role) -> UiTab:
+def _tab(ui: ClinicianUi, sockets: list[SocketTab], role: Role) -> UiTab:
     tab = open_tab(ui, sockets)
     log_in(tab, USERS[role], PASSWORD)
     assert tab.user is not None
@@ -43,7 +43,7 @@ def _tab(ui: ClinicianUi, sockets: list[ClientConnection], role: Role) -> UiTab:
 
 
 def _armed_with_a_clinicians_tab(
-    api: StationApi, ui: ClinicianUi, sockets: list[ClientConnection], session_id: int
+    api: StationApi, ui: ClinicianUi, sockets: list[SocketTab], session_id: int
 ) -> UiTab:
     """A clinician's tab, and the session armed over REST."""
     tab = _tab(ui, sockets, Role.CLINICIAN)
@@ -57,7 +57,7 @@ def _panel(tab: UiTab) -> SessionControlPanel:
 
 
 def test_arm_is_confirmed_in_a_modal_naming_the_subject_and_its_limits_then_the_buttons_drive_it(
-    api: StationApi, ui: ClinicianUi, sockets: list[ClientConnection], session: tuple[str, int]
+    api: StationApi, ui: ClinicianUi, sockets: list[SocketTab], session: tuple[str, int]
 ) -> None:
     code, session_id = session
     tab = _tab(ui, sockets, Role.CLINICIAN)
@@ -79,7 +79,7 @@ def test_arm_is_confirmed_in_a_modal_naming_the_subject_and_its_limits_then_the_
 
 
 def test_the_supervisor_state_and_theta_are_shown_in_words_and_three_decimals(
-    api: StationApi, ui: ClinicianUi, sockets: list[ClientConnection], session: tuple[str, int]
+    api: StationApi, ui: ClinicianUi, sockets: list[SocketTab], session: tuple[str, int]
 ) -> None:
     _, session_id = session
     tab = _armed_with_a_clinicians_tab(api, ui, sockets, session_id)
@@ -100,7 +100,7 @@ def test_the_supervisor_state_and_theta_are_shown_in_words_and_three_decimals(
 def test_a_viewer_watches_but_cannot_arm(
     api: StationApi,
     ui: ClinicianUi,
-    sockets: list[ClientConnection],
+    sockets: list[SocketTab],
     session: tuple[str, int],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -122,7 +122,7 @@ def test_a_viewer_watches_but_cannot_arm(
 
 
 def test_the_emergency_stop_latches_the_station_and_confirms_at_once(
-    api: StationApi, ui: ClinicianUi, sockets: list[ClientConnection], session: tuple[str, int]
+    api: StationApi, ui: ClinicianUi, sockets: list[SocketTab], session: tuple[str, int]
 ) -> None:
     _, session_id = session
     tab = _armed_with_a_clinicians_tab(api, ui, sockets, session_id)

@@ -13,7 +13,8 @@ from sqlalchemy.engine import URL
 from server.db import repository
 from server.security import Role
 from tests.server.station_api import StationApi, station_api
-from tests.web.viser_tab import RecordingContext, connected_tab, context_for
+from tests.web.app_context import RecordingContext, context_for
+from tests.web.socket_tab import SocketTab
 from web.panels import subject
 from web.panels.assign import assign
 from web.panels.limit_changes import ANGLE_MAX, ANGLE_MIN, channel_key
@@ -37,8 +38,8 @@ def server() -> Iterator[viser.ViserServer]:
 def panel_as(
     api: StationApi, server: viser.ViserServer, role: Role
 ) -> Iterator[tuple[subject.SubjectPanel, RecordingContext]]:
-    with connected_tab(server) as client:
-        context = context_for(api.app, client, role)
+    with SocketTab(server) as tab:
+        context = context_for(api.app, tab.client, role)
         yield subject.build(context), context
 
 

@@ -21,6 +21,7 @@ from server.security import Permission, has_permission, require_permission
 from server.services.sessions import ANNOTATION
 from server.services.validation import is_storable_text
 from web.panel_context import LiveFrame, PanelContext
+from web.panels.assign import assign
 
 SHOWN_EVENTS = 50
 """The newest events the panel lists (the whole log is in the session's export)."""
@@ -109,7 +110,7 @@ class Events:
             )
 
         if self._context.act("Annotation", annotate) is not None:
-            self.note.value = ""  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+            assign(self.note, "")
 
 
 def build(context: PanelContext) -> Events:

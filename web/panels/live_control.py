@@ -24,6 +24,7 @@ from server.security import Role
 from server.services.live_control import LiveControlService, SetpointsView, TuningView
 from server.station_service import StationStatus
 from web.panel_context import LiveFrame, PanelContext, UiUser
+from web.panels.assign import assign
 from web.panels.live_values import newest
 from web.panels.session_facts import SessionFact, SessionFacts
 
@@ -167,9 +168,9 @@ class LiveControl:
         try:
             if theta_ref is not None:
                 low, high = self.target.min, self.target.max
-                self.target.value = min(max(round(theta_ref, 3), low), high)  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+                assign(self.target, min(max(round(theta_ref, 3), low), high))
             if tcc is not None:
-                self.cocontraction.value = min(max(round(tcc, 3), 0.0), TCC_MAX)  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+                assign(self.cocontraction, min(max(round(tcc, 3), 0.0), TCC_MAX))
         finally:
             self._syncing = False
 

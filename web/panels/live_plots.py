@@ -17,6 +17,7 @@ import viser
 from viser import uplot
 
 from web.panel_context import LiveFrame, PanelContext
+from web.panels.assign import assign
 from web.panels.live_values import newest
 
 WINDOW_S = 10.0
@@ -158,7 +159,7 @@ class LivePlots:
             for number, series in self._numbers:
                 value = newest(window, series.field)
                 if value is not None:
-                    number.value = round(value, 3)  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+                    assign(number, round(value, 3))
 
 
 def build(context: PanelContext) -> LivePlots:

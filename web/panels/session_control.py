@@ -25,6 +25,7 @@ from server.services.session_queries import SessionView, session_view
 from server.services.sessions import OPEN_STATES
 from server.station_service import StationStatus
 from web.panel_context import LiveFrame, PanelContext
+from web.panels.assign import assign
 from web.panels.supervisor_words import faults_words, supervisor_words
 
 THETA_LABEL = "θ (rad)"
@@ -147,7 +148,7 @@ class SessionControlPanel:
             f"**Supervisor:** {supervisor_words(status)}  \n**Faults:** {faults_words(status)}"
         )
         if status.latest is not None:
-            self.theta.value = round(float(status.latest["theta"]), 3)  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+            assign(self.theta, round(float(status.latest["theta"]), 3))
 
 
 def build(context: PanelContext) -> SessionControlPanel:
