@@ -56,14 +56,14 @@ def test_each_step_says_what_it_needs_and_stays_disabled_until_then(
 ) -> None:
     panel, _ = tab
     api.ok(api.post("/subjects", Role.CLINICIAN, {"code": "G-1"}), 201)
-    panel.reload_codes(select="G-1")
+    panel.subject.reload(select="G-1")
     setup_needed = "needs a set-up with limits for both muscles (Subject panel)"
     assert panel.setup_status.content.startswith("Needs: " + setup_needed)
     assert all(setup_needed in step_needs for step_needs in needs(panel).values())
     assert all(step.start.disabled for step in panel.steps.values())
 
     code = api.subject("G-2")  # the simulated subject's model and set-up
-    panel.reload_codes(select=code)
+    panel.subject.reload(select=code)
     assert needs(panel) == {
         CALIBRATE[1]: [],
         CALIBRATE[2]: ["needs a λ-range calibration of muscle 1"],
@@ -83,7 +83,7 @@ def test_a_viewer_sees_the_steps_but_cannot_start_one(api: StationApi) -> None:
     try:
         with SocketTab(server) as socket:
             panel = guided_session.build(context_for(api.app, socket.client, Role.VIEWER))
-            panel.reload_codes(select=code)
+            panel.subject.reload(select=code)
             assert needs(panel)[CALIBRATE[1]] == ["needs a role that runs protocols"]
             assert panel.steps[CALIBRATE[1]].start.disabled
     finally:
@@ -95,7 +95,7 @@ def test_a_redone_calibration_is_a_new_session_and_a_newer_version(
 ) -> None:
     panel, _ = tab
     code = api.subject("G-5")
-    panel.reload_codes(select=code)
+    panel.subject.reload(select=code)
     first = panel.steps[CALIBRATE[1]]
     click(first.start)
     assert first.session_id is not None
@@ -199,7 +199,7 @@ def test_a_guided_session_runs_from_calibration_to_angle_control(
 ) -> None:
     panel, context = tab
     code = api.subject("G-4")
-    panel.reload_codes(select=code)
+    panel.subject.reload(select=code)
     for muscle in (1, 2):
         step = panel.steps[CALIBRATE[muscle]]
         click(step.start)

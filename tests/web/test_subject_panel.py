@@ -59,7 +59,7 @@ def setup_versions(api: StationApi, code: str) -> list[int]:
 def chosen(api: StationApi, panel: subject.SubjectPanel, code: str) -> str:
     """A new subject ``code`` with the simulated subject's set-up, chosen in ``panel``."""
     api.subject(code)
-    panel.reload_codes(select=code)
+    panel.subject.reload(select=code)
     return code
 
 
@@ -103,7 +103,7 @@ def test_the_record_lists_the_set_up_identification_and_sessions(
     panel, _ = clinician
     code = api.subject("P-100")
     session_id = api.session(code)
-    panel.reload_codes(select=code)
+    panel.subject.reload(select=code)
     record = panel.record.content
     assert "**Set-up v1** (active; by clin" in record
     assert "| 1 | anterior_deltoid | 25.000 | 500.000 | 10000.000 | 5.000 | 50.000 |" in record
@@ -202,7 +202,7 @@ def test_a_viewer_reads_the_record_with_every_control_disabled(
 ) -> None:
     code = api.subject("P-106")
     for panel, context in panel_as(api, server, Role.VIEWER):
-        panel.reload_codes(select=code)
+        panel.subject.reload(select=code)
         assert "**Set-up v1**" in panel.record.content
         assert panel.new_code.disabled
         assert panel.register.disabled

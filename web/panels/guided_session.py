@@ -148,11 +148,11 @@ class GuidedSessionPanel:
                     title="λ-loops with the tuned gains",
                 )  # fmt: skip
                 self.download = gui.add_button("Download recording (CSV)", disabled=True)
-        self.reload.on_click(lambda _: self.reload_codes())
+        self.reload.on_click(lambda _: self.subject.reload())
         self.download.on_click(lambda _: self.export())
         for step in self.steps.values():
             self._wire(step)
-        self.reload_codes()
+        self.subject.reload()
 
     def _wire(self, step: Step) -> None:
         step.start.on_click(lambda _: self.run(step))
@@ -175,14 +175,6 @@ class GuidedSessionPanel:
 
     # -- the subject and its facts -------------------------------------------------------
 
-    @property
-    def code(self) -> str | None:
-        return self.subject.code
-
-    def reload_codes(self, select: str | None = None) -> None:
-        """Read the subjects' codes again; choose ``select`` if given."""
-        self.subject.reload(select)
-
     def _facts(self, db: Session, code: str) -> SubjectFacts:
         subject = repository.get_subject(db, code)
         setup = repository.get_active_setup(db, subject)
@@ -199,7 +191,7 @@ class GuidedSessionPanel:
 
     def update(self) -> None:
         """Read the subject's facts and the steps' sessions again; show what each step needs."""
-        code = self.code
+        code = self.subject.code
         facts = (
             None
             if code is None
@@ -227,9 +219,10 @@ class GuidedSessionPanel:
             TUNE: base + self._pending(CALIBRATE[2]) + _needs_range(calibrated, MUSCLES),
             CONTROL: base + self._pending(TUNE) + _needs_gain(calibrated),
         }
+        chosen = self.subject.code is not None
         for key, step in self.steps.items():
             step.needs = needs[key] + ([] if self.may_run else ["needs a role that runs protocols"])
-            step.start.disabled = bool(step.needs) or self.code is None
+            step.start.disabled = bool(step.needs) or not chosen
             if step.redo is not None:
                 step.redo.disabled = step.start.disabled or step.session_id is None
             if step.needs:
@@ -237,7 +230,7 @@ class GuidedSessionPanel:
             elif step.session_id is None:
                 step.status.content = "Ready."
         lines = [f"- {s.title}: {_state(s)}" for s in self.steps.values()]
-        self.overview.content = "\n".join(lines) if self.code is not None else "Choose a subject."
+        self.overview.content = "\n".join(lines) if chosen else "Choose a subject."
 
     def _setup_needs(self, facts: SubjectFacts | None) -> list[str]:
         if facts is None:
@@ -271,7 +264,7 @@ class GuidedSessionPanel:
 
     def run(self, step: Step) -> None:
         """Create the session of ``step`` (a redo: another one) for the session control."""
-        code, protocol = self.code, self.protocol(step)
+        code, protocol = self.subject.code, self.protocol(step)
         if code is None or protocol is None:
             return
         user = self.context.user

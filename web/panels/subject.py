@@ -69,17 +69,9 @@ class SubjectPanel:
         self.cancel: viser.GuiButtonHandle | None = None
         self._saved: dict[str, float | None] = {}
         self.register.on_click(lambda _: self.register_subject())
-        self.reload_codes()
+        self.subject.reload()
 
     # -- subjects ------------------------------------------------------------------------
-
-    @property
-    def code(self) -> str | None:
-        return self.subject.code
-
-    def reload_codes(self, select: str | None = None) -> None:
-        """Read the subjects' codes again; choose ``select`` if given."""
-        self.subject.reload(select)
 
     def register_subject(self) -> None:
         code = self.new_code.value.strip()
@@ -92,13 +84,13 @@ class SubjectPanel:
         if self.context.act("Register subject", register) is not None:
             assign(self.new_code, "")
             self.context.notify("Subject registered", f"{code} is registered.")
-            self.reload_codes(select=code)
+            self.subject.reload(select=code)
 
     # -- the record and the limits form ---------------------------------------------------
 
     def show(self) -> None:
         """Show the chosen subject's record and its limits in the form."""
-        code = self.code
+        code = self.subject.code
         if code is None:
             self.record.content = ""
             self._build_form(None)
@@ -203,7 +195,7 @@ class SubjectPanel:
 
     def _store(self, values: dict[str, float | None]) -> None:
         self._close_confirmation()
-        code = self.code
+        code = self.subject.code
         if code is None:
             return
         body = {
