@@ -189,30 +189,32 @@ class LiveControl:
         return self._context.services.live_control
 
     def _hold(self, *, theta_ref_rad: float | None = None, Tcc_d: float | None = None) -> None:
-        session_id = self._session_id
-        if self._syncing or session_id is None:
-            return
-        user = self._context.user
-        view = self._context.act(
-            "Setpoints",
-            lambda _db: self._service.set_setpoints(
-                session_id, user.actor, user.role, manual=True, theta_ref_rad=theta_ref_rad,
-                Tcc_d=Tcc_d,
-            ),
-        )  # fmt: skip
-        self._show_mode(view)
+        if not self._syncing:
+            self._set_setpoints("Setpoints", manual=True, theta_ref_rad=theta_ref_rad, Tcc_d=Tcc_d)
 
     def _release(self) -> None:
+        self._set_setpoints("Back to protocol", manual=False)
+
+    def _set_setpoints(
+        self,
+        title: str,
+        *,
+        manual: bool,
+        theta_ref_rad: float | None = None,
+        Tcc_d: float | None = None,
+    ) -> None:
+        """The service's ``set_setpoints`` for the shown session (none shown: nothing)."""
         session_id = self._session_id
         if session_id is None:
             return
         user = self._context.user
         view = self._context.act(
-            "Back to protocol",
+            title,
             lambda _db: self._service.set_setpoints(
-                session_id, user.actor, user.role, manual=False
+                session_id, user.actor, user.role, manual=manual, theta_ref_rad=theta_ref_rad,
+                Tcc_d=Tcc_d,
             ),
-        )
+        )  # fmt: skip
         self._show_mode(view)
 
     def _show_mode(self, view: SetpointsView | None) -> None:
