@@ -13,7 +13,8 @@ from sqlalchemy.engine import URL
 from server.db import repository
 from server.security import Role
 from tests.server.station_api import StationApi, station_api
-from tests.web.viser_tab import RecordingContext, connected_tab, context_for
+from tests.web.app_context import RecordingContext, context_for
+from tests.web.socket_tab import SocketTab
 from web.panels import subject
 from web.panels.assign import assign
 from web.panels.limit_changes import ANGLE_MAX, ANGLE_MIN, channel_key
@@ -37,8 +38,8 @@ def server() -> Iterator[viser.ViserServer]:
 def panel_as(
     api: StationApi, server: viser.ViserServer, role: Role
 ) -> Iterator[tuple[subject.SubjectPanel, RecordingContext]]:
-    with connected_tab(server) as client:
-        context = context_for(api.app, client, role)
+    with SocketTab(server) as tab:
+        context = context_for(api.app, tab.client, role)
         yield subject.build(context), context
 
 
@@ -58,7 +59,7 @@ def setup_versions(api: StationApi, code: str) -> list[int]:
 def chosen(api: StationApi, panel: subject.SubjectPanel, code: str) -> str:
     """A new subject ``code`` with the simulated subject's set-up, chosen in ``panel``."""
     api.subject(code)
-    panel.reload_codes(select=code)
+    panel.subject.reload(select=code)
     return code
 
 
@@ -102,7 +103,7 @@ def test_the_record_lists_the_set_up_identification_and_sessions(
     panel, _ = clinician
     code = api.subject("P-100")
     session_id = api.session(code)
-    panel.reload_codes(select=code)
+    panel.subject.reload(select=code)
     record = panel.record.content
     assert "**Set-up v1** (active; by clin" in record
     assert "| 1 | anterior_deltoid | 25.000 | 500.000 | 10000.000 | 5.000 | 50.000 |" in record
@@ -201,7 +202,7 @@ def test_a_viewer_reads_the_record_with_every_control_disabled(
 ) -> None:
     code = api.subject("P-106")
     for panel, context in panel_as(api, server, Role.VIEWER):
-        panel.reload_codes(select=code)
+        panel.subject.reload(select=code)
         assert "**Set-up v1**" in panel.record.content
         assert panel.new_code.disabled
         assert panel.register.disabled

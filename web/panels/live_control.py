@@ -24,6 +24,7 @@ from server.security import Role
 from server.services.live_control import LiveControlService, SetpointsView, TuningView
 from server.station_service import StationStatus
 from web.panel_context import LiveFrame, PanelContext, UiUser
+from web.panels.assign import assign
 from web.panels.live_values import newest
 from web.panels.session_facts import SessionFact, SessionFacts
 
@@ -167,9 +168,9 @@ class LiveControl:
         try:
             if theta_ref is not None:
                 low, high = self.target.min, self.target.max
-                self.target.value = min(max(round(theta_ref, 3), low), high)  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+                assign(self.target, min(max(round(theta_ref, 3), low), high))
             if tcc is not None:
-                self.cocontraction.value = min(max(round(tcc, 3), 0.0), TCC_MAX)  # type: ignore[misc]  # viser defines the setter apart from the getter, which mypy misreads
+                assign(self.cocontraction, min(max(round(tcc, 3), 0.0), TCC_MAX))
         finally:
             self._syncing = False
 
@@ -188,30 +189,32 @@ class LiveControl:
         return self._context.services.live_control
 
     def _hold(self, *, theta_ref_rad: float | None = None, Tcc_d: float | None = None) -> None:
-        session_id = self._session_id
-        if self._syncing or session_id is None:
-            return
-        user = self._context.user
-        view = self._context.act(
-            "Setpoints",
-            lambda _db: self._service.set_setpoints(
-                session_id, user.actor, user.role, manual=True, theta_ref_rad=theta_ref_rad,
-                Tcc_d=Tcc_d,
-            ),
-        )  # fmt: skip
-        self._show_mode(view)
+        if not self._syncing:
+            self._set_setpoints("Setpoints", manual=True, theta_ref_rad=theta_ref_rad, Tcc_d=Tcc_d)
 
     def _release(self) -> None:
+        self._set_setpoints("Back to protocol", manual=False)
+
+    def _set_setpoints(
+        self,
+        title: str,
+        *,
+        manual: bool,
+        theta_ref_rad: float | None = None,
+        Tcc_d: float | None = None,
+    ) -> None:
+        """The service's ``set_setpoints`` for the shown session (none shown: nothing)."""
         session_id = self._session_id
         if session_id is None:
             return
         user = self._context.user
         view = self._context.act(
-            "Back to protocol",
+            title,
             lambda _db: self._service.set_setpoints(
-                session_id, user.actor, user.role, manual=False
+                session_id, user.actor, user.role, manual=manual, theta_ref_rad=theta_ref_rad,
+                Tcc_d=Tcc_d,
             ),
-        )
+        )  # fmt: skip
         self._show_mode(view)
 
     def _show_mode(self, view: SetpointsView | None) -> None:
