@@ -35,6 +35,7 @@ from server.runtime.assembly import RuntimePlan, assemble_runtime, start_devices
 from server.runtime.clock import MonotonicClock, VirtualClock
 from server.runtime.ring_buffer import RingBuffer
 from server.runtime.runtime import ControlRuntime, RuntimeOptions
+from server.runtime.sensor_recovery import recover_sensors
 from server.runtime.tick import StationDevices
 from server.safety.events import SafetyEvent
 from server.safety.supervisor import SupervisorState
@@ -159,7 +160,8 @@ class Station:
     # -- the session's runtime --------------------------------------------------------------
 
     def begin(self, session_id: int, plan: RuntimePlan) -> ControlRuntime:
-        """A new runtime for ``session_id``, ticking (wall clock) but not armed."""
+        """A new runtime for ``session_id``, ticking (wall clock) but not armed; lost sensors
+        are re-opened first (:mod:`server.runtime.sensor_recovery`)."""
         with self._lock:
             if self._shut_down:
                 raise StationBusy(f"station {self.station_id} is shutting down")
@@ -168,6 +170,7 @@ class Station:
                 raise StationBusy(
                     f"session {view.session_id} still runs on station {self.station_id}"
                 )
+            self._prepare_devices()
             runtime = assemble_runtime(
                 self.devices,
                 plan,
@@ -183,6 +186,19 @@ class Station:
         if not self.virtual:
             runtime.start()
         return runtime
+
+    def _prepare_devices(self) -> None:
+        """Between sessions (nothing ticks, nothing is armed): forget the stimulator's reports
+        of the time no session ran, and re-open lost sensors (SensorNotRecovered if one stays
+        lost).
+
+        A report queued then (typically ``link_lost`` when the device process died) concerns a
+        link that stimulated nothing and that the arming's ``init`` re-opens anyway; handed to
+        the new runtime it would latch a fault on its first tick, after the arming cleared
+        faults. The device's state still shows it until then (:meth:`device_status`).
+        """
+        self.devices.stimulator.events()
+        recover_sensors(self.devices)
 
     def apply(self, future: Future[None]) -> None:
         """Wait until a command submitted to the current runtime has applied (or raise its

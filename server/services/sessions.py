@@ -54,6 +54,7 @@ from server.db.models import (
 from server.json_values import json_ready
 from server.recording import RecorderConfig
 from server.runtime.runtime import CommandRefused
+from server.runtime.sensor_recovery import SensorNotRecovered
 from server.safety.events import EventKind, SafetyEvent
 from server.safety.supervisor import ArmRefused, LimitsRefused, SupervisorState
 from server.services.actor import Actor, user_row
@@ -565,7 +566,7 @@ class SessionService:
         plan, _ = session_plan(row.parameter_snapshot)
         try:
             runtime = self.station.begin(row.id, plan)
-        except StationBusy as error:
+        except (StationBusy, SensorNotRecovered) as error:
             raise StateConflictError(str(error)) from None
         view = self.station.view  # the runtime just begun: runs begin under the service's lock
         assert view is not None
