@@ -150,16 +150,16 @@ def _window(ring: RingBuffer, window: tuple[float, float]) -> np.ndarray:
 
 
 def delays(
-    ring_rows: np.ndarray, ring: RingBuffer, arrivals: list[tuple[float, float]]
+    wake_s: np.ndarray, theta: np.ndarray, arrivals: list[tuple[float, float]]
 ) -> list[float]:
-    """Arrival − wake-up of the latest tick at or before it whose θ rounds to the value shown."""
-    wake = ring_rows[:, ring.column("wake_s")]
-    theta = np.round(ring_rows[:, ring.column("theta")], 3)
+    """Per arrival (time, value shown), arrival − the wake-up of the latest tick at or before it
+    whose θ rounds to the value (three decimals); arrivals no tick explains are left out."""
+    shown = np.round(theta, 3)
     found = []
     for arrived, value in arrivals:
-        candidates = np.nonzero((wake <= arrived) & (theta == round(value, 3)))[0]
+        candidates = np.nonzero((wake_s <= arrived) & (shown == round(value, 3)))[0]
         if len(candidates):
-            found.append(arrived - float(wake[candidates[-1]]))
+            found.append(arrived - float(wake_s[candidates[-1]]))
     return found
 
 
@@ -248,7 +248,8 @@ def report(
     )
     for k, tab in enumerate(arrivals):
         shown = [(t, v) for t, v in tab if window[0] <= t < window[1]]
-        found = delays(np.concatenate([baseline, loaded]), ring, shown)
+        ticks = np.concatenate([baseline, loaded])
+        found = delays(ticks[:, ring.column("wake_s")], ticks[:, ring.column("theta")], shown)
         all_delays += found
         print(
             f"{k:4d} {len(shown):8d} {len(shown) / span:8.2f} {len(found):8d} "
