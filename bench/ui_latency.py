@@ -44,6 +44,7 @@ from server.api import create_app
 from server.runtime.ring_buffer import RingBuffer
 from server.security import Role
 from server.services import users as user_service
+from server.services.live import POLL_INTERVAL_S
 from server.settings import Settings
 from server.simulation import identified_parameters
 from server.station_service import Station
@@ -58,6 +59,8 @@ DELAY_P95_GOAL_S = 0.150
 LATENESS_P99_CHANGE_GOAL_S = 0.0002
 SETTLE_S = 2.0
 """After the session starts, and after the tabs connect, before measuring."""
+POLL_TICKS = 3
+"""Ticks (108 ms) about one poll of the live publisher (100 ms) apart."""
 CALIBRATION_TIMEOUT_S = 60.0
 """Bound on each of the session's λ-range calibration and λ-gain tuning (wall clock)."""
 SINE = {"shape": "sine", "amplitude_rad": 0.2, "frequency_hz": 0.25, "offset_rad": 0.1}
@@ -255,6 +258,13 @@ def report(
             f"{k:4d} {len(shown):8d} {len(shown) / span:8.2f} {len(found):8d} "
             f"{_ms(found, 50):10.1f} {_ms(found, 95):8.1f}"
         )
+    theta = np.round(loaded[:, ring.column("theta")], 3)
+    still = float(np.mean(theta[POLL_TICKS:] == theta[:-POLL_TICKS])) if len(theta) else 0.0
+    print(
+        f"θ unchanged (3 decimals) over {POLL_TICKS} ticks in {still:.1%} of the window: "
+        "viser sends no update for a value that did not change, so a tab's rate can be at most "
+        f"{(1.0 - still) / POLL_INTERVAL_S:.2f} Hz here"
+    )
     rates = [len([1 for t, _ in tab if window[0] <= t < window[1]]) / span for tab in arrivals]
     late = ring.column("lateness_s")
     base_p50, base_p99 = (_ms(baseline[:, late], q) for q in (50, 99))
