@@ -1,0 +1,64 @@
+"""A real browser on the clinician UI: Debian's chromium driven by Playwright.
+
+Playwright cannot download its own browsers here, so it launches the system's ``chromium``
+(software rendering for viser's WebGL canvas). A machine without it skips the browser tests with
+the reason; CI (``FES_REQUIRE_OPTIONAL=1``) turns that skip into a failure.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import pytest
+from playwright.sync_api import Browser, Locator, Page, expect, sync_playwright
+
+CHROMIUM_FLAGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader"]
+"""No sandbox (containers, root), and WebGL in software (no GPU)."""
+
+EXPECT_TIMEOUT_MS = 15_000
+"""Bound on waiting for the page (viser's client decodes itself, then the socket connects)."""
+
+
+@contextmanager
+def chromium() -> Iterator[Browser]:
+    """Headless chromium, closed on exit; the test is skipped if it is not installed."""
+    executable = shutil.which("chromium")
+    if executable is None:
+        pytest.skip("browser tests need Debian's chromium on the PATH (apt-get install chromium)")
+    expect.set_options(timeout=EXPECT_TIMEOUT_MS)
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=executable, args=CHROMIUM_FLAGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+def open_page(browser: Browser, port: int) -> Page:
+    """A new tab of the UI on ``port``, its waits bounded by :data:`EXPECT_TIMEOUT_MS`."""
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.set_default_timeout(EXPECT_TIMEOUT_MS)
+    page.goto(f"http://127.0.0.1:{port}/")
+    return page
+
+
+def labelled_input(page: Page, label: str) -> Locator:
+    """The input of the row labelled exactly ``label``.
+
+    viser 1.1.1 points each ``<label for=…>`` at the handle's id, not at the input's (Mantine
+    gives the input an id of its own), so Playwright's ``get_by_label`` finds nothing; the row
+    holds the label and its input together.
+    """
+    row = page.locator(".mantine-Flex-root").filter(
+        has=page.locator("label").get_by_text(label, exact=True)
+    )
+    return row.locator("input")
+
+
+def log_in(page: Page, username: str, password: str) -> None:
+    """Fill the login form and press ``Log in``, as a person does."""
+    labelled_input(page, "Username").fill(username)
+    labelled_input(page, "Password").fill(password)
+    page.get_by_role("button", name="Log in", exact=True).click()
