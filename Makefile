@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install serve test lint bench figures clean
+.PHONY: install serve test lint bench figures ui-screenshots clean
 
 install: $(STAMP)
 
@@ -42,6 +42,10 @@ figures: install
 	cp var/figures/torque-without-extension/figure.png docs/figures/fig5-without-extension.png
 	cp var/figures/torque-with-extension/figure.png docs/figures/fig6-with-extension.png
 	cp var/figures/angle/figure.png docs/figures/fig7-angle-control.png
+
+# The clinician UI's screenshots in docs/, taken by its browser tests (needs chromium).
+ui-screenshots: install
+	FES_UI_SCREENSHOTS=1 $(BIN)/python -m pytest tests/web/test_browser_ui.py -q
 
 clean:
 	rm -rf $(VENV) var out .pytest_cache .ruff_cache .hypothesis

@@ -7,15 +7,21 @@ the reason; CI (``FES_REQUIRE_OPTIONAL=1``) turns that skip into a failure.
 
 from __future__ import annotations
 
+import os
 import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import pytest
 from playwright.sync_api import Browser, Locator, Page, expect, sync_playwright
 
 CHROMIUM_FLAGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader"]
 """No sandbox (containers, root), and WebGL in software (no GPU)."""
+
+FIGURES = Path(__file__).resolve().parents[2] / "docs" / "figures"
+SCREENSHOTS_VARIABLE = "FES_UI_SCREENSHOTS"
+"""Set to 1 to write the docs' screenshots (``make ui-screenshots``); unset, nothing is written."""
 
 EXPECT_TIMEOUT_MS = 15_000
 """Bound on waiting for the page (viser's client decodes itself, then the socket connects)."""
@@ -62,3 +68,14 @@ def log_in(page: Page, username: str, password: str) -> None:
     labelled_input(page, "Username").fill(username)
     labelled_input(page, "Password").fill(password)
     page.get_by_role("button", name="Log in", exact=True).click()
+
+
+def screenshot(page: Page, name: str) -> None:
+    """``docs/figures/ui-<name>.png`` of the page, when :data:`SCREENSHOTS_VARIABLE` asks."""
+    if os.environ.get(SCREENSHOTS_VARIABLE) == "1":
+        # viser's own warning that WebGL runs in software (as it does here) is not the UI's.
+        software_webgl = page.get_by_role("alert").filter(has_text="Software WebGL rendering")
+        for close in software_webgl.get_by_role("button").all():
+            close.click()
+        expect(software_webgl).to_have_count(0)
+        page.screenshot(path=FIGURES / f"ui-{name}.png")

@@ -17,7 +17,7 @@ from server.security import Role
 from tests.server.api_settings import PASSWORD
 from tests.server.station_api import USERS, StationApi
 from tests.waiting import wait_until
-from tests.web.browser import chromium, labelled_input, log_in, open_page
+from tests.web.browser import chromium, labelled_input, log_in, open_page, screenshot
 from tests.web.ui_harness import FakeClock, ui_on
 from web.clinician_ui import ClinicianUi
 
@@ -87,6 +87,7 @@ def test_before_login_the_page_shows_the_login_form_only(page: Page, session_id:
         expect(page.get_by_role("button", name=label, exact=True)).to_have_count(0)
     expect(page.get_by_text("θ (rad)", exact=True)).to_have_count(0)
     expect(page.get_by_text(f"#{session_id}")).to_have_count(0)
+    screenshot(page, "login")
 
 
 def test_a_clinician_logs_in_through_the_form_and_sees_the_emergency_stop_and_can_arm(
@@ -126,6 +127,9 @@ def test_theta_moves_on_screen_during_a_session_and_the_emergency_stop_aborts_it
         expect(theta).to_have_value(expected)  # the last tick's θ, three decimals
         shown.append(expected)
     assert len(set(shown)) == 3, shown  # it moved on screen, towards the reference
+    screenshot(page, "session")
     page.get_by_role("button", name="EMERGENCY STOP", exact=True).click()
-    expect(page.get_by_text("Stimulation off").first).to_be_visible()
+    # Confirmed on screen: the line under the button names the supervisor's state after it.
+    expect(page.get_by_text("Stimulation off (emergency stop): faulted")).to_be_visible()
+    screenshot(page, "emergency-stop")
     assert api.wait_for_end(session_id)["state"] == "aborted"
