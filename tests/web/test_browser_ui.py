@@ -129,7 +129,9 @@ def test_theta_moves_on_screen_during_a_session_and_the_emergency_stop_aborts_it
     assert len(set(shown)) == 3, shown  # it moved on screen, towards the reference
     screenshot(page, "session")
     page.get_by_role("button", name="EMERGENCY STOP", exact=True).click()
-    # Confirmed on screen: the line under the button names the supervisor's state after it.
-    expect(page.get_by_text("Stimulation off (emergency stop): faulted")).to_be_visible()
+    # Confirmed on screen by a notification naming the supervisor's state after the stop (the
+    # line under the button says so too, until the next live frame rewrites it in the same words).
+    confirmation = page.get_by_role("alert").filter(has_text="EMERGENCY STOP: stimulation off")
+    expect(confirmation).to_contain_text("Supervisor faulted: a fault latched stimulation off")
     screenshot(page, "emergency-stop")
     assert api.wait_for_end(session_id)["state"] == "aborted"
