@@ -701,6 +701,11 @@ BAD_INPUTS = [
              path={"session_id": "999"}, check="/api/v1/sessions"),
     BadInput("/api/v1/sessions/{session_id}/annotations", {"note": "x"}, 404, "no session 999",
              path={"session_id": "999"}, check="/api/v1/sessions"),
+    BadInput("/api/v1/sessions/{session_id}/identification", {"fit_fraction": 1.0}, 422,
+             "fit_fraction", path={"session_id": "999"},
+             check="/api/v1/subjects/{code}/identifications"),
+    BadInput("/api/v1/sessions/{session_id}/identification", {}, 404, "no session 999",
+             path={"session_id": "999"}, check="/api/v1/subjects/{code}/identifications"),
 ]  # fmt: skip
 
 
