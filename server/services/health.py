@@ -22,7 +22,7 @@ PACKAGE_NAME = "fes-station"
 
 
 class RuntimeStatus(Protocol):
-    """What the health check asks of the control runtime (plugged in with issue 5's runtime)."""
+    """What the health check asks of the control runtime (the station's runtime plugs in here)."""
 
     def device_status(self) -> dict[str, Any]:
         """Per device: connected, last error, firmware, … (JSON-ready)."""
