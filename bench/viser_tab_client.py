@@ -23,7 +23,7 @@ from web.ui_tab import LOG_IN_LABEL, PASSWORD_LABEL, USERNAME_LABEL
 RECV_TIMEOUT_S = 0.2
 """How long the reader waits for a frame before it checks whether it should stop."""
 
-_CAMERA = ViewerCameraMessage(
+FIRST_CAMERA = ViewerCameraMessage(
     wxyz=(1.0, 0.0, 0.0, 0.0),
     position=(0.0, 0.0, 1.0),
     fov=1.0,
@@ -34,9 +34,11 @@ _CAMERA = ViewerCameraMessage(
     look_at=(0.0, 0.0, 0.0),
     up_direction=(0.0, 0.0, 1.0),
 )
+"""The camera message a page sends first: viser counts the socket as a tab only after it."""
 
 
-def _encoded(message: Message) -> bytes:
+def encoded(message: Message) -> bytes:
+    """``message`` in viser's wire format (msgpack), as a page sends it."""
     return msgspec.msgpack.encode(message.as_serializable_dict())
 
 
@@ -71,7 +73,7 @@ class TabClient:
             subprotocols=[Subprotocol(f"viser-v{viser.__version__}")],
             origin=Origin(self.origin),
         )
-        socket.send(_encoded(_CAMERA))
+        socket.send(encoded(FIRST_CAMERA))
         self._thread = threading.Thread(target=self._read, args=(socket,), daemon=True)
         self._thread.start()
 
@@ -81,7 +83,7 @@ class TabClient:
             self._thread.join(5.0)
 
     def _send(self, socket: ClientConnection, label: str, value: object) -> None:
-        socket.send(_encoded(GuiUpdateMessage(self.uuids[label], {"value": value})))
+        socket.send(encoded(GuiUpdateMessage(self.uuids[label], {"value": value})))
 
     def _read(self, socket: ClientConnection) -> None:
         logged_in = False

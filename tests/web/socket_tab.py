@@ -15,43 +15,16 @@ import uuid
 from types import TracebackType
 from typing import Any
 
-import msgspec
 import viser
-import zstandard
-from viser._messages import GuiUpdateMessage, Message, ViewerCameraMessage
+from viser._messages import GuiUpdateMessage
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 from websockets.typing import Subprotocol
 
+from bench.viser_tab_client import FIRST_CAMERA, decoded, encoded
 from tests.waiting import wait_until
 
-_FIRST_CAMERA = ViewerCameraMessage(
-    wxyz=(1.0, 0.0, 0.0, 0.0),
-    position=(0.0, 0.0, 1.0),
-    fov=1.0,
-    near=0.01,
-    far=100.0,
-    image_height=720,
-    image_width=1280,
-    look_at=(0.0, 0.0, 0.0),
-    up_direction=(0.0, 0.0, 1.0),
-)
-
 _FLUSH = "flush "
-
-
-def _encoded(message: Message) -> bytes:
-    return msgspec.msgpack.encode(message.as_serializable_dict())
-
-
-def decoded(frame: bytes) -> list[dict[str, Any]]:
-    """The messages of one frame viser sent: 8 bytes size, 8 bytes compressed size, then
-    zstd-compressed msgpack (the binary buffers after it are not needed here)."""
-    size = int.from_bytes(frame[:8], "little")
-    compressed = int.from_bytes(frame[8:16], "little")
-    raw = zstandard.ZstdDecompressor().decompress(frame[16 : 16 + compressed], size)
-    messages: list[dict[str, Any]] = msgspec.msgpack.decode(raw)["messages"]
-    return messages
 
 
 def own_origin(server: viser.ViserServer) -> str:
@@ -74,7 +47,7 @@ class SocketTab:
     def __init__(self, server: viser.ViserServer) -> None:
         known = set(server.get_clients())
         self._socket = open_socket(server, own_origin(server))
-        self._socket.send(_encoded(_FIRST_CAMERA))
+        self._socket.send(encoded(FIRST_CAMERA))
         self._lock = threading.Lock()
         self._messages: list[dict[str, Any]] = []
         self._reader = threading.Thread(target=self._read, name="socket-tab", daemon=True)
@@ -125,7 +98,7 @@ class SocketTab:
 
     def send_edit(self, edited: Any, value: object) -> None:
         """What a browser sends when its user edits the input ``edited``."""
-        self._socket.send(_encoded(GuiUpdateMessage(edited._impl.uuid, {"value": value})))
+        self._socket.send(encoded(GuiUpdateMessage(edited._impl.uuid, {"value": value})))
 
     def close(self) -> None:
         self._socket.close()
