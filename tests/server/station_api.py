@@ -165,6 +165,16 @@ class StationApi:
             time.sleep(0.02)
         raise AssertionError(f"session {session_id} did not end within {DEADLINE_S} s")
 
+    def end(self, session_id: int) -> dict[str, Any]:
+        """Stop the session unless it has ended; returns it ended. A protocol that completes
+        between the check and the stop is ended by the station's monitor, not by the stop (409
+        "finished"), so a 409 waits for that end instead of failing."""
+        if self.ok(self.get(f"/sessions/{session_id}"))["ended_at"] is None:
+            response = self.post(f"/sessions/{session_id}/stop", Role.CLINICIAN)
+            if response.status_code != 409:
+                self.ok(response)
+        return self.wait_for_end(session_id)
+
     def recording(self, session_id: int) -> np.ndarray:
         with self.app.state.session_factory() as db:
             recording = read_recording(db, session_id)

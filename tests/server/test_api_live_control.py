@@ -66,8 +66,7 @@ def running(api: StationApi, calibrated: str) -> Iterator[int]:
     session_id = api.armed_and_started(calibrated, HOLD)
     api.station.run_virtual(max_ticks=CHANGE_AT)
     yield session_id
-    if api.ok(api.get(f"/sessions/{session_id}"))["ended_at"] is None:
-        api.ok(api.post(f"/sessions/{session_id}/stop", Role.CLINICIAN))
+    api.end(session_id)
 
 
 def runtime(api: StationApi) -> ControlRuntime:

@@ -552,8 +552,7 @@ def fuzz_subject(api: StationApi) -> Iterator[str]:
     code = api.subject()
     yield code
     for session in api.ok(api.get("/sessions", params={"subject_code": code})):
-        if session["ended_at"] is None:
-            api.ok(api.post(f"/sessions/{session['id']}/stop", Role.CLINICIAN))
+        api.end(session["id"])
 
 
 @hypothesis_settings(max_examples=40)

@@ -65,9 +65,7 @@ def session_id(api: StationApi) -> Iterator[int]:
     """A created session of a new, calibrated subject; stopped (if still open) after the test."""
     session_id = api.session(api.calibrated_subject(), STEPS)
     yield session_id
-    if api.ok(api.get(f"/sessions/{session_id}"))["ended_at"] is None:
-        api.ok(api.post(f"/sessions/{session_id}/stop", Role.CLINICIAN))
-    api.wait_for_end(session_id)
+    api.end(session_id)
 
 
 def _state(api: StationApi, session_id: int) -> str:

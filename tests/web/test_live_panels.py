@@ -21,6 +21,7 @@ from sqlalchemy.engine import URL
 from control_core.gain_tuning import design_gain_from_curve
 from control_core.joint_angle import design_angle_controller
 from control_core.reference_shaping import NominalResponseShaper
+from control_core.signals import SAMPLE_PERIOD_S
 from server.runtime.runtime import ControlRuntime
 from server.security import Role
 from server.services.live_window import WINDOW_TICKS
@@ -35,6 +36,9 @@ from web.panels import arm_view, events, live_control, live_plots
 from web.panels.arm_view import recruitment_colour, yaw
 from web.panels.live_control import slider_bounds
 
+LONG_HOLD = {"phases": [{**HOLD["phases"][0], "duration_s": 40.0}]}
+"""The shared hold for 40 s: long enough for a full 10 s window and a hundred refreshes."""
+HOLD_TICKS = round(40.0 / SAMPLE_PERIOD_S)
 BEFORE = 110
 """Protocol ticks run before the panels act (closed loop is established by then)."""
 SETTLE = 200
@@ -79,13 +83,12 @@ def calibrated(api: StationApi) -> str:
 
 @pytest.fixture
 def running(api: StationApi, calibrated: str) -> Iterator[int]:
-    """A session (created by the researcher) holding 0 rad in angle control, BEFORE ticks into
-    its protocol; stopped afterwards."""
-    session_id = api.armed_and_started(calibrated, HOLD)
+    """A session (created by the researcher) holding 0 rad in angle control for 40 s, BEFORE
+    ticks into its protocol; stopped afterwards."""
+    session_id = api.armed_and_started(calibrated, LONG_HOLD)
     api.station.run_virtual(max_ticks=BEFORE)
     yield session_id
-    if api.ok(api.get(f"/sessions/{session_id}"))["ended_at"] is None:
-        api.ok(api.post(f"/sessions/{session_id}/stop", Role.CLINICIAN))
+    api.end(session_id)
 
 
 def runtime(api: StationApi) -> ControlRuntime:
@@ -321,10 +324,13 @@ def test_a_live_plots_refresh_stays_within_its_budget(
 ) -> None:
     context, _ = tab(Role.VIEWER)
     panel = live_plots.build(context)
-    api.station.run_virtual(max_ticks=WINDOW_TICKS)  # a full 10 s window
+    refreshes, ticks_per_refresh = 100, 3  # the publisher's period: about three new ticks
+    # Every refresh shows a running session's full 10 s window (the session outlasts them all).
+    assert BEFORE + WINDOW_TICKS + refreshes * ticks_per_refresh < HOLD_TICKS
+    api.station.run_virtual(max_ticks=WINDOW_TICKS)
     durations = []
-    for _ in range(100):
-        api.station.run_virtual(max_ticks=3)  # the publisher's period: about three new ticks
+    for _ in range(refreshes):
+        assert api.station.run_virtual(max_ticks=ticks_per_refresh) == ticks_per_refresh
         frame = frame_of(api.station)
         start = time.perf_counter()
         panel.refresh(frame)

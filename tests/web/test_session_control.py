@@ -26,9 +26,7 @@ def session(api: StationApi) -> Iterator[tuple[str, int]]:
     code = api.subject()
     session_id = api.session(code)
     yield code, session_id
-    if api.ok(api.get(f"/sessions/{session_id}"))["ended_at"] is None:
-        api.ok(api.post(f"/sessions/{session_id}/stop", Role.CLINICIAN))
-    api.wait_for_end(session_id)
+    api.end(session_id)
 
 
 def _state(api: StationApi, session_id: int) -> str:
