@@ -151,8 +151,7 @@ def test_the_station_state_reaches_a_tab_through_the_publisher(
         [stop] = [panel for panel in tab.panels if isinstance(panel, EmergencyStopPanel)]
         wait_until(lambda: "armed" in stop.state.content, what="the armed state in the tab")
         station.run_virtual(max_ticks=WINDOW_TICKS + 20)  # the virtual clock: 10 s and more
-        api.ok(api.post(f"/sessions/{session_id}/stop", Role.CLINICIAN))
-        api.wait_for_end(session_id)
+        api.end(session_id)
         wait_until(
             lambda: len(recorder.frames[-1].window.get("t", ())) == WINDOW_TICKS,
             what="the session's last ticks in the tab's frame",
