@@ -152,23 +152,33 @@ def write_identification(
     if result.validation_theta.size == 0:
         return json_path, None
     figure_path = out / "identification.png"
-    _held_out_figure(result, record.Ta, selected.first_row, figure_path)
+    _held_out_figure(result, selected, figure_path)
     return json_path, figure_path
 
 
-def _held_out_figure(result: IdentificationResult, Ta: float, first_row: int, path: Path) -> None:
+def held_out_traces(
+    result: IdentificationResult, selected: SelectedRows
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, measured θ, simulated θ) of the held-out rows, t in s of the recording (row 0 at
+    0): what the figure draws."""
+    first = selected.first_row + result.validation_start
+    t = (first + np.arange(result.validation_theta.size)) * selected.record.Ta
+    return t, result.validation_theta, result.validation_simulated
+
+
+def _held_out_figure(result: IdentificationResult, selected: SelectedRows, path: Path) -> None:
     import matplotlib as mpl  # noqa: PLC0415 - only a run that draws loads matplotlib
 
     mpl.use("Agg")  # files only: no display on a station server or in CI
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
-    t = (first_row + result.validation_start + np.arange(result.validation_theta.size)) * Ta
+    t, measured, simulated = held_out_traces(result, selected)
     quality = result.quality
     fig, axes = plt.subplots(figsize=(9.0, 3.6), layout="constrained")
-    axes.plot(t, result.validation_theta, label="measured θ", linewidth=1.0)
+    axes.plot(t, measured, label="measured θ", linewidth=1.0)
     axes.plot(
         t,
-        result.validation_simulated,
+        simulated,
         label="simulated θ (identified model)",
         linewidth=1.0,
         linestyle="--",

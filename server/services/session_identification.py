@@ -6,7 +6,8 @@ the database recording instead. :func:`identify_session` fits the Table I model 
 (:func:`control_core.identification.identify_model`) and saves the result as a new
 identification version of the subject, **inactive**: the running or next session keeps the
 active model until a clinician activates the new version (the activation checks plausibility
-and the safe range again, as for any version).
+and the safe range again, as for any version). :func:`fit_session` and :func:`store_fit` are
+its two halves: the clinician UI shows the fit and saves it only once accepted.
 
 A ``redo`` verdict is refused (a ParameterError on ``store_redo``, 422) unless the request sets
 ``store_redo``: by default nobody meets a version its own fit says not to use, yet a researcher
@@ -157,18 +158,29 @@ def _parameters(db: Session, subject: Subject, plant: PlantParameters) -> dict[s
     return parameters
 
 
-def identify_session(
-    db: Session,
-    session_id: int,
-    options: IdentificationOptions,
-    actor: User,
-    *,
-    store_redo: bool = False,
-) -> ModelIdentification:
-    """Identify the subject's model from session ``session_id`` and save it as a new, inactive
-    identification version (module docstring)."""
+@dataclass(frozen=True, slots=True)
+class SessionFit:
+    """The model fitted on a recorded session's rows, not saved yet."""
+
+    rows: SessionRows
+    options: IdentificationOptions
+    result: IdentificationResult
+
+
+def fit_session(db: Session, session_id: int, options: IdentificationOptions) -> SessionFit:
+    """The model of session ``session_id``'s subject fitted on its rows (the refusals of
+    :func:`session_rows`); nothing is saved."""
     rows = session_rows(db, session_id, start_s=options.start_s, end_s=options.end_s)
-    result = identify_rows(rows, options)
+    return SessionFit(rows, options, identify_rows(rows, options))
+
+
+def store_fit(
+    db: Session, fit: SessionFit, actor: User, *, store_redo: bool = False
+) -> ModelIdentification:
+    """Save ``fit`` as a new, inactive identification version of the session's subject
+    (module docstring: what is refused)."""
+    rows, result = fit.rows, fit.result
+    session_id = rows.session.id
     quality = result.quality
     plant = result.parameters
     if plant is None:
@@ -188,7 +200,20 @@ def identify_session(
         subject=subject,
         parameters=_parameters(db, subject, plant),
         fit_metrics=_fit_metrics(result),
-        provenance=_provenance(rows, options, result),
+        provenance=_provenance(rows, fit.options, result),
         actor=actor,
         active=False,
     )
+
+
+def identify_session(
+    db: Session,
+    session_id: int,
+    options: IdentificationOptions,
+    actor: User,
+    *,
+    store_redo: bool = False,
+) -> ModelIdentification:
+    """Identify the subject's model from session ``session_id`` and save it as a new, inactive
+    identification version (module docstring)."""
+    return store_fit(db, fit_session(db, session_id, options), actor, store_redo=store_redo)

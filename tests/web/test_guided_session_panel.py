@@ -15,16 +15,14 @@ import viser
 from sqlalchemy.engine import URL
 
 from control_core.signals import SAMPLE_PERIOD_S
-from server.db import repository
 from server.security import Role
-from server.services.actor import Actor
-from tests.server.station_api import USERS, StationApi, station_api
+from tests.server.station_api import StationApi, station_api
 from tests.web.app_context import RecordingContext, context_for
+from tests.web.guided_steps import click, run_created_session
 from tests.web.socket_tab import SocketTab
-from web.panel_context import LiveFrame
 from web.panels import guided_session
 from web.panels.assign import assign
-from web.panels.guided_session import CALIBRATE, CONTROL, TUNE, GuidedSessionPanel
+from web.panels.guided_session import CALIBRATE, CONTROL, IDENTIFY, TUNE, GuidedSessionPanel
 
 Tab = tuple[GuidedSessionPanel, RecordingContext]
 
@@ -71,9 +69,12 @@ def test_each_step_says_what_it_needs_and_stays_disabled_until_then(
             "needs a λ-range calibration of muscle 1",
             "needs a λ-range calibration of muscle 2",
         ],
+        IDENTIFY: ["needs a tuned λ-gain of muscle 1", "needs a tuned λ-gain of muscle 2"],
         CONTROL: ["needs a tuned λ-gain of muscle 1", "needs a tuned λ-gain of muscle 2"],
     }
-    assert [step.start.disabled for step in panel.steps.values()] == [False, True, True, True]
+    assert [step.start.disabled for step in panel.steps.values()] == [
+        False, True, True, True, True,
+    ]  # fmt: skip
     assert panel.steps[CALIBRATE[1]].status.content == "Ready."
 
 
@@ -157,41 +158,6 @@ def test_a_ramp_reference_is_previewed_from_its_start_to_its_end(tab: Tab) -> No
     assert len(t) == 100
     assert np.allclose(theta_ref[:51], 0.2 * t[:51] / 1.8)
     assert np.all(theta_ref[51:] == 0.2)
-
-
-def run_created_session(api: StationApi, session_id: int, panel: GuidedSessionPanel) -> None:
-    """Arm and start ``session_id`` as the session control does, show the running session
-    to the panel, run it to its end on the virtual clock and show the end."""
-    sessions = api.app.state.sessions
-    with api.app.state.session_factory() as db:
-        clinician = repository.get_user(db, USERS[Role.CLINICIAN])
-    actor = Actor.of(clinician)
-    sessions.arm(session_id, actor)
-    sessions.start(session_id, actor)
-    api.station.run_virtual(max_ticks=10)
-    step = next(s for s in panel.steps.values() if s.session_id == session_id)
-    latest = api.station.status().latest
-    assert latest is not None
-    window = {name: np.array([value]) for name, value in latest.items()}
-    panel.refresh(LiveFrame(api.station.status(), window))
-    assert step.status.content.startswith(f"Session {session_id} running: ")
-    assert f"muscle 1: v {latest['v1']:.3f}, {latest['stim_current_mA1']:.3f} mA" in (
-        step.status.content
-    )
-    if step.progress is not None:  # the ticks run of a procedure's 60 s timeout
-        ticks = api.station.status().ticks
-        assert ticks > 0
-        assert step.progress.visible
-        assert step.progress.value == pytest.approx(100.0 * ticks * SAMPLE_PERIOD_S / 60.0)
-    api.station.run_virtual()
-    api.wait_for_end(session_id)
-    panel.refresh(LiveFrame(api.station.status(), {}))
-
-
-def click(handle: viser.GuiButtonHandle | None) -> None:
-    assert handle is not None
-    assert not handle.disabled
-    assign(handle, True)
 
 
 def test_a_guided_session_runs_from_calibration_to_angle_control(

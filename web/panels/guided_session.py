@@ -1,14 +1,17 @@
 """The guided session panel: the steps a therapist follows, one session per step.
 
 Set-up and limits -> λ-range calibration of muscle 1, then of muscle 2 -> λ-gain tuning of
-both -> angle control -> summary and export. Each step that stimulates is one session created
-through the :class:`~server.services.sessions.SessionService` with a one-phase protocol
-(docs/protocols.md), armed and started in the session control (whose confirmation names the
+both -> identification of the subject's model -> angle control -> summary and export. Each
+step that stimulates is one session created through the
+:class:`~server.services.sessions.SessionService` with a one-phase protocol (docs/protocols.md),
+armed and started in the session control (whose confirmation names the
 subject and the limits). A session stores what its calibration or tuning found as the
 muscle's new active calibration version when the phase ends, so a step's result is saved
 before the therapist looks at it: *accept* moves on, *redo* runs the step again as a new
-session (whose result becomes the newer version; the older stays in the history). Why one
-session per step rather than one session of all phases: docs/clinician-ui.md.
+session (whose result becomes the newer version; the older stays in the history). The
+identification is the exception: its fit is shown first and saved, as the active model, only
+when accepted (:mod:`web.panels.identification_step`). Why one session per step rather than one
+session of all phases: docs/clinician-ui.md.
 
 Each step lists what it needs (from the database: the set-up, the model, the calibrations,
 and that the previous step's result was accepted in this tab) and its buttons stay disabled
@@ -19,6 +22,7 @@ ends the step reads the session's recording for its plot.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,12 +46,22 @@ from server.services.session_queries import SessionView
 from server.services.session_snapshot import MUSCLES
 from web.panel_context import LiveFrame, PanelContext
 from web.panels.assign import assign
+from web.panels.identification_step import (
+    FitView,
+    ShownFit,
+    accept_fit,
+    fit_of,
+    identification_protocol,
+    plan_words,
+    planned_s,
+)
 from web.panels.reference_controls import ReferenceControls
 from web.panels.session_results import loop_response, recruitment, summary
 from web.panels.subject_choice import SubjectChoice
 
 CALIBRATE = {muscle: f"calibrate{muscle}" for muscle in MUSCLES}
 TUNE = "tune"
+IDENTIFY = "identify"
 CONTROL = "control"
 _SCALES: dict[str, viser.uplot.Scale] = {"x": {"time": False}}
 _CURVE_SERIES: tuple[viser.uplot.Series, ...] = (
@@ -81,6 +95,8 @@ class Step:
     redo: viser.GuiButtonHandle | None = None
     progress: GuiProgressBarHandle | None = None
     plot: viser.GuiUplotHandle | None = None
+    planned_s: float = DEFAULT_PROCEDURE_TIMEOUT_S
+    """How long the step's session runs at most: its progress bar's 100 %."""
     session_id: int | None = None
     accepted: bool = False
     needs: list[str] = field(default_factory=list)
@@ -112,11 +128,14 @@ class GuidedSessionPanel:
     def __init__(self, context: PanelContext) -> None:
         self.context = context
         self.may_run = has_permission(context.user.role, Permission.RUN_PROTOCOL)
+        self.may_identify = has_permission(context.user.role, Permission.IDENTIFY_MODEL)
         gui = context.gui
         station = context.services.station
         self.channels: tuple[int, int] = (1, 2) if station is None else station.devices.channels
         self.facts: SubjectFacts | None = None
         self._live: int | None = None  # the session seen running in the last frame
+        self._fits: dict[int, ShownFit | None] = {}  # per identification session (None: refused)
+        self._fitting = threading.Lock()  # one fit per session, whichever thread asks first
         with gui.add_folder("Guided session"):
             self.subject = SubjectChoice(context, self.update)
             self.reload = gui.add_button("Reload subjects")
@@ -136,12 +155,17 @@ class GuidedSessionPanel:
                     )  # fmt: skip
             with gui.add_folder("4. Gain tuning"):
                 self._procedure_step(TUNE, "gain tuning", "Tune the λ-gains")
-            with gui.add_folder("5. Angle control"):
+            with gui.add_folder("5. Identification"):
+                gui.add_markdown(plan_words(identification_protocol()))
+                step = self._procedure_step(IDENTIFY, "identification", "Identify the model")
+                step.planned_s = planned_s(identification_protocol())
+                self.fit_view = FitView(context)
+            with gui.add_folder("6. Angle control"):
                 self.reference = ReferenceControls(context)
                 status = gui.add_markdown("")
                 start = gui.add_button("Create angle-control session", disabled=True)
                 self.steps[CONTROL] = Step(CONTROL, "angle control", status, start)
-            with gui.add_folder("6. Summary"):
+            with gui.add_folder("7. Summary"):
                 self.summary = gui.add_markdown("")
                 self.loop_plot = gui.add_uplot(
                     (np.zeros(0),) * 5, _LOOP_SERIES, scales=_SCALES, aspect=1.5,
@@ -217,7 +241,8 @@ class GuidedSessionPanel:
             CALIBRATE[1]: base,
             CALIBRATE[2]: base + self._pending(CALIBRATE[1]) + _needs_range(calibrated, [1]),
             TUNE: base + self._pending(CALIBRATE[2]) + _needs_range(calibrated, MUSCLES),
-            CONTROL: base + self._pending(TUNE) + _needs_gain(calibrated),
+            IDENTIFY: base + self._pending(TUNE) + _needs_gain(calibrated),
+            CONTROL: base + self._pending(TUNE) + self._pending(IDENTIFY) + _needs_gain(calibrated),
         }
         chosen = self.subject.code is not None
         for key, step in self.steps.items():
@@ -259,6 +284,8 @@ class GuidedSessionPanel:
         if step.key == TUNE:
             tuning = {"kind": "lambda_gain_tuning", "timeout_s": DEFAULT_PROCEDURE_TIMEOUT_S}
             return {"phases": [tuning]}
+        if step.key == IDENTIFY:
+            return identification_protocol()
         control = self.reference.phase()
         return None if control is None else {"phases": [control]}
 
@@ -287,8 +314,28 @@ class GuidedSessionPanel:
         self.update()
 
     def accept(self, step: Step) -> None:
+        if step.key == IDENTIFY and not self._accept_identification(step):
+            return
         step.accepted = True
         self.update()
+
+    def _accept_identification(self, step: Step) -> bool:
+        """Save the shown fit as the active model (False: nothing shown, or refused)."""
+        shown = None if step.session_id is None else self._fits.get(step.session_id)
+        if shown is None:
+            return False
+        user = self.context.user
+        version = self.context.act(
+            "Accept the identification", lambda db: accept_fit(db, shown, user).version
+        )
+        if version is None:
+            return False
+        self.context.notify(
+            f"Identification v{version} active",
+            f"The model of {self.subject.code} identified in session {step.session_id} is "
+            f"version {version}, now active: sessions created from now on use it.",
+        )
+        return True
 
     # -- results -------------------------------------------------------------------------
 
@@ -310,6 +357,9 @@ class GuidedSessionPanel:
             step.status.content = ended
             self._show_summary(session_id, view, recording)
             return
+        if step.key == IDENTIFY:
+            self._show_identification(step, view, ended)
+            return
         step.status.content = ended + (" Accepted." if step.accepted else " Accept it or redo it.")
         if facts is None:
             return
@@ -327,6 +377,39 @@ class GuidedSessionPanel:
         if values is not None:
             v, measured, fitted = recruitment(recording, muscle, values)
             step.plot.data = (v, measured, fitted)
+
+    def _show_identification(self, step: Step, view: SessionView, ended: str) -> None:
+        """The fit of the identification session, made once it has finished."""
+        shown = None
+        if view.state is SessionState.FINISHED:
+            if view.id not in self._fits:
+                step.status.content = ended + " Identifying the model from its recording…"
+            shown = self._fit(view.id)
+        self.fit_view.show(shown)
+        if step.accept is not None:
+            step.accept.disabled = (
+                step.accepted or not self.may_identify or shown is None or not shown.acceptable
+            )
+        if step.accepted:
+            then = " Accepted: it is the active model."
+        elif view.state is not SessionState.FINISHED:
+            then = " Redo it."
+        elif shown is None:
+            then = " It gives no model (see the notification): redo it."
+        elif not shown.acceptable:
+            then = " Its verdict says to redo it."
+        else:
+            then = " Accept it (it becomes the active model) or redo it."
+        step.status.content = ended + then
+
+    def _fit(self, session_id: int) -> ShownFit | None:
+        """The fit of an identification session, made on the first call (seconds of work)."""
+        with self._fitting:
+            if session_id not in self._fits:
+                self._fits[session_id] = self.context.act(
+                    "Identify the model", lambda db: fit_of(db, session_id)
+                )
+            return self._fits[session_id]
 
     def _show_summary(
         self, session_id: int, view: SessionView, recording: Recording | None
@@ -393,7 +476,7 @@ class GuidedSessionPanel:
             )
             if step.progress is not None:
                 step.progress.visible = True
-                assign(step.progress, min(100.0, 100.0 * elapsed / DEFAULT_PROCEDURE_TIMEOUT_S))
+                assign(step.progress, min(100.0, 100.0 * elapsed / step.planned_s))
         elif self._live is not None:
             self._live = None
             self.update()
