@@ -349,6 +349,10 @@ class GuidedSessionPanel:
         view, recording = result
         if view.ended_at is None:
             step.status.content = f"Session {session_id} is {view.state.value}."
+            if step.accept is not None:  # nothing to accept until it has ended
+                step.accept.disabled = True
+            if step.key == IDENTIFY:
+                self.fit_view.show(None)
             return
         ended = f"Session {session_id} {view.state.value}: {view.end_reason}."
         if step.accept is not None:

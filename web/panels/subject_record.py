@@ -1,13 +1,15 @@
 """A subject's record as the subject panel shows it: markdown tables read in one session.
 
 The active set-up with its channel limits and range of motion, every calibration version per
-muscle and every identification version (the active one marked), and the subject's sessions.
+muscle and every identification version (the active one marked; for one fitted on a session,
+the session, its verdict and held-out NRMSE), and the subject's sessions.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from datetime import datetime
+from typing import Any
 
 from sqlalchemy.orm import Session
 
@@ -112,6 +114,13 @@ def _calibrations_part(db: Session, subject: Subject, muscles: Sequence[str]) ->
     return "**Calibrations**\n\n" + _table(header, rows)
 
 
+def _identified_from(provenance: dict[str, Any]) -> list[str]:
+    """The sessions an identification was fitted on and its verdict ("–" for one typed in)."""
+    sessions = provenance.get("source_session_ids") or []
+    verdict = (provenance.get("quality") or {}).get("verdict")
+    return [", ".join(map(str, sessions)) or "–", verdict or "–"]
+
+
 def _identifications_part(db: Session, subject: Subject) -> str:
     active = repository.get_active_identification(db, subject)
     rows = [
@@ -120,10 +129,13 @@ def _identifications_part(db: Session, subject: Subject) -> str:
             row.provenance.get("method", "–"),
             _by(db, row.created_by_id),
             _when(row.created_at),
+            *_identified_from(row.provenance),
+            _number(row.fit_metrics.get("nrmse")),
         ]
         for row in reversed(repository.list_identification_versions(db, subject))
     ]
-    return "**Identification (model)**\n\n" + _table(["Version", "Method", "By", "Saved"], rows)
+    header = ["Version", "Method", "By", "Saved", "From session", "Verdict", "Held-out NRMSE"]
+    return "**Identification (model)**\n\n" + _table(header, rows)
 
 
 def _sessions_part(db: Session, subject: Subject) -> str:
