@@ -237,3 +237,49 @@ def test_a_viewer_sees_a_fit_but_can_neither_start_nor_accept(
         ]
         assert not step.accepted
     assert [v["version"] for v in versions(api, code)["versions"]] == [1]
+
+
+ONE_SIDED = {
+    "phases": [
+        {
+            **EXCITATION,
+            "reference": {
+                "shape": "steps",
+                "levels_rad": [0.0, 0.2, 0.05, 0.15, 0.0, 0.25, 0.1],
+                "step_duration_s": 6.0,
+            },
+            "Tcc_d": 0.0,
+        }
+    ]
+}
+"""Angles ≥ 0 only, without co-contraction: muscle 2 hardly works (a ``redo``)."""
+
+
+def test_a_redo_verdict_cannot_be_accepted(api: StationApi, tab: Tab) -> None:
+    panel, context = tab
+    code = api.calibrated_subject()
+    session_id = api.armed_and_started(code, ONE_SIDED)
+    api.station.run_virtual()
+    assert api.wait_for_end(session_id)["state"] == "finished"
+    panel.subject.reload(select=code)
+    step = panel.steps[IDENTIFY]
+    step.session_id = session_id  # as if the step had run this excitation
+    panel.update()
+    numbers = panel.fit_view.numbers.content
+    assert numbers.startswith(
+        "**Verdict: redo**: do not use it: run the identification again.\n"
+        "Reason: ks2_J is poorly determined (standard error "
+    )
+    assert step.status.content.endswith(" Its verdict says to redo it.")
+    assert step.accept is not None
+    assert step.accept.disabled
+    assert step.redo is not None
+    assert not step.redo.disabled
+    panel.accept(step)  # a forged click: the service refuses it
+    (error,) = context.errors
+    assert error.startswith(
+        "Accept the identification: refused: store_redo: the identification's verdict is "
+        "'redo' (ks2_J is poorly determined"
+    )
+    assert [v["version"] for v in versions(api, code)["versions"]] == [1]
+    assert panel.steps[CONTROL].needs == [PENDING]
