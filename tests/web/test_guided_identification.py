@@ -188,6 +188,8 @@ def test_the_fit_shown_is_the_services_and_accepting_it_activates_it(
     assert active["provenance"]["quality"] == quality
     assert step.accepted
     assert step.accept.disabled
+    panel.accept(step)  # a second (forged) click saves nothing more
+    assert versions(api, code) == after
     assert step.status.content.endswith(" Accepted: it is the active model.")
     assert panel.steps[CONTROL].needs == []
     assert context.notifications[-1][:2] == (

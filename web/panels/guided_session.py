@@ -35,7 +35,7 @@ from viser._gui_handles import GuiProgressBarHandle  # not exported by viser 1.1
 from control_core.signals import SAMPLE_PERIOD_S
 from server.db import repository
 from server.db.errors import NotFoundError
-from server.db.models import SessionState, StimulationSetup
+from server.db.models import SessionState, StimulationSetup, Subject
 from server.db.recording import Recording, read_recording
 from server.export import ExportFormat
 from server.export.archive import export_directory, export_download
@@ -135,7 +135,8 @@ class GuidedSessionPanel:
         self.facts: SubjectFacts | None = None
         self._live: int | None = None  # the session seen running in the last frame
         self._fits: dict[int, ShownFit | None] = {}  # per identification session (None: refused)
-        self._fitting = threading.Lock()  # one fit per session, whichever thread asks first
+        # One fit per session and one save per fit, whichever of viser's threads asks first.
+        self._identifying = threading.Lock()
         with gui.add_folder("Guided session"):
             self.subject = SubjectChoice(context, self.update)
             self.reload = gui.add_button("Reload subjects")
@@ -320,20 +321,27 @@ class GuidedSessionPanel:
         self.update()
 
     def _accept_identification(self, step: Step) -> bool:
-        """Save the shown fit as the active model (False: nothing shown, or refused)."""
-        shown = None if step.session_id is None else self._fits.get(step.session_id)
-        if shown is None:
-            return False
+        """Save the shown fit as the active model (False: nothing shown, already accepted, or
+        refused)."""
         user = self.context.user
-        version = self.context.act(
-            "Accept the identification", lambda db: accept_fit(db, shown, user).version
-        )
-        if version is None:
-            return False
+
+        def save(db: Session, shown: ShownFit) -> tuple[int, str]:
+            row = accept_fit(db, shown, user)
+            return row.version, db.get_one(Subject, row.subject_id).code
+
+        with self._identifying:
+            shown = None if step.session_id is None else self._fits.get(step.session_id)
+            if shown is None or step.accepted:
+                return False
+            saved = self.context.act("Accept the identification", lambda db: save(db, shown))
+            if saved is None:
+                return False
+            step.accepted = True
+        version, code = saved
         self.context.notify(
             f"Identification v{version} active",
-            f"The model of {self.subject.code} identified in session {step.session_id} is "
-            f"version {version}, now active: sessions created from now on use it.",
+            f"The model of {code} identified in session {step.session_id} is version "
+            f"{version}, now active: sessions created from now on use it.",
         )
         return True
 
@@ -408,7 +416,7 @@ class GuidedSessionPanel:
 
     def _fit(self, session_id: int) -> ShownFit | None:
         """The fit of an identification session, made on the first call (seconds of work)."""
-        with self._fitting:
+        with self._identifying:
             if session_id not in self._fits:
                 self._fits[session_id] = self.context.act(
                     "Identify the model", lambda db: fit_of(db, session_id)
