@@ -49,6 +49,9 @@ class Permission(enum.StrEnum):
     EDIT_SUBJECTS = "edit_subjects"
     CALIBRATE = "calibrate"
     IDENTIFY_MODEL = "identify_model"
+    # The active model designs the linearizer and angle controller of every later session: a
+    # researcher may identify and store one, a clinician decides which one is used.
+    ACTIVATE_MODEL = "activate_model"
     RUN_PROTOCOL = "run_protocol"
     # Safety invariants 1 and 2 (docs/safety.md): only a clinician arms stimulation and sets the
     # per-channel limits; a researcher's protocol runs inside a session a clinician armed.
@@ -67,6 +70,7 @@ ROLE_PERMISSIONS: dict[Role, frozenset[Permission]] = {
             Permission.EDIT_SUBJECTS,
             Permission.CALIBRATE,
             Permission.IDENTIFY_MODEL,
+            Permission.ACTIVATE_MODEL,
             Permission.RUN_PROTOCOL,
             Permission.EDIT_LIMITS,
             Permission.ARM_STIMULATION,

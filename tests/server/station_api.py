@@ -102,7 +102,7 @@ def new_subject(api: PostsAs[Any], code: str | None = None) -> str:
     code = code or f"S-{uuid.uuid4().hex[:8]}"
     api.ok(api.post("/subjects", Role.CLINICIAN, {"code": code}), 201)
     identification = {"parameters": NOMINAL, "provenance": {"method": "simulation"}}
-    api.ok(api.post(f"/subjects/{code}/identifications", Role.RESEARCHER, identification), 201)
+    api.ok(api.post(f"/subjects/{code}/identifications", Role.CLINICIAN, identification), 201)
     api.ok(api.post(f"/subjects/{code}/setups", Role.CLINICIAN, SETUP), 201)
     return code
 

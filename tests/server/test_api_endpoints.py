@@ -111,7 +111,7 @@ class Api:
     def identified_subject(self) -> str:
         code = self.new_subject()
         path = f"/api/v1/subjects/{code}/identifications"
-        self.ok(self.post(path, Role.RESEARCHER, IDENTIFICATION), 201)
+        self.ok(self.post(path, Role.CLINICIAN, IDENTIFICATION), 201)
         return code
 
     def audit(self, target: str | None = None) -> list[dict[str, Any]]:
@@ -445,10 +445,16 @@ def test_identifications_store_the_complete_validated_parameter_set(api: Api) ->
         "s2": -4.0,
     }
     assert first["provenance"]["method"] == "least-squares"
+    # A researcher's identification waits, inactive, for a clinician to activate it.
+    assert api.ok(api.get(base))["active_version"] is None
     changed = {**IDENTIFICATION, "parameters": {**TABLE_1B, "Km_J": 5.0}}
     api.ok(api.post(base, Role.CLINICIAN, changed), 201)
     assert api.ok(api.get(base))["active_version"] == 2
-    api.ok(api.post(f"{base}/1/activate", Role.RESEARCHER))
+    refused = api.post(f"{base}/1/activate", Role.RESEARCHER)
+    assert refused.status_code == 403, refused.text
+    assert "may not activate_model" in refused.json()["detail"]
+    assert api.ok(api.get(base))["active_version"] == 2
+    api.ok(api.post(f"{base}/1/activate", Role.CLINICIAN))
     assert api.ok(api.get(f"{base}/active"))["parameters"]["Km_J"] == 4.42
     assert api.ok(api.get(f"{base}/2"))["parameters"]["Km_J"] == 5.0
     actions = [e["action"] for e in api.audit(f"subject:{code}/identification")]

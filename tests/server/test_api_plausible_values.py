@@ -112,7 +112,7 @@ def test_an_identification_saved_before_the_bounds_cannot_be_activated_or_run(
 ) -> None:
     code = _subject(api)
     path = f"/subjects/{code}/identifications"
-    api.ok(api.post(path, Role.RESEARCHER, IDENTIFICATION), 201)
+    api.ok(api.post(path, Role.CLINICIAN, IDENTIFICATION), 201)
     with api.app.state.session_factory.begin() as db:  # as an older station stored it
         subject = repository.get_subject(db, code)
         user = repository.get_user(db, "res")
@@ -129,8 +129,8 @@ def test_an_identification_saved_before_the_bounds_cannot_be_activated_or_run(
     assert refused.status_code == 409, refused.text
     assert "identification v2" in refused.json()["detail"]
     assert "parameters.Ta" in refused.json()["detail"]
-    api.ok(api.post(f"{path}/1/activate", Role.RESEARCHER))
-    refused = api.post(f"{path}/2/activate", Role.RESEARCHER)
+    api.ok(api.post(f"{path}/1/activate", Role.CLINICIAN))
+    refused = api.post(f"{path}/2/activate", Role.CLINICIAN)
     assert refused.status_code == 409, refused.text
     assert "parameters.Ta: must equal the station's control period 0.036 s" in refused.text
     assert api.ok(api.get(f"{path}/active"))["version"] == 1
@@ -190,7 +190,7 @@ def test_the_set_up_range_of_motion_narrows_the_sessions_safe_range(api: Station
     code = _subject(api, setup)
     saved = api.ok(api.get(f"/subjects/{code}/setups/active"))
     assert (saved["angle_min_rad"], saved["angle_max_rad"]) == (-0.3, 0.25)
-    api.ok(api.post(f"/subjects/{code}/identifications", Role.RESEARCHER, IDENTIFICATION), 201)
+    api.ok(api.post(f"/subjects/{code}/identifications", Role.CLINICIAN, IDENTIFICATION), 201)
     snapshot = _snapshot(api, code)
     assert snapshot["range_of_motion_rad"] == [-0.3, 0.25]
     assert snapshot["angle_range_rad"] == [-0.3, 0.25]
@@ -199,7 +199,7 @@ def test_the_set_up_range_of_motion_narrows_the_sessions_safe_range(api: Station
 
 def test_without_a_range_of_motion_the_models_range_applies(api: StationApi) -> None:
     code = _subject(api)
-    api.ok(api.post(f"/subjects/{code}/identifications", Role.RESEARCHER, IDENTIFICATION), 201)
+    api.ok(api.post(f"/subjects/{code}/identifications", Role.CLINICIAN, IDENTIFICATION), 201)
     snapshot = _snapshot(api, code)
     low, high = NOMINAL["theta_max2"], NOMINAL["theta_max1"]
     margin = 0.1 * (high - low)

@@ -1,7 +1,8 @@
 """The guided session's identification step on a live viser server and a real app with a
 simulated station on the virtual clock: what it needs, the fit it shows against the one the REST
 route stores from the same session, accept activating the version (read over REST) and showing
-it in the subject's record, redo as a second session, and a viewer who cannot act."""
+it in the subject's record, a researcher's accepted fit saved inactive, redo as a second session,
+and a viewer who cannot act."""
 
 from __future__ import annotations
 
@@ -211,7 +212,7 @@ def test_the_fit_shown_is_the_services_and_accepting_it_activates_it(
     assert [row[1:3] + row[4:] for row in listed] == [
         [method, by, str(second), "usable", nrmse],
         [method, by, str(second), "usable", nrmse],
-        ["simulation", "res", "–", "–", "–"],
+        ["simulation", "clin", "–", "–", "–"],
     ]
 
 
@@ -239,6 +240,37 @@ def test_a_viewer_sees_a_fit_but_can_neither_start_nor_accept(
         ]
         assert not step.accepted
     assert [v["version"] for v in versions(api, code)["versions"]] == [1]
+
+
+def test_a_researchers_accepted_fit_is_saved_inactive_for_a_clinician(
+    api: StationApi, server: viser.ViserServer
+) -> None:
+    code = api.calibrated_subject()
+    session_id = api.armed_and_started(code, identification_protocol())
+    api.station.run_virtual()
+    assert api.wait_for_end(session_id)["state"] == "finished"
+    for panel, context in tab_of(api, server, Role.RESEARCHER):
+        panel.subject.reload(select=code)
+        step = panel.steps[IDENTIFY]
+        step.session_id = session_id  # as if the researcher's tab had run it
+        panel.update()
+        assert step.accept is not None
+        assert not step.accept.disabled
+        panel.accept(step)
+        assert context.errors == []
+        assert step.accepted
+        [saved] = [v for v in versions(api, code)["versions"] if v["version"] != 1]
+        assert context.notifications[-1][:2] == (
+            f"Identification v{saved['version']} saved",
+            f"The model of {code} identified in session {session_id} is saved as version "
+            f"{saved['version']}, inactive until a clinician activates it "
+            f"(POST /subjects/{code}/identifications/{saved['version']}/activate).",
+        )
+    assert versions(api, code)["active_version"] == 1  # the model in use is unchanged
+    path = f"/subjects/{code}/identifications/{saved['version']}/activate"
+    assert api.post(path, Role.RESEARCHER).status_code == 403
+    assert api.ok(api.post(path, Role.CLINICIAN))["version"] == saved["version"]
+    assert versions(api, code)["active_version"] == saved["version"]
 
 
 ONE_SIDED = {

@@ -321,13 +321,13 @@ class GuidedSessionPanel:
         self.update()
 
     def _accept_identification(self, step: Step) -> bool:
-        """Save the shown fit as the active model (False: nothing shown, already accepted, or
-        refused)."""
+        """Save the shown fit, the active model if the user may activate one (False: nothing
+        shown, already accepted, or refused)."""
         user = self.context.user
 
-        def save(db: Session, shown: ShownFit) -> tuple[int, str]:
-            row = accept_fit(db, shown, user)
-            return row.version, db.get_one(Subject, row.subject_id).code
+        def save(db: Session, shown: ShownFit) -> tuple[int, str, bool]:
+            row, active = accept_fit(db, shown, user)
+            return row.version, db.get_one(Subject, row.subject_id).code, active
 
         with self._identifying:
             shown = None if step.session_id is None else self._fits.get(step.session_id)
@@ -337,12 +337,20 @@ class GuidedSessionPanel:
             if saved is None:
                 return False
             step.accepted = True
-        version, code = saved
-        self.context.notify(
-            f"Identification v{version} active",
-            f"The model of {code} identified in session {step.session_id} is version "
-            f"{version}, now active: sessions created from now on use it.",
-        )
+        version, code, active = saved
+        if active:
+            self.context.notify(
+                f"Identification v{version} active",
+                f"The model of {code} identified in session {step.session_id} is version "
+                f"{version}, now active: sessions created from now on use it.",
+            )
+        else:
+            self.context.notify(
+                f"Identification v{version} saved",
+                f"The model of {code} identified in session {step.session_id} is saved as "
+                f"version {version}, inactive until a clinician activates it "
+                f"(POST /subjects/{code}/identifications/{version}/activate).",
+            )
         return True
 
     # -- results -------------------------------------------------------------------------

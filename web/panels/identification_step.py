@@ -11,8 +11,9 @@ behind ``POST /sessions/{id}/identification`` (:func:`~server.services.session_i
 fit_session`: the same rows, the same fit, the same refusals) and shows the held-out θ measured
 and simulated (the traces of ``fes-station identify``'s figure), every parameter with its
 standard error next to the model in use, and the verdict with its reason. Nothing is saved until
-*accept*: :func:`accept_fit` saves the fit as a new identification version and activates it in
-one transaction, with the permissions of the two REST routes that do the same.
+*accept*: :func:`accept_fit` saves the fit as a new identification version and, for a clinician,
+activates it in the same transaction, with the permissions of the two REST routes that do the
+same (a researcher's stays inactive for a clinician).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from server.db import repository
 from server.db.models import ModelIdentification, Subject, User
 from server.identification_output import held_out_traces
 from server.protocol_schemas import DEFAULT_PROCEDURE_TIMEOUT_S
-from server.security import Permission, require_permission
+from server.security import Permission, has_permission, require_permission
 from server.services.identification import activate_identification
 from server.services.session_identification import (
     IdentificationOptions,
@@ -72,8 +73,9 @@ fitted, the rest held out; the continuous arm)."""
 
 STORE = Permission.IDENTIFY_MODEL
 """What saving a fit needs, as ``POST /sessions/{id}/identification``."""
-ACTIVATE = Permission.IDENTIFY_MODEL
-"""What activating a version needs, as ``POST /subjects/{code}/identifications/{v}/activate``."""
+ACTIVATE = Permission.ACTIVATE_MODEL
+"""What activating a version needs, as ``POST /subjects/{code}/identifications/{v}/activate``
+(a clinician: a researcher's accepted fit is saved inactive and waits for one)."""
 
 VERDICT_WORDS = {
     Verdict.GOOD: "use it: the model predicts the held-out angle closely and every parameter "
@@ -159,14 +161,17 @@ def fit_of(db: Session, session_id: int) -> ShownFit:
     return ShownFit(fit, *((None, {}) if active is None else (active.version, active.parameters)))
 
 
-def accept_fit(db: Session, shown: ShownFit, user: UiUser) -> ModelIdentification:
-    """Save ``shown`` as a new identification version and make it the active one: the next
-    session's linearizer and angle controller are designed from it."""
+def accept_fit(db: Session, shown: ShownFit, user: UiUser) -> tuple[ModelIdentification, bool]:
+    """Save ``shown`` as a new identification version and, if ``user`` may activate models,
+    make it the active one (the next session's linearizer and angle controller are designed
+    from it); returns the version and whether it is active. A researcher's accepted fit stays
+    inactive until a clinician activates it."""
     require_permission(user.role, STORE)
-    require_permission(user.role, ACTIVATE)
     actor = db.get_one(User, user.actor.id)
     row = store_fit(db, shown.fit, actor)
-    return activate_identification(db, db.get_one(Subject, row.subject_id), row, actor)
+    if not has_permission(user.role, ACTIVATE):
+        return row, False
+    return activate_identification(db, db.get_one(Subject, row.subject_id), row, actor), True
 
 
 def _number(value: float | None) -> str:

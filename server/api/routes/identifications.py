@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, status
 
-from server.api.deps import ModelIdentifier, Reader, SessionDep, SubjectDep
+from server.api.deps import ModelActivator, ModelIdentifier, Reader, SessionDep, SubjectDep
 from server.api.schemas import (
     IdentificationCreate,
     IdentificationRead,
@@ -13,6 +13,7 @@ from server.api.schemas import (
 )
 from server.db import repository
 from server.db.models import ModelIdentification
+from server.security import Permission, has_permission
 from server.services import identification
 from server.services.versions import VersionLine, require_active, version_line
 
@@ -23,7 +24,8 @@ router = APIRouter(prefix="/subjects/{code}/identifications", tags=["identificat
 def create_identification(
     body: IdentificationCreate, subject: SubjectDep, user: ModelIdentifier, db: SessionDep
 ) -> ModelIdentification:
-    """Save a new identification version and make it active."""
+    """Save a new identification version: active if a clinician saved it; a researcher's waits,
+    inactive, for a clinician to activate it."""
     return identification.create_identification(
         db,
         subject=subject,
@@ -31,6 +33,7 @@ def create_identification(
         fit_metrics=body.fit_metrics,
         provenance=body.provenance.model_dump(),
         actor=user,
+        active=has_permission(user.role, Permission.ACTIVATE_MODEL),
     )
 
 
@@ -66,8 +69,8 @@ def read_identification(
 
 @router.post("/{version}/activate", response_model=IdentificationRead)
 def activate_identification(
-    version: Version, subject: SubjectDep, user: ModelIdentifier, db: SessionDep
+    version: Version, subject: SubjectDep, user: ModelActivator, db: SessionDep
 ) -> ModelIdentification:
-    """Make an older identification version the active one again."""
+    """Make an identification version the active one (a clinician's decision)."""
     row = repository.get_identification_version(db, subject, version)
     return identification.activate_identification(db, subject, row, user)
