@@ -13,7 +13,8 @@ API (everything else is private)::
     emu.on_bytes(data)          # override: bytes the host wrote (called on the emulator thread)
     emu.tick()                  # override: called every tick_period_s (streaming devices)
     emu.send(data)              # write one device message to the host (any thread)
-    emu.now()                   # seconds on the emulator's clock
+    emu.now()                   # seconds on the emulator's clock (``clock``, run ``clock_ppm``
+                                # fast or slow: the device's own crystal, devices.device_clock)
     emu.stop()                  # join the thread, close the pty; idempotent
     with MyEmulator() as emu: ...   # start() on entry, stop() on exit
 
@@ -59,6 +60,8 @@ from typing import Self
 
 import numpy as np
 
+from devices.device_clock import DriftingClock, check_clock_ppm
+
 #: Longest wait of the serving thread in ``select``: bounds the latency of ``stop()``.
 DEFAULT_POLL_S = 0.005
 #: How long ``send()`` waits for a host that does not read before dropping the bytes.
@@ -103,6 +106,7 @@ class PtyEmulator:
         poll_s: float = DEFAULT_POLL_S,
         write_timeout_s: float = DEFAULT_WRITE_TIMEOUT_S,
         clock: Callable[[], float] = time.monotonic,
+        clock_ppm: float = 0.0,
         name: str = "emulator",
     ) -> None:
         if tick_period_s is not None and not tick_period_s > 0:
@@ -117,7 +121,9 @@ class PtyEmulator:
         """Set once the master end is closed by :meth:`disconnect` (the host sees EOF/EIO)."""
         self._pty_poll_s = poll_s
         self._pty_write_timeout_s = write_timeout_s
-        self._pty_clock = clock
+        self._pty_clock = (
+            clock if check_clock_ppm(clock_ppm) == 0 else DriftingClock(clock_ppm, clock)
+        )
         self._pty_name = name
         self._pty_rng = np.random.default_rng(seed)
         self._pty_lock = threading.Lock()  # guards the master fd, the fault knobs and the counters
@@ -198,7 +204,8 @@ class PtyEmulator:
         return self._pty_path
 
     def now(self) -> float:
-        """Seconds on the emulator's clock (``time.monotonic`` unless injected)."""
+        """Seconds on the emulator's clock (``time.monotonic`` unless injected, ``clock_ppm``
+        fast)."""
         return self._pty_clock()
 
     # --- output and fault injection ------------------------------------------------------------

@@ -95,7 +95,8 @@ _STIMULATOR_EMULATORS = {"rehastim1": "sciencemode1", "rehastim2": "sciencemode2
 DEFAULT_STIMULATOR_EMULATOR = "rehastim2"
 #: ``stimulator.trigger`` values (devices.rehastim1.session.TRIGGERS) and the one driver
 #: that takes them.
-STIMULATOR_TRIGGERS = ("device", "host")
+HOST_TRIGGER = "host"
+STIMULATOR_TRIGGERS = ("device", HOST_TRIGGER)
 _TRIGGER_DRIVER = "sciencemode1"
 #: Emulator of each sensor role (registry names).
 _EMULATOR_OF_ROLE = {role: name for name, role in ROLES.items() if role != STIMULATOR}
@@ -398,6 +399,10 @@ class RuntimeDevices(NamedTuple):
     angle: AngleSource
     channels: tuple[int, int]
     """Stimulator channel of muscle 1 (anterior) and of muscle 2 (posterior deltoid)."""
+    stimulus_locked_emg: bool = False
+    """The amplifier streams each pulse's frame on the stimulator's clock, so ticks can follow
+    its frames: a framed amplifier (real or emulated) behind a stimulator that times its own
+    pulses (not ScienceMode 1's host trigger, whose pulses the host's ticks time)."""
 
 
 @dataclass
@@ -436,7 +441,9 @@ class StationDevices:
             raise DriverUnavailable(
                 f"the station {self.config.source} cannot run: {reasons} — check those roles"
             )
-        return RuntimeDevices(stimulator, emg, angle, self.channels)
+        config = self.config
+        stimulus_locked = config.emg.kind != SIMULATED and config.stimulator.trigger != HOST_TRIGGER
+        return RuntimeDevices(stimulator, emg, angle, self.channels, stimulus_locked)
 
     def port_of(self, role: str) -> str | None:
         """The port a role's driver uses (an emulator's pty for ``emulated``)."""

@@ -119,6 +119,7 @@ _FAULT_MEANINGS = {
     FaultKind.EMERGENCY_STOP: "an emergency stop (UI or API)",
     FaultKind.SHUTDOWN: "the runtime stopped (signal, server shutdown, end of a run)",
     FaultKind.RUNTIME_ERROR: "the tick itself raised an error",
+    FaultKind.FRAMES_MISSING: "no stimulus-locked eEMG frame for 3 pulses in a row",
 }
 _SUPERVISOR_MEANINGS = {
     SupervisorState.DISARMED: "stimulation off; a clinician may arm",

@@ -31,6 +31,7 @@ skipped with the counter advanced (the driver sees a counter gap).
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Sequence
 
@@ -104,7 +105,12 @@ class EmgEmulator(PtyEmulator):
         source: FrameSource | None = None,
         stimulus_period_samples: int = EMG_FRAME_SAMPLES,
         seed: int = 0,
+        clock: Callable[[], float] = time.monotonic,
+        clock_ppm: float = 0.0,
     ) -> None:
+        """``clock_ppm``: how fast the amplifier's crystal runs against the host's ``clock``
+        (:mod:`devices.device_clock`): its sample clock, hence its own stimulus raster, runs
+        on it."""
         if not spec.trigger:
             raise ValueError(f"spec {spec.name!r} has no trigger channel to mark stimuli")
         if stimulus_period_samples < EMG_FRAME_SAMPLES:
@@ -112,7 +118,9 @@ class EmgEmulator(PtyEmulator):
                 f"stimulus_period_samples must be ≥ {EMG_FRAME_SAMPLES} (one frame), "
                 f"got {stimulus_period_samples}"
             )
-        super().__init__(tick_period_s=_TICK_PERIOD_S, seed=seed, name="emg")
+        super().__init__(
+            tick_period_s=_TICK_PERIOD_S, seed=seed, name="emg", clock=clock, clock_ppm=clock_ppm
+        )
         self.spec = spec
         self.source: FrameSource | None = source if source is not None else MWaveSource(seed=seed)
         """The own raster's frames; None once :meth:`follow_triggers` was called."""

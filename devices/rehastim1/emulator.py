@@ -30,6 +30,7 @@ ticks; the device itself holds no state, so no pulse follows once the host stops
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -119,8 +120,14 @@ class StimulatorEmulator(PtyEmulator):
         on_period: PeriodCallback | None = None,
         seed: int | None = 0,
         name: str = "stimulator",
+        clock: Callable[[], float] = time.monotonic,
+        clock_ppm: float = 0.0,
     ) -> None:
-        super().__init__(tick_period_s=TICK_PERIOD_S, seed=seed, name=name)
+        """``clock_ppm``: how fast the device's crystal runs against the host's ``clock``
+        (:mod:`devices.device_clock`): the pulse raster's main time is measured on it."""
+        super().__init__(
+            tick_period_s=TICK_PERIOD_S, seed=seed, name=name, clock=clock, clock_ppm=clock_ppm
+        )
         self.on_pulse = on_pulse
         self.on_period = on_period
         self.commands: list[ReceivedCommand] = []
@@ -266,8 +273,17 @@ class RehaStim1Emulator(StimulatorEmulator):
         on_pulse: PulseCallback | None = None,
         on_period: PeriodCallback | None = None,
         seed: int | None = 0,
+        clock: Callable[[], float] = time.monotonic,
+        clock_ppm: float = 0.0,
     ) -> None:
-        super().__init__(on_pulse=on_pulse, on_period=on_period, seed=seed, name="rehastim1")
+        super().__init__(
+            on_pulse=on_pulse,
+            on_period=on_period,
+            seed=seed,
+            name="rehastim1",
+            clock=clock,
+            clock_ppm=clock_ppm,
+        )
         self._frame = bytearray()
         self._nak_next: list[str | None] = []
 

@@ -19,6 +19,8 @@ device→host builders and parsed with the command parsers of :mod:`devices.reha
 from __future__ import annotations
 
 import threading
+import time
+from collections.abc import Callable
 
 from control_core.signals import PulseMode
 from devices.errors import FrameError
@@ -51,8 +53,17 @@ class RehaStim2Emulator(StimulatorEmulator):
         seed: int | None = 0,
         protocol_version: int = sm2.PROTOCOL_VERSION,
         watchdog_timeout_s: float = WATCHDOG_TIMEOUT_S,
+        clock: Callable[[], float] = time.monotonic,
+        clock_ppm: float = 0.0,
     ) -> None:
-        super().__init__(on_pulse=on_pulse, on_period=on_period, seed=seed, name="rehastim2")
+        super().__init__(
+            on_pulse=on_pulse,
+            on_period=on_period,
+            seed=seed,
+            name="rehastim2",
+            clock=clock,
+            clock_ppm=clock_ppm,
+        )
         self.protocol_version = protocol_version
         self.watchdog_timeout_s = watchdog_timeout_s
         self.watchdog_fired = 0

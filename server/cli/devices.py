@@ -5,7 +5,9 @@
 pointed at them; it runs until SIGINT/SIGTERM or ``--duration``. With ``--subject`` one virtual
 subject drives them all (:mod:`devices.subject_drive`): the stimulator's pulses move it,
 the EMG, encoder and Razor show it; ``--all`` then starts one emulator per role (the RehaStim 2
-for the stimulator; name ``rehastim1`` instead to drive it with a RehaStim 1).
+for the stimulator; name ``rehastim1`` instead to drive it with a RehaStim 1). ``--clock-ppm``
+runs the stimulator's and the EMG amplifier's crystals that far off the host's
+(:mod:`devices.device_clock`), to try the station's ticks against a drifting device.
 
 ``devices check CONFIG`` connects to each configured device with a timeout, prints its state,
 and exits 1 with one line per failing device on stderr.
@@ -23,6 +25,7 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING
 
+from devices.device_clock import MAX_CLOCK_PPM
 from devices.emulator_registry import EMULATORS
 
 if TYPE_CHECKING:
@@ -68,6 +71,14 @@ def register(commands: argparse._SubParsersAction) -> None:
         metavar="PRESET",
         help="drive every emulator from one virtual subject: a preset name (e.g. nominal) or "
         "a subject TOML/JSON file (default: built-in signals)",
+    )
+    emulate.add_argument(
+        "--clock-ppm",
+        type=float,
+        default=0.0,
+        metavar="PPM",
+        help="run the stimulator's and the EMG amplifier's clocks PPM parts per million fast "
+        f"(negative: slow) against the host's, at most ±{MAX_CLOCK_PPM:g} (default 0)",
     )
     emulate.set_defaults(run=run_emulate_command)
 
@@ -115,11 +126,13 @@ def run_emulate_command(args: argparse.Namespace) -> int:
     from control_core.errors import ParameterError
     from devices.emulator_registry import ROLES, start_emulators, stop_emulators
     from devices.simulated import load_subject_config
-    from devices.station import DEFAULT_STIMULATOR_EMULATOR, STIMULATOR
+    from devices.station import DEFAULT_STIMULATOR_EMULATOR, EMG, STIMULATOR
     from devices.subject_drive import SubjectDrive, make_subject_drive
 
     if args.duration is not None and not args.duration > 0:
         return _error(f"--duration must be > 0 s, got {args.duration}")
+    if not abs(args.clock_ppm) <= MAX_CLOCK_PPM:
+        return _error(f"--clock-ppm must be within ±{MAX_CLOCK_PPM:g}, got {args.clock_ppm}")
     if args.all == bool(args.names):
         return _error("name the emulators to start, or give --all (not both)")
     if args.all:
@@ -151,7 +164,12 @@ def run_emulate_command(args: argparse.Namespace) -> int:
                     )
     stop = threading.Event()
     with _stop_on_signals(stop):
-        running = start_emulators(names, seed=args.seed, drive=drive)
+        clocked = {
+            name: {"clock_ppm": args.clock_ppm}
+            for name in names
+            if args.clock_ppm and ROLES[name] in (STIMULATOR, EMG)
+        }
+        running = start_emulators(names, seed=args.seed, options=clocked, drive=drive)
         try:
             for item in running:
                 print(f"{item.role} {item.name} {item.port}", flush=True)

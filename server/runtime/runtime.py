@@ -1,9 +1,12 @@
 """The control runtime: ticks of the station on a dedicated thread, or on a virtual clock.
 
 A small scheduler over :class:`~server.runtime.tick.StationTick` (docs/architecture.md). Each tick,
-at its absolute deadline (``t_next += period``, never ``sleep(period)``):
+at its absolute deadline (``t_next += period``, never ``sleep(period)``), or, while stimulating
+on a station with stimulus-locked eEMG, when the frame of the last pulse arrives
+(:mod:`server.runtime.tick_source`):
 
-1. ``supervisor.begin_tick``: heartbeat and the stimulator's asynchronous events;
+1. ``supervisor.begin_tick``: heartbeat and the stimulator's asynchronous events; the frame
+   watchdog's count of missing frames (N in a row is a fault);
 2. apply the queued commands (:mod:`server.runtime.commands`), in order, and the values of
    finished fits (:mod:`server.runtime.fits`): only here; then, while armed, pause and disarm
    if the recording stalled (:meth:`ControlRuntime.watch_recording`);
@@ -56,7 +59,7 @@ from control_core.pipeline import PipelineConfig, PipelinePhase, PipelineResults
 from control_core.protocol import Protocol, ProtocolPlayer
 from control_core.reference_shaping import SetpointOverride
 from control_core.signals import SAMPLE_PERIOD_S, Measurement
-from devices.interfaces import DeviceError
+from devices.interfaces import DeviceError, DeviceState
 from server.runtime.clock import Clock, MonotonicClock
 from server.runtime.commands import (
     Arm,
@@ -75,6 +78,7 @@ from server.runtime.emg_ring import DEFAULT_EMG_RING_CAPACITY, EmgRing
 from server.runtime.fits import FitWorker
 from server.runtime.ring_buffer import RingBuffer
 from server.runtime.tick import TICK_FIELDS, StationTick
+from server.runtime.tick_source import TickClock, TickStart
 from server.runtime.timing import TimingStatistics
 from server.safety.events import EventKind, EventLog
 from server.safety.limits import ChannelLimits
@@ -175,6 +179,11 @@ class ControlRuntime:
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.options = options or RuntimeOptions()
         self.period_ns = round(self.options.period_s * 1e9)
+        devices = tick.devices
+        self.tick_clock = TickClock(
+            self.clock, self.period_ns, devices.emg if devices.stimulus_locked_emg else None
+        )
+        """When each tick starts: the timer, or the stimulus-locked frames while stimulating."""
         self.ring = RingBuffer(RUNTIME_RECORD_FIELDS, self.options.ring_capacity)
         self.emg_ring = EmgRing(self.options.emg_ring_capacity)
         """The raw eEMG frames of every tick once the amplifier delivered one (row i = tick
@@ -200,7 +209,6 @@ class ControlRuntime:
         self._paused = False
         self._last_record: dict[str, float] | None = None
         self._ticks = 0
-        self._t_next_ns: int | None = None
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
         self._old_switch_interval: float | None = None
@@ -439,32 +447,30 @@ class ControlRuntime:
             raise
 
     def _cycle(self, *, stop_at_protocol_end: bool) -> bool:
-        """Sleep until the deadline, run one tick; False if the protocol ended instead."""
-        clock, period = self.clock, self.period_ns
-        if self._t_next_ns is None:
-            self._t_next_ns = clock.now_ns() + period
-        deadline = self._t_next_ns
-        clock.sleep_until(deadline)
+        """Wait for the tick's start, run one tick; False if the protocol ended instead."""
+        clock, supervisor, tick_clock = self.clock, self.supervisor, self.tick_clock
+        stimulating = supervisor.armed and (
+            self.tick.devices.stimulator.state is DeviceState.STIMULATING
+        )
+        start = tick_clock.next_tick(stimulating)
+        deadline = start.deadline_ns
         wake = clock.now_ns()
-        supervisor = self.supervisor
         supervisor.begin_tick(self._ticks)
+        supervisor.check_missing_frames(start.missing_frames)
         self._apply_commands()
         self._check_recording(wake)
         if self.fits.busy:
             self._apply_fits()
         setpoints = self._next_setpoints()
         if stop_at_protocol_end and self._player is None:
-            self._t_next_ns = deadline + period  # the slot passes without a tick
+            tick_clock.end_tick(start, deadline)  # the slot passes without a tick
             return False
         if setpoints is None:
             setpoints = REST
-        record = self._tick_body(setpoints, deadline)
+        record = self._tick_body(setpoints, start)
         end = clock.now_ns()
-        next_deadline = deadline + period
-        missed = 0
-        if end > next_deadline:
-            # Overrun: skip to the next free slot, keeping the phase (docs/architecture.md).
-            missed = (end - next_deadline) // period + 1
+        # An overrun skips the timer to the next free slot, keeping the phase.
+        missed = tick_clock.end_tick(start, end)
         lateness_s = (wake - deadline) / 1e9
         compute_s = (end - wake) / 1e9
         self.statistics.add(lateness_s, compute_s, missed)
@@ -478,17 +484,18 @@ class ControlRuntime:
         self.ring.append(record)
         self._last_record = record
         self._ticks += 1
-        self._t_next_ns = next_deadline + missed * period
         return True
 
-    def _tick_body(self, setpoints: Setpoints, deadline_ns: int) -> dict[str, float]:
+    def _tick_body(self, setpoints: Setpoints, start: TickStart) -> dict[str, float]:
         """Measure, compute, check, actuate (module docstring, steps 3-6), the device calls
         within one budget from the tick's deadline."""
         tick, supervisor = self.tick, self.supervisor
-        budget_end = tick.budget_end_ns(deadline_ns)
+        budget_end = tick.budget_end_ns(start.deadline_ns)
         measured = True
         try:
-            measurement = tick.measure(budget_end)
+            if start.error is not None:  # waiting for the tick's frame failed
+                raise start.error
+            measurement = tick.measure(budget_end, start.frames)
         except DeviceError as error:
             measured = False
             supervisor.sensor_error(error)

@@ -4,7 +4,8 @@ One tick is one path: the same :class:`StationTick` serves every executor: the
 real-time runtime (wall clock), the headless runtime and the offline simulation (virtual
 clock, as fast as possible). It touches only the device interfaces, the pure pipeline and the
 stimulation guard; the record it returns is a flat mapping of floats with the fixed schema
-:data:`TICK_FIELDS` (the pipeline's signals, then what the guard let through).
+:data:`TICK_FIELDS` (the pipeline's signals, then what the guard let through). Its time ``t``
+is session time on every kind of device (:meth:`StationTick.measure`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from control_core.signals import Measurement, PulseCommand
 from devices.interfaces import (
     AngleSource,
     EmgAmplifier,
+    EmgFrames,
     Stimulator,
 )
 from server.runtime.clock import Clock, MonotonicClock
@@ -48,6 +50,11 @@ class StationDevices:
     angle: AngleSource
     channels: tuple[int, int] = (1, 2)
     """Stimulator channel of muscle 1 (anterior) and of muscle 2 (posterior deltoid)."""
+    stimulus_locked_emg: bool = False
+    """The amplifier streams each pulse's frame on the stimulator's clock (a real or emulated
+    amplifier on the stimulator's trigger): while stimulating, ticks start on its frames
+    (:mod:`server.runtime.tick_source`). False: it answers each read at once (the simulated
+    subject)."""
 
 
 class StationTick:
@@ -65,6 +72,10 @@ class StationTick:
         self.guard = guard
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         """The clock of the device budget (the runtime's)."""
+        self.origin_ns = self.clock.now_ns()
+        """Session time 0 on that clock: when this tick (its session's runtime) was built."""
+        self._angle_offset_s: float | None = None
+        """Session time minus the angle source's own time stamp (fixed at the first read)."""
 
     def budget_end_ns(self, deadline_ns: int | None = None) -> int:
         """When this tick's device budget ends: :data:`DEVICE_BUDGET_NS` after its deadline
@@ -77,14 +88,26 @@ class StationTick:
         is already there)."""
         return max(budget_end_ns - self.clock.now_ns(), 0) / 1e9
 
-    def measure(self, budget_end_ns: int) -> Measurement:
-        """Read the sensors of this tick into the pipeline's Measurement, within the budget."""
-        frames = self.devices.emg.read_frames(self.remaining_s(budget_end_ns))
+    def measure(self, budget_end_ns: int, frames: EmgFrames | None = None) -> Measurement:
+        """Read the sensors of this tick into the pipeline's Measurement, within the budget.
+
+        ``frames``: the stimulus-locked frames the tick began with
+        (:class:`~server.runtime.tick_source.TickStart`); None: read the amplifier now.
+        The measurement's time is session time: the angle source's own time stamps (host
+        monotonic seconds of a driver, the simulated subject's time) shifted so that the first
+        read is at its tick's deadline since :attr:`origin_ns`; the sample clock's steps, and
+        so the staleness of a sample, are kept.
+        """
+        if frames is None:
+            frames = self.devices.emg.read_frames(self.remaining_s(budget_end_ns))
         angle = self.devices.angle.read(self.remaining_s(budget_end_ns))
+        if self._angle_offset_s is None:
+            deadline_ns = budget_end_ns - DEVICE_BUDGET_NS
+            self._angle_offset_s = (deadline_ns - self.origin_ns) / 1e9 - angle.t_s
         first, second = (*frames.frames, None, None)[:2]
         features = frames.lambda_features
         return Measurement(
-            t_s=angle.t_s,
+            t_s=angle.t_s + self._angle_offset_s,
             theta_rad=angle.theta_rad,
             theta_dot_rad_s=angle.theta_dot_rad_s,
             emg_frames=(first, second),

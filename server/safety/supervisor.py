@@ -55,6 +55,10 @@ watchdog of three missed cycles."""
 DEFAULT_MAX_CONSECUTIVE_OVERRUNS = 3
 """K of "repeated loop overruns": 3 missed cycles ≈ 110 ms (docs/safety.md)."""
 
+DEFAULT_MAX_MISSING_FRAMES = 3
+"""N of "stimulus-locked eEMG frames missing in a row" (the tick clock's watchdog,
+:mod:`server.runtime.tick_source`): 3 periods ≈ 110 ms, as the λ̂-invalid rule."""
+
 DEFAULT_ANGLE_STALE_TICKS = 2
 """Ticks in a row whose angle sample is not newer than the last one: 2 periods = 72 ms is the
 first tick boundary beyond the 60 ms IMU staleness limit of docs/safety.md."""
@@ -102,6 +106,7 @@ class FaultKind(StrEnum):
     EMERGENCY_STOP = "emergency_stop"
     SHUTDOWN = "shutdown"
     RUNTIME_ERROR = "runtime_error"
+    FRAMES_MISSING = "frames_missing"
 
 
 FAULT_CODES: dict[FaultKind, float] = {
@@ -120,6 +125,7 @@ FAULT_CODES: dict[FaultKind, float] = {
     FaultKind.EMERGENCY_STOP: 13.0,
     FaultKind.SHUTDOWN: 14.0,
     FaultKind.RUNTIME_ERROR: 15.0,
+    FaultKind.FRAMES_MISSING: 16.0,
 }
 """The tick record's ``fault`` codes (0 = no fault latched since arming). Saved recordings
 hold these numbers: they are frozen, never derived from the enum's order; a new kind gets the
@@ -159,6 +165,8 @@ class SupervisorConfig:
             check it lies inside the model's ]θmax2, θmax1[.
         lambda_invalid_pulses: N; fault when ``lambda_invalid_count_i`` ≥ N.
         max_consecutive_overruns: K; fault after K overrunning ticks in a row.
+        max_missing_frames: fault when this many stimulus-locked eEMG frames in a row
+            missed the tick clock's watchdog.
         heartbeat_timeout_s: H; while armed, :meth:`SafetySupervisor.heartbeat` must be called
             at least every H seconds (remote scripts), else stimulation stops.
         angle_stale_ticks: fault after this many ticks without a newer angle sample.
@@ -168,6 +176,7 @@ class SupervisorConfig:
     angle_range_rad: tuple[float, float]
     lambda_invalid_pulses: int = DEFAULT_LAMBDA_INVALID_PULSES
     max_consecutive_overruns: int = DEFAULT_MAX_CONSECUTIVE_OVERRUNS
+    max_missing_frames: int = DEFAULT_MAX_MISSING_FRAMES
     heartbeat_timeout_s: float | None = None
     angle_stale_ticks: int = DEFAULT_ANGLE_STALE_TICKS
     frozen_angle_ticks: int | None = DEFAULT_FROZEN_ANGLE_TICKS
@@ -177,7 +186,12 @@ class SupervisorConfig:
         if not (math.isfinite(low) and math.isfinite(high) and low < high):
             raise ParameterError("angle_range_rad", f"need finite low < high, got {low}, {high}")
         object.__setattr__(self, "angle_range_rad", (float(low), float(high)))
-        for name in ("lambda_invalid_pulses", "max_consecutive_overruns", "angle_stale_ticks"):
+        for name in (
+            "lambda_invalid_pulses",
+            "max_consecutive_overruns",
+            "max_missing_frames",
+            "angle_stale_ticks",
+        ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ParameterError(name, f"must be an integer >= 1, got {value!r}")
@@ -461,6 +475,17 @@ class SafetySupervisor:
         if overrunning and not self._overrunning:
             self._fault(FaultKind.OVERRUNS, f"{consecutive} control ticks in a row overran.")
         self._overrunning = overrunning
+
+    def check_missing_frames(self, consecutive: int) -> None:
+        """Fault when the tick clock's watchdog counted N stimulus-locked frames missing in a
+        row (once per run of them: the fault stops stimulation, and with it the frames)."""
+        n = self.config.max_missing_frames
+        if consecutive == n:
+            self._fault(
+                FaultKind.FRAMES_MISSING,
+                f"No stimulus-locked eEMG frame for {consecutive} pulses in a row (limit {n}): "
+                "check the EMG amplifier and its trigger cable from the stimulator.",
+            )
 
     def runtime_error(self, error: BaseException) -> None:
         """The tick itself failed (a bug): latch and stop."""

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from devices import emulator_registry
 from devices.emulator_registry import EMULATORS, ROLES, start_emulators, stop_emulators
 from fes_station.cli import build_parser, main
 
@@ -155,3 +156,24 @@ def test_every_devices_command_has_help(argv: list[str], capsys) -> None:
         build_parser().parse_args([*argv, "--help"])
     assert exit_info.value.code == 0
     assert "usage: fes-station devices" in capsys.readouterr().out
+
+
+def test_emulate_runs_the_stimulus_clock_off_the_hosts_with_clock_ppm(capsys, monkeypatch) -> None:
+    recorded: list[object] = []
+
+    def recording_start(names, **kwargs):
+        recorded.append(kwargs["options"])
+        return start_emulators(names, **kwargs)
+
+    monkeypatch.setattr(emulator_registry, "start_emulators", recording_start)
+    argv = ["devices", "emulate", "rehastim2", "emg", "razor", "--clock-ppm", "-150"]
+    assert main([*argv, "--duration", "0.2"]) == 0
+    assert len(capsys.readouterr().out.splitlines()) == 3
+    # The stimulator and the EMG amplifier (the stimulus clock) drift; the IMU does not.
+    assert recorded == [{"rehastim2": {"clock_ppm": -150.0}, "emg": {"clock_ppm": -150.0}}]
+
+
+@pytest.mark.parametrize("ppm", ["1001", "-5000", "nan"])
+def test_emulate_refuses_an_impossible_clock_ppm(capsys, ppm: str) -> None:
+    assert main(["devices", "emulate", "emg", "--clock-ppm", ppm, "--duration", "0.1"]) == 2
+    assert "--clock-ppm must be within ±1000" in capsys.readouterr().err

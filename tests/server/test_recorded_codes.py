@@ -39,6 +39,7 @@ FROZEN_FAULT_CODES = {
     13.0: "emergency_stop",
     14.0: "shutdown",
     15.0: "runtime_error",
+    16.0: "frames_missing",
 }
 FROZEN_PHASE_CODES = {
     0.0: "rest",
