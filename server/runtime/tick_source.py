@@ -16,9 +16,9 @@ arrives: the ticks follow the stimulator's clock, whatever it drifts (docs/archi
   host's timer is the watchdog: a frame not there :data:`FRAME_MARGIN_S` after it was due (one
   period after the previous tick) counts as missing, and the tick of its slot runs then without
   it (its λ̂ is invalid; the pipeline holds). The supervisor faults after N missing frames in a
-  row (``frames_missing``). A frame that arrives less than half a period after the previous
-  tick came late for a slot the watchdog already ticked: it is dropped, so no period gets a
-  second update.
+  row (``frames_missing``). A frame whose stimulus (its ``t_s``, stamped where the stream
+  marks it) is not at least one period newer than the last frame's for each slot the watchdog
+  ticked since came late for such a slot: it is dropped, so no period gets a second update.
 * **timer** (otherwise): absolute deadlines ``t_next += period``; after an overrun the schedule
   skips to the next free slot, keeping its phase. Not stimulating, a stimulus-locked amplifier
   has nothing to deliver: the tick reads only the continuous sensors. On a station without
@@ -84,7 +84,9 @@ class TickClock:
         self._last_start_ns = 0
         self._following = False
         """Whether the ticks follow the frames (from the tick after stimulation began)."""
-        self._first_frame = False
+        self._last_frame_t_s: float | None = None
+        """The stimulus time of the last frame a tick ran on (None: none since stimulation
+        began)."""
         self._missing_in_row = 0
 
     @property
@@ -107,12 +109,10 @@ class TickClock:
             start = self._timer_tick(NO_FRAMES)
             with contextlib.suppress(DeviceError):
                 emg.read_frames(0.0)
-            self._following = self._first_frame = True
+            self._following = True
+            self._last_frame_t_s = None
             return start
-        last, period = self._last_start_ns, self.period_ns
-        accept_from = last if self._first_frame else last + period // 2
-        self._first_frame = False
-        return self._wait_for_frame(emg, last + period, accept_from)
+        return self._wait_for_frame(emg, self._last_start_ns + self.period_ns)
 
     def end_tick(self, start: TickStart, end_ns: int) -> int:
         """Account the end of a tick; returns the periods it overran (0: it ended in time)."""
@@ -135,11 +135,8 @@ class TickClock:
         clock.sleep_until(deadline)
         return TickStart(deadline, frames)
 
-    def _wait_for_frame(
-        self, emg: EmgAmplifier, expected_ns: int, accept_from_ns: int
-    ) -> TickStart:
-        """The tick of the frame due at ``expected_ns``; one arriving before ``accept_from_ns``
-        is the late frame of a slot that had its tick (dropped)."""
+    def _wait_for_frame(self, emg: EmgAmplifier, expected_ns: int) -> TickStart:
+        """The tick of the frame due at ``expected_ns``, or of its slot when it is missing."""
         clock = self.clock
         watchdog_ns = expected_ns + round(FRAME_MARGIN_S * 1e9)
         while True:
@@ -149,15 +146,25 @@ class TickClock:
                 break
             except DeviceError as error:  # a faulted amplifier: this tick's sensor error
                 return TickStart(clock.now_ns(), NO_FRAMES, error=error)
-            arrival = clock.now_ns()
-            if arrival < accept_from_ns:
+            if self._is_late(frames):
                 self.late_frames += 1
                 continue
+            self._last_frame_t_s = frames.t_s
             self._missing_in_row = 0
             self.frame_ticks += 1
-            return TickStart(arrival, frames)
+            return TickStart(clock.now_ns(), frames)
         # Missing: the watchdog starts the tick of its slot, on the frames' phase.
         clock.sleep_until(watchdog_ns)
         self._missing_in_row += 1
         self.missing_frames += 1
         return TickStart(expected_ns, NO_FRAMES, self._missing_in_row)
+
+    def _is_late(self, frames: EmgFrames) -> bool:
+        """Whether ``frames`` belong to a slot that had its tick: their stimulus is less than
+        one period newer than the last frame's per slot the watchdog ticked since (half a
+        period of jitter allowed)."""
+        last = self._last_frame_t_s
+        if last is None:
+            return False
+        periods = (frames.t_s - last) / (self.period_ns / 1e9)
+        return periods < self._missing_in_row + 0.5

@@ -15,16 +15,23 @@ pulse repeats; 2 or more: a doubled update, all but the last were never delivere
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from types import TracebackType
+from typing import Self
 
 import numpy as np
 
 from control_core.signals import EMG_FRAME_SAMPLES, SAMPLE_PERIOD_S, PulseCommand
-from devices.interfaces import AngleSample, DeviceState, DeviceTimeout, EmgFrames
-from devices.simulated import load_subject_config
-from devices.simulated.rig import make_simulated_rig
+from devices.interfaces import (
+    AngleSample,
+    DeviceEvent,
+    DeviceState,
+    DeviceTimeout,
+    EmgFrames,
+)
+from devices.simulated.rig import SIMULATED_STIMULATOR_LIMITS
+from devices.stimulator_limits import StimulatorLimits
 from server.runtime.clock import VirtualClock
-from tests.server.device_wrappers import SpyStimulator
 
 FRAME_DELAY_S = 0.015
 """The amplifier's output delay: the EMG emulator's when it follows a stimulator's triggers."""
@@ -36,34 +43,63 @@ ANGLE_CLOCK_OFFSET_S = 5000.0
 """Where the angle sensor's clock stands at virtual time 0: a host's monotonic seconds."""
 
 
-class DriftingStimulator(SpyStimulator):
-    """A stimulator with its own pulse clock (module docstring), around a simulated one that
-    keeps its state and limits."""
+class DriftingStimulator:
+    """A stimulator with its own pulse clock (module docstring); a Stimulator."""
 
     def __init__(self, clock: VirtualClock, ppm: float) -> None:
-        rig = make_simulated_rig(load_subject_config("nominal"), seed=0, eemg_mode="feature")
-        super().__init__(rig.stimulator)
         self.clock = clock
         self.device_period_ns = SAMPLE_PERIOD_S * 1e9 / (1.0 + ppm * 1e-6)
         self.first_pulse_ns: float | None = None
         self.stopped_ns = math.inf
         self.updates_ns: list[int] = []
+        self._state = DeviceState.ABSENT
+
+    @property
+    def state(self) -> DeviceState:
+        return self._state
+
+    @property
+    def limits(self) -> StimulatorLimits:
+        return SIMULATED_STIMULATOR_LIMITS
+
+    def connect(self, timeout_s: float) -> None:
+        self._state = DeviceState.READY
+
+    def init(self, channels: Sequence[int], period_s: float, timeout_s: float) -> float:
+        return SAMPLE_PERIOD_S
 
     def update(self, pulses: Mapping[int, PulseCommand], timeout_s: float) -> None:
         now = self.clock.now_ns()
-        if self.state is not DeviceState.STIMULATING:
+        if self._state is not DeviceState.STIMULATING:
+            self._state = DeviceState.STIMULATING
             self.first_pulse_ns = now + FIRST_PULSE_DELAY_S * 1e9
             self.stopped_ns = math.inf
-        super().update(pulses, timeout_s)
         self.updates_ns.append(now)
 
     def stop(self, timeout_s: float) -> None:
-        if self.state is DeviceState.STIMULATING:
+        if self._state is DeviceState.STIMULATING:
+            self._state = DeviceState.READY
             self.stopped_ns = self.clock.now_ns()
-        super().stop(timeout_s)
 
     def emergency_stop(self) -> None:
         self.stop(0.0)
+
+    def events(self) -> list[DeviceEvent]:
+        return []
+
+    def close(self) -> None:
+        self.stop(0.0)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
 
     def pulse_ns(self, k: int) -> float:
         """When pulse k went (or goes) out."""
