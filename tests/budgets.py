@@ -80,8 +80,8 @@ two attempts, plus scheduling."""
 
 EMULATED_MISSED_TICKS = 50
 """Ticks of the emulated station's 200 that may miss their frame or acknowledgement: its ticks
-follow the host's timer, not the stimulus clock, so a loaded host misses some (0 idle, 27 seen
-at load 3.5 on 2 CPUs)."""
+follow the frames, but a loaded host delivers some later than the tick clock's 10 ms margin or
+an acknowledgement after the tick's budget (0 idle; 21-49 seen at load 10-15 on 2 CPUs)."""
 
 UI_LIVE_PLOTS_REFRESH_P95_S = 0.01
 """One tab's live plots refreshed with a new tick (six charts of a 10 s window and their

@@ -18,7 +18,9 @@ arrives: the ticks follow the stimulator's clock, whatever it drifts (docs/archi
   it (its λ̂ is invalid; the pipeline holds). The supervisor faults after N missing frames in a
   row (``frames_missing``). A frame whose stimulus (its ``t_s``, stamped where the stream
   marks it) is not at least one period newer than the last frame's for each slot the watchdog
-  ticked since came late for such a slot: it is dropped, so no period gets a second update.
+  ticked since came late for such a slot: it is dropped, so no period gets a second update,
+  and the next frame is expected one period after it (the ticks follow a device whose phase
+  moved).
 * **timer** (otherwise): absolute deadlines ``t_next += period``; after an overrun the schedule
   skips to the next free slot, keeping its phase. Not stimulating, a stimulus-locked amplifier
   has nothing to deliver: the tick reads only the continuous sensors. On a station without
@@ -147,7 +149,11 @@ class TickClock:
             except DeviceError as error:  # a faulted amplifier: this tick's sensor error
                 return TickStart(clock.now_ns(), NO_FRAMES, error=error)
             if self._is_late(frames):
+                # Its slot had its tick; it still shows where the frames come now (a device
+                # whose phase moved): the next one is due a period after it.
                 self.late_frames += 1
+                expected_ns = clock.now_ns() + self.period_ns
+                watchdog_ns = expected_ns + round(FRAME_MARGIN_S * 1e9)
                 continue
             self._last_frame_t_s = frames.t_s
             self._missing_in_row = 0

@@ -6,9 +6,10 @@ FusedAngleSource over RazorImu and FramedAngleEncoder) talk to them over ptys, a
 :class:`server.runtime.tick.StationTick` runs the pipeline and the stimulation guard on them,
 assembled as :mod:`server.simulation` does on the simulated rig.
 
-The ticks are paced at Ta = 36 ms on the monotonic clock, the emulators' clock, half a period
-after the EMG frames arrive, so each tick reads one new frame. Wall-clock scheduling makes
-single ticks jitter, so the assertions are on the λ-range calibration as a whole (about 6 s:
+The ticks follow the stimulus clock as the runtime's do
+(:class:`server.runtime.tick_source.TickClock`): each starts when the EMG frame of the last
+pulse arrives, so each tick reads one new frame. Wall-clock scheduling makes single ticks
+jitter, so the assertions are on the λ-range calibration as a whole (about 6 s:
 baseline, ramp up, ramp down) with margins far from the values measured here and on the
 simulated rig (feature 4.8e-6 V → 6.9e-4 V, θ up to 0.227 rad), not on individual samples.
 """
@@ -35,6 +36,7 @@ from devices.rehastim2.session import RehaStim2Session
 from devices.station import build_station, load_station_config
 from devices.stimulator_session import CommandCancelled
 from server.runtime.tick import StationDevices, StationTick
+from server.runtime.tick_source import NO_FRAMES, TickClock
 from server.safety.guard import StimulationGuard
 from server.simulation import SIMULATION_CHANNEL_LIMITS, identified_parameters
 from tests import budgets
@@ -75,40 +77,38 @@ def test_subject_moves_under_the_real_drivers_and_stop_reaches_the_emulator() ->
         devices.emg.start(START_TIMEOUT_S)
         devices.angle.start(START_TIMEOUT_S)
         # Run the channel list at zero from the start: every period is then a stimulus with
-        # its trigger, so the first tick finds an EMG frame (arming starts at zero).
+        # its trigger, so the ticks have frames to follow (arming starts at zero).
         zero = dict.fromkeys(devices.channels, PulseCommand(current_mA=0.0, pulse_width_us=0.0))
-
-        def phase_to_the_frames() -> float:
-            """Start the channel list at zero, wait for its frame: the next tick's time."""
-            devices.stimulator.update(zero, 0.5)
-            devices.emg.read_frames(START_TIMEOUT_S)
-            return time.monotonic() + SAMPLE_PERIOD_S / 2
-
-        start = phase_to_the_frames()
+        devices.stimulator.update(zero, 0.5)
         guard.arm()
 
-        # Ticks half a period after the frames arrive: a frame early or late by up to Ta/2 is
-        # still read by the right tick (and a late one up to the tick's 30 ms device timeout).
+        # Ticks on the stimulus clock, as the runtime's: each starts when the frame of the last
+        # pulse arrives (the first one after a tick on the timer).
+        tick_clock = TickClock(tick.clock, round(SAMPLE_PERIOD_S * 1e9), devices.emg)
         setpoints = Setpoints(phase=PipelinePhase.LAMBDA_RANGE_CALIBRATION, muscle=1)
         records: list[dict[str, float]] = []
         missed = 0
-        n = 0
         for _ in range(TICKS + budgets.EMULATED_MISSED_TICKS):
             if len(records) == TICKS:
                 break
-            time.sleep(max(0.0, start + n * SAMPLE_PERIOD_S - time.monotonic()))
-            n += 1
+            start = tick_clock.next_tick(devices.stimulator.state is DeviceState.STIMULATING)
+            budget_end = tick.budget_end_ns(start.deadline_ns)
             try:
-                records.append(tick.step(setpoints))
+                if start.frames is not NO_FRAMES:  # a frame's tick: the pipeline steps
+                    result = pipeline.step(tick.measure(budget_end, start.frames), setpoints)
+                    records.append(tick.actuate(result, budget_end_ns=budget_end))
+                else:
+                    missed += start.missing_frames > 0  # the watchdog's tick of a lost frame
             except (DeviceTimeout, CommandCancelled):
-                # The host was late (a loaded machine): the tick's one 30 ms device budget ran
-                # out before a frame or an acknowledgement. A stimulator that missed an ack
-                # deadline stops itself (safety); it is initialised again, as a re-arm would.
-                # The frames then come at a new phase: the ticks follow them again.
+                # The host was late (a loaded machine): the tick's 30 ms device budget ran
+                # out before an angle or an acknowledgement. A stimulator that missed an ack
+                # deadline stops itself (safety); it is initialised again, as a re-arm would,
+                # and the ticks follow the frames of its new channel list.
                 missed += 1
                 devices.stimulator.stop(budgets.EMULATED_STOP_S)
                 devices.stimulator.init(list(devices.channels), SAMPLE_PERIOD_S, 0.5)
-                start, n = phase_to_the_frames(), 0
+                devices.stimulator.update(zero, 0.5)
+            tick_clock.end_tick(start, tick.clock.now_ns())
 
         stop_called = time.monotonic()
         devices.stimulator.stop(budgets.EMULATED_STOP_S)
@@ -138,7 +138,8 @@ def test_subject_moves_under_the_real_drivers_and_stop_reaches_the_emulator() ->
     print(
         f"feature1 baseline {np.median(baseline):.3g} V, at v1 >= 0.9 {np.median(peak):.3g} V; "
         f"theta max {theta.max():.3f} rad; Stop after {1e3 * stop_latency_s:.1f} ms; "
-        f"late EMG triggers {late_triggers}; missed ticks {missed}"
+        f"late EMG triggers {late_triggers}; missed ticks {missed} (frames missing "
+        f"{tick_clock.missing_frames}, late {tick_clock.late_frames})"
     )
     assert len(records) == TICKS
     # The open-loop ramp went up to full intensity on muscle 1 only, through the guard.

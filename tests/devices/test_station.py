@@ -184,11 +184,28 @@ def test_invalid_emulated_tables_name_the_key(data: dict, key: str, message: str
 
 
 def test_runtime_devices_for_every_kind_of_station() -> None:
-    for name in ("simulated.toml", "lab.toml"):
+    # The lab's framed amplifier streams each pulse's frame on the RehaStim's clock, so its
+    # ticks can follow the frames; the simulated subject answers each read at once.
+    for name, stimulus_locked in (("simulated.toml", False), ("lab.toml", True)):
         with build_station(load_station_config(STATIONS / name)) as devices:
             runtime = devices.runtime()
-            assert runtime == (devices.stimulator, devices.emg, devices.angle, (1, 2))
+            assert runtime == (
+                devices.stimulator,
+                devices.emg,
+                devices.angle,
+                (1, 2),
+                stimulus_locked,
+            )
             assert runtime.channels == devices.channels == (1, 2)
+    # ScienceMode 1's host trigger: the host's ticks time the pulses themselves.
+    host_triggered = station_config_from_mapping(
+        {
+            "stimulator": {"driver": "sciencemode1", "port": "/dev/null", "trigger": "host"},
+            "emg": {"driver": "framed-emg:generic-emg-int24-2ch-4k", "port": "/dev/null"},
+        }
+    )
+    with build_station(host_triggered) as devices:
+        assert not devices.runtime().stimulus_locked_emg
     config = station_config_from_mapping({"stimulator": {"driver": "emulated"}})
     with build_station(config) as devices:
         devices.stimulator = None  # as when its session could not be built
