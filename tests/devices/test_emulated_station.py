@@ -95,8 +95,8 @@ def test_subject_moves_under_the_real_drivers_and_stop_reaches_the_emulator() ->
             budget_end = tick.budget_end_ns(start.deadline_ns)
             try:
                 if start.frames is not NO_FRAMES:  # a frame's tick: the pipeline steps
-                    result = pipeline.step(tick.measure(budget_end, start.frames), setpoints)
-                    records.append(tick.actuate(result, budget_end_ns=budget_end))
+                    step = pipeline.step(tick.measure(budget_end, start.frames), setpoints)
+                    records.append(tick.actuate(step, budget_end_ns=budget_end))
                 else:
                     missed += start.missing_frames > 0  # the watchdog's tick of a lost frame
             except (DeviceTimeout, CommandCancelled):
