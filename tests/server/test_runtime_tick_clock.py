@@ -16,6 +16,7 @@ import pytest
 from control_core.signals import SAMPLE_PERIOD_S
 from devices.interfaces import DeviceTimeout, EmgFrames
 from devices.simulated import load_subject_config
+from devices.simulated.rig import make_simulated_rig
 from server.runtime.assembly import assemble_runtime, start_devices
 from server.runtime.clock import VirtualClock
 from server.runtime.runtime import ControlRuntime
@@ -210,3 +211,27 @@ def test_the_recorded_time_is_session_time_whatever_the_sensors_clock() -> None:
     assert t.max() < 10.0 < ANGLE_CLOCK_OFFSET_S
     # The sensor stamps its reads at the tick's start: t is the tick's session time.
     np.testing.assert_allclose(t, wake_session_s, atol=1e-9)
+
+
+def test_a_second_session_on_the_same_simulated_subject_starts_at_session_time_zero() -> None:
+    """The simulated subject's own time runs on from session to session; ``t`` does not."""
+    subject = load_subject_config("nominal")
+    rig = make_simulated_rig(subject, seed=3, eemg_mode="feature")
+    devices = StationDevices(rig.stimulator, rig.emg, rig.angle)
+    first_t = []
+    for _ in range(2):
+        clock = VirtualClock()
+        runtime = assemble_runtime(
+            devices,
+            simulation_plan(subject, devices.channels),
+            device_limits=rig.stimulator.limits,
+            clock=clock,
+        )
+        start_devices(devices)
+        runtime.run_ticks(50)
+        t = runtime.ring.read(0).rows[:, runtime.ring.column("t")]
+        np.testing.assert_allclose(np.diff(t), SAMPLE_PERIOD_S)
+        first_t.append(t[0])
+    assert first_t == [pytest.approx(SAMPLE_PERIOD_S)] * 2
+    assert rig.latest is not None
+    assert rig.latest.t_s == pytest.approx(100 * SAMPLE_PERIOD_S)  # the subject's own time
