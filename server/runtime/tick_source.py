@@ -45,8 +45,9 @@ FRAME_MARGIN_S = 0.010
 """How late a stimulus-locked frame may arrive after it was expected before it counts as
 missing (our choice). The frame of pulse k arrives one period plus the amplifier's delay D
 after it, and its update must reach the stimulator before pulse k+2: a frame late by the margin
-leaves Ta − D − margin for the tick's work and the update's round trip, 11 ms with the
-emulated amplifier's D = 15 ms (the tick's work takes 1-2 ms)."""
+leaves Ta − D − margin for the tick's work and the update's way to the stimulator: 11 ms with
+the emulated amplifier's D = 15 ms, about 20 ms with a USB amplifier's few milliseconds (the
+tick's work takes 1-2 ms on an idle host)."""
 
 NO_FRAMES = EmgFrames(t_s=float("nan"), frames=(None, None))
 """The frames of a tick that has none: a missing frame, or not stimulating."""
