@@ -46,7 +46,7 @@ from server.security import Role
 from server.services import users as user_service
 from server.services.live import POLL_INTERVAL_S
 from server.settings import Settings
-from server.simulation import identified_parameters
+from server.simulation import true_parameters
 from server.station_service import Station
 from web.clinician_ui import ClinicianUi
 from web.panel_context import UiServices
@@ -110,7 +110,7 @@ def _start_session(client: TestClient, duration_s: float) -> int:
 
     code = f"BENCH-{secrets.token_hex(4)}"
     post("/subjects", {"code": code})
-    parameters = parameter_set_to_mapping(identified_parameters(load_subject_config("nominal")))
+    parameters = parameter_set_to_mapping(true_parameters(load_subject_config("nominal")))
     identification = {"parameters": parameters, "provenance": {"method": "simulation"}}
     post(f"/subjects/{code}/identifications", identification)
     setup = {"channel_limits": [_limits(1, "anterior_deltoid"), _limits(2, "posterior_deltoid")]}

@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from control_core.identification.excitation import ExcitationPlayer, IdentificationExcitation
 from control_core.pipeline import PipelinePhase, Setpoints
 from control_core.references import ReferenceShape
 
@@ -35,6 +36,8 @@ class ProtocolPhase:
     theta_ref: ReferenceShape | None = None
     Td: ReferenceShape | None = None
     Tcc_d: ReferenceShape | None = None
+    excitation: IdentificationExcitation | None = None
+    """The r_λ excitation of an identification phase."""
 
     @property
     def is_procedure(self) -> bool:
@@ -65,7 +68,8 @@ class ProtocolPlayer:
     pipeline's record of the previous tick (None at the start) and returns this tick's
     setpoints, or None once the protocol is over. A procedure whose record reports
     ``calibration_failed``, or that outlives its time-out, ends the protocol: ``failure`` says
-    which and why.
+    which and why. An identification phase's r_λi come from its :class:`ExcitationPlayer`
+    (started with the phase), which reads θ from the record.
     """
 
     def __init__(self, protocol: Protocol) -> None:
@@ -73,6 +77,7 @@ class ProtocolPlayer:
         self.index = 0
         self.ticks_in_phase = 0
         self.failure: str | None = None
+        self.excitation: ExcitationPlayer | None = None
 
     @property
     def phase(self) -> ProtocolPhase | None:
@@ -97,6 +102,12 @@ class ProtocolPlayer:
             return self._advance(last_record)
         t = self.ticks_in_phase * self.protocol.period_s
         self.ticks_in_phase += 1
+        if phase.excitation is not None:
+            if self.excitation is None:
+                self.excitation = ExcitationPlayer(phase.excitation, self.protocol.period_s)
+            theta = None if last_record is None else last_record["theta"]
+            out = self.excitation.step(theta)
+            return Setpoints(phase=phase.kind, r_lambda1=out.r_lambda1, r_lambda2=out.r_lambda2)
         return Setpoints(
             phase=phase.kind,
             theta_ref=_at(phase.theta_ref, t),
@@ -108,6 +119,7 @@ class ProtocolPlayer:
     def _advance(self, last_record: Mapping[str, float] | None) -> Setpoints | None:
         self.index += 1
         self.ticks_in_phase = 0
+        self.excitation = None
         return self.step(last_record)  # a new phase never reads the record of its first tick
 
     def _fail(self, reason: str) -> None:

@@ -80,6 +80,7 @@ _PHASE_MEANINGS = {
     PipelinePhase.LAMBDA_GAIN_TUNING: "step tests to tune a muscle's λ-controller gain",
     PipelinePhase.ANGLE_CONTROL: "closed-loop control of the joint angle to its reference",
     PipelinePhase.TORQUE_CONTROL: "closed-loop control of the muscles' torques",
+    PipelinePhase.IDENTIFICATION: "angle control of an identification excitation",
 }
 _LINEARIZER_MEANINGS = {
     LinearizerCase.UNCONSTRAINED: "both muscles' desired torques are reachable as they are",

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from control_core.identification import IdentificationRecord, IdentificationResult
+from control_core.pipeline import PHASE_CODES, PipelinePhase
 from control_core.signals import SAMPLE_PERIOD_S
 from server.input_error import InputError
 
@@ -85,11 +86,19 @@ def select_rows(
     *,
     start_s: float | None = None,
     end_s: float | None = None,
+    phases: np.ndarray | None = None,
 ) -> SelectedRows:
     """The identification record of the recording's rows (module docstring); ``path`` names
-    the recording in an InputError, whose line is that of the session's CSV export."""
+    the recording in an InputError, whose line is that of the session's CSV export.
+
+    ``phases``: the pipeline's phase code of each row; when some rows are of an
+    identification phase, only those are taken (its excitation is what the fit needs)."""
     n = columns["theta"].size
     mask = np.ones(n, dtype=bool)
+    if phases is not None:
+        identifying = phases == PHASE_CODES[PipelinePhase.IDENTIFICATION]
+        if identifying.any():
+            mask &= identifying
     if "closed_loop" in columns:
         mask &= columns["closed_loop"] == 1.0
     if start_s is not None or end_s is not None:

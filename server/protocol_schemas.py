@@ -45,6 +45,13 @@ from pydantic import (
 
 from control_core import references
 from control_core.errors import ParameterError
+from control_core.identification.excitation import (
+    GOOD_FIT_S,
+    SEGMENTS,
+    STOP_FRACTION,
+    IdentificationExcitation,
+)
+from control_core.identification.quality import MIN_RECORD_S
 from control_core.pipeline import PipelinePhase
 from control_core.protocol import Protocol, ProtocolPhase
 from control_core.signals import SAMPLE_PERIOD_S
@@ -483,6 +490,71 @@ class TorqueControl(_Phase):
     Tcc_d: CoContraction = 0.0
 
 
+IDENTIFICATION_EXAMPLE: dict[str, Any] = {
+    "kind": "identification",
+    "segment_s": 10.0,
+    "hold_s": 0.6,
+    "low": 0.05,
+    "high": 0.9,
+    "co_contraction": [0.0, 0.2],
+    "seed": 1,
+}
+MAX_IDENTIFICATION_SEGMENT_S = 600.0
+Recruitment = Annotated[float, Field(ge=0.0, le=1.0)]
+
+
+class Identification(_Phase):
+    __doc__ = (
+        "Model identification: a random binary sequence (PRBS) on the lambda references "
+        "r_lambda_i, switching between ``low`` and ``high`` about every ``hold_s``, in "
+        f"{len(SEGMENTS)} segments of ``segment_s``: muscle 1, muscle 2 and both driven, each "
+        "at the two floors ``co_contraction`` (the quiet muscle's r_lambda). The closed "
+        "lambda-loops follow it; the arm is free, and a muscle that drives the angle to "
+        f"{STOP_FRACTION:.0%} of the way to the safe range's edge is dropped to the floor "
+        "until the angle is back. The phase lasts "
+        f"{len(SEGMENTS)} x segment_s. Expected quality, shown in the session's "
+        "``identification_plan`` before it starts: good from a fit part (70 %) of "
+        f"{GOOD_FIT_S:g} s, usable from {MIN_RECORD_S:g} s in all, redo below. When the session "
+        "ends its rows are identified and stored as a new, inactive identification version "
+        "of the subject."
+    )
+
+    model_config = ConfigDict(json_schema_extra={"examples": [IDENTIFICATION_EXAMPLE]})
+
+    kind: Literal["identification"]
+    segment_s: Annotated[float, Field(ge=1.0, le=MAX_IDENTIFICATION_SEGMENT_S)] = Field(
+        10.0, description=f"length of each of the {len(SEGMENTS)} segments [s]"
+    )
+    hold_s: Annotated[float, Field(ge=0.1, le=MAX_IDENTIFICATION_SEGMENT_S)] = Field(
+        0.6, description="how long each PRBS bit is held [s]"
+    )
+    low: Recruitment = Field(0.05, description="the PRBS's low level of r_lambda (0 .. 1)")
+    high: Recruitment = Field(0.9, description="the PRBS's high level of r_lambda (0 .. 1)")
+    co_contraction: list[Recruitment] = Field(
+        [0.0, 0.2],
+        min_length=2,
+        max_length=2,
+        description="the two floors of r_lambda (0 .. 1, below high): the quiet muscle's level",
+    )
+    seed: Annotated[int, Field(ge=0, le=2**31 - 1)] = Field(
+        1, description="seed of the PRBS (same seed, same sequence)"
+    )
+
+    def excitation(
+        self, stop_range_rad: tuple[float, float] = (-math.inf, math.inf)
+    ) -> IdentificationExcitation:
+        """The design (a ParameterError names a field that does not fit with another)."""
+        return IdentificationExcitation(
+            self.segment_s,
+            self.hold_s,
+            self.low,
+            self.high,
+            (self.co_contraction[0], self.co_contraction[1]),
+            self.seed,
+            stop_range_rad,
+        )
+
+
 class Rest(_Phase):
     """No stimulation for ``duration_s``."""
 
@@ -493,7 +565,12 @@ class Rest(_Phase):
 
 
 Phase = Annotated[
-    LambdaRangeCalibration | LambdaGainTuning | AngleControl | TorqueControl | Rest,
+    LambdaRangeCalibration
+    | LambdaGainTuning
+    | AngleControl
+    | TorqueControl
+    | Identification
+    | Rest,
     Field(discriminator="kind"),
 ]
 
@@ -653,6 +730,9 @@ def build_protocol(
             ticks = _ticks(f"{where}.timeout_s", phase.timeout_s, period_s)
             phases.append(ProtocolPhase(kind=kind, ticks=ticks, muscle=phase.muscle))
             continue
+        if isinstance(phase, Identification):
+            phases.append(_identification_phase(where, phase, period_s, angle_range_rad))
+            continue
         ticks = _ticks(f"{where}.duration_s", phase.duration_s, period_s)
         if isinstance(phase, Rest):
             phases.append(ProtocolPhase(kind=kind, ticks=ticks))
@@ -667,3 +747,50 @@ def build_protocol(
             Td = _reference(f"{where}.Td", phase.Td, period_s)
             phases.append(ProtocolPhase(kind=kind, ticks=ticks, Td=Td, Tcc_d=Tcc_d))
     return Protocol(phases=tuple(phases), period_s=period_s)
+
+
+def _identification_phase(
+    where: str,
+    phase: Identification,
+    period_s: float,
+    angle_range_rad: tuple[float, float] | None,
+) -> ProtocolPhase:
+    """The identification phase, its stop at the edges of ``angle_range_rad``."""
+    try:
+        excitation = phase.excitation(angle_range_rad or (-math.inf, math.inf))
+    except ParameterError as error:
+        raise ParameterError(f"{where}.{error.field}", error.reason) from None
+    ticks = _ticks(f"{where}.segment_s", excitation.duration_s, period_s)
+    return ProtocolPhase(kind=PipelinePhase.IDENTIFICATION, ticks=ticks, excitation=excitation)
+
+
+def identification_plan(data: object) -> list[dict[str, Any]]:
+    """What each identification phase of a protocol will do, shown before it starts: its
+    index, duration, fit and held-out seconds, segments and expected verdict with the reason."""
+    body = parse_protocol(data)
+    plan = []
+    for i, phase in enumerate(body.phases):
+        if not isinstance(phase, Identification):
+            continue
+        excitation = phase.excitation()
+        expected = excitation.expected_quality()
+        plan.append(
+            {
+                "phase": i,
+                "duration_s": excitation.duration_s,
+                "fit_s": expected.fit_s,
+                "validation_s": expected.validation_s,
+                "segments": [
+                    {
+                        "muscles": segment.muscles,
+                        "floor": segment.floor,
+                        "start_s": segment.start_s,
+                        "duration_s": segment.duration_s,
+                    }
+                    for segment in excitation.segments
+                ],
+                "expected_verdict": expected.verdict.value,
+                "expected_reason": expected.reason,
+            }
+        )
+    return plan

@@ -1,4 +1,5 @@
-"""Writing a simulated session: one CSV row per tick, the calibration results, the figures."""
+"""Writing a simulated session: one CSV row per tick, the calibration results, the
+identification (if the protocol had an identification phase), the figures."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from typing import Any
 
 from control_core.pipeline import MuscleResults
 from server.figures import session_figures
+from server.identification_output import write_identification
 from server.simulation import SessionResult
 
 LEADING_COLUMNS = (
@@ -41,7 +43,9 @@ def session_columns(result: SessionResult) -> list[str]:
 
 
 def write_session(out: Path, result: SessionResult) -> None:
-    """DIR/result.csv, DIR/calibration.json and DIR/*.png."""
+    """DIR/result.csv, DIR/calibration.json, DIR/identification.json (the last identification
+    phase's, as ``fes-station identify`` writes it, plus the model the run controlled with) and
+    DIR/*.png."""
     out.mkdir(parents=True, exist_ok=True)
     names = session_columns(result)
     numeric = [result.columns[name] for name in names if name != "phase"]
@@ -52,6 +56,13 @@ def write_session(out: Path, result: SessionResult) -> None:
             values = [format(float(column[i]), ".12g") for column in numeric]
             writer.writerow([values[0], phase, *values[1:]])
     (out / "calibration.json").write_text(json.dumps(calibration_report(result), indent=2))
+    if result.identifications:
+        found = result.identifications[-1]
+        path, _ = write_identification(out, found.result, found.rows, "the simulated session")
+        document = json.loads(path.read_text(encoding="utf-8"))
+        document["controller_model"] = result.model
+        document["applied"] = found.applied
+        path.write_text(json.dumps(document, indent=2, allow_nan=False), encoding="utf-8")
     session_figures(result, out)
 
 

@@ -56,6 +56,10 @@ jump; the rules, per muscle, are:
   blend the joint-angle controller is conditioned on the torque actually achieved (its
   anti-windup input), so it neither winds up nor jumps when the blend ends. Switching between
   angle and torque control keeps the λ-controllers and the linearizer running.
+* **Identification** (closed λ-loops, open-loop arm): the λ-controllers follow the r_λi of
+  the setpoints (control_core.identification.excitation), without linearizer or angle
+  controller; entered like angle control (ramp to v_min, hand-over, r_λi blended in from λ̂_i)
+  and left like an open-loop phase (the linearizer's model restarts from λ̂ afterwards).
 
 Per-subject values (λ-range calibration, recruitment curve, λ-gain) live in
 :class:`PipelineConfig`; ``with_calibration`` / ``with_lambda_gain`` return a new config, and

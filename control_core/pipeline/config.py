@@ -50,6 +50,9 @@ class PipelinePhase(StrEnum):
     ANGLE_CONTROL = "angle_control"
     TORQUE_CONTROL = "torque_control"
     REST = "rest"
+    IDENTIFICATION = "identification"
+    """The closed λ-loops follow the excitation's r_λi of the setpoints
+    (control_core.identification.excitation): no linearizer, no angle controller."""
 
 
 PHASE_CODES: dict[PipelinePhase, float] = {
@@ -58,6 +61,7 @@ PHASE_CODES: dict[PipelinePhase, float] = {
     PipelinePhase.LAMBDA_GAIN_TUNING: 2.0,
     PipelinePhase.ANGLE_CONTROL: 3.0,
     PipelinePhase.TORQUE_CONTROL: 4.0,
+    PipelinePhase.IDENTIFICATION: 5.0,
 }
 """The record's ``phase`` and ``phase_requested`` codes."""
 
@@ -107,6 +111,8 @@ class Setpoints:
         Tcc_d: desired co-contraction torque per unit J [rad/s²], ≥ 0 (angle and torque control).
         muscle: the muscle a calibration or tuning phase addresses, 1 or 2; None = both, in
             sequence 1 then 2. Ignored by the other phases.
+        r_lambda1, r_lambda2: the λ references of an identification phase, in [0, 1] (the
+            calibrated range of λ̂). Ignored by the other phases.
     """
 
     phase: PipelinePhase = PipelinePhase.REST
@@ -114,6 +120,8 @@ class Setpoints:
     Td: float = 0.0
     Tcc_d: float = 0.0
     muscle: int | None = None
+    r_lambda1: float = 0.0
+    r_lambda2: float = 0.0
 
     def __post_init__(self) -> None:
         if type(self.phase) is not PipelinePhase:
@@ -130,6 +138,13 @@ class Setpoints:
                 object.__setattr__(self, name, finite(name, value))
         if self.Tcc_d < 0.0:
             raise ParameterError("Tcc_d", f"co-contraction must be >= 0, got {self.Tcc_d:g}")
+        for name in ("r_lambda1", "r_lambda2"):
+            value = getattr(self, name)
+            if type(value) is not float or not 0.0 <= value <= 1.0:
+                value = finite(name, value)
+                if not 0.0 <= value <= 1.0:
+                    raise ParameterError(name, f"must lie in 0 .. 1, got {value:g}")
+                object.__setattr__(self, name, value)
         if self.muscle is not None:
             _muscle_index(self.muscle)
 

@@ -163,6 +163,7 @@ class ControlPipeline:
         self._blend_n = 0
         self._slew_limiting = False
         self._Td_start = 0.0
+        self._r_start = (0.0, 0.0)
         self._Tcc_start = 0.0
         self._last_Td = 0.0
         self._last_Tcc = 0.0
@@ -512,7 +513,7 @@ class ControlPipeline:
         """Why a requested phase cannot start (None: it can). A refused request leaves the
         pipeline in its phase and sets ``phase_rejected``; it is retried every tick."""
         cfg = self._config
-        if phase is PipelinePhase.ANGLE_CONTROL or phase is PipelinePhase.TORQUE_CONTROL:
+        if phase in _CLOSED_LOOP:
             missing = [i + 1 for i, p in enumerate(self._lambda_params) if p is None]
             if missing:
                 return f"λ-gain of muscle {missing} not set: tune or load it first"
@@ -527,7 +528,9 @@ class ControlPipeline:
 
     def _enter(self, phase: PipelinePhase, muscle: int | None, theta: float) -> None:
         request = (phase, muscle if phase in _PROCEDURES else None)
-        was_loop = self._loop_active and self._phase in _CLOSED_LOOP
+        # Only angle <-> torque control keeps the loop running: the linearizer's muscle model
+        # (eqs. 7-8) does not follow the r_λ of an identification, so it restarts from λ̂.
+        was_loop = self._loop_active and self._phase in _LINEARIZED and phase in _LINEARIZED
         self._request = request
         self._phase = phase
         self._queue = []
@@ -567,6 +570,7 @@ class ControlPipeline:
         T1 = lin.muscle1.torque(theta)
         T2 = lin.muscle2.torque(theta)
         lin.reset(lam=(x1, x2), sigma=(x1, x2), torque=T1 + T2)
+        self._r_start = (x1, x2)
         self._Td_start = T1 + T2
         self._Tcc_start = max(min(T1, -T2), 0.0)
         self._angle.reset(theta, torque0=T1 + T2)
@@ -596,24 +600,35 @@ class ControlPipeline:
             # (eq. 11, a second difference of the demand) would turn into a jump of r_λ.
             x = self._blend_n / blend_ticks
             alpha = x * x * (3.0 - 2.0 * x)
-        if phase is PipelinePhase.ANGLE_CONTROL:
-            ang: AngleControlOutput = self._angle.step(setpoints.theta_ref, theta, self._achieved)
-            Td_src = ang.Td
-            nom, w, err = ang.theta_nom, ang.theta_ref_filtered, ang.error
+        lin: LinearizerOutput | None = None
+        if phase is PipelinePhase.IDENTIFICATION:
+            # The excitation's r_λi, blended in from the λ̂_i found at the hand-over.
+            start1, start2 = self._r_start
+            r1 = start1 + alpha * (setpoints.r_lambda1 - start1)
+            r2 = start2 + alpha * (setpoints.r_lambda2 - start2)
+            nom = w = err = Td_src = Td = Tcc = 0.0
         else:
-            Td_src = setpoints.Td
-            nom = w = err = 0.0
-        if alpha < 1.0:
-            Td = self._Td_start + alpha * (Td_src - self._Td_start)
-            Tcc = self._Tcc_start + alpha * (setpoints.Tcc_d - self._Tcc_start)
-        else:
-            Td, Tcc = Td_src, setpoints.Tcc_d
-        lin: LinearizerOutput = self._linearizer.step(Td, Tcc, theta, theta_dot)
-        self._achieved = lin.T_achievable
-        self._last_Td, self._last_Tcc = Td, Tcc
+            if phase is PipelinePhase.ANGLE_CONTROL:
+                ang: AngleControlOutput = self._angle.step(
+                    setpoints.theta_ref, theta, self._achieved
+                )
+                Td_src = ang.Td
+                nom, w, err = ang.theta_nom, ang.theta_ref_filtered, ang.error
+            else:
+                Td_src = setpoints.Td
+                nom = w = err = 0.0
+            if alpha < 1.0:
+                Td = self._Td_start + alpha * (Td_src - self._Td_start)
+                Tcc = self._Tcc_start + alpha * (setpoints.Tcc_d - self._Tcc_start)
+            else:
+                Td, Tcc = Td_src, setpoints.Tcc_d
+            lin = self._linearizer.step(Td, Tcc, theta, theta_dot)
+            self._achieved = lin.T_achievable
+            self._last_Td, self._last_Tcc = Td, Tcc
+            r1, r2 = lin.r1, lin.r2
         c1, c2 = self._controllers
-        o1 = c1.step(lin.r1, lam[0], lam_valid[0])
-        o2 = c2.step(lin.r2, lam[1], lam_valid[1])
+        o1 = c1.step(r1, lam[0], lam_valid[0])
+        o2 = c2.step(r2, lam[1], lam_valid[1])
         v1, v2 = o1.v, o2.v
         limited1 = limited2 = 0.0
         if alpha < 1.0 or self._slew_limiting:
@@ -632,6 +647,17 @@ class ControlPipeline:
                 limited2 = 1.0
         self._v[0], self._v[1] = v1, v2
         self._slew_limiting = alpha < 1.0 or limited1 == 1.0 or limited2 == 1.0
+        if lin is None:
+            signals = _LoopSignals(
+                blend=alpha,
+                r_lambda1=r1,
+                r_lambda2=r2,
+                r_lambda1_demand=r1,
+                r_lambda2_demand=r2,
+                transition_limited1=limited1,
+                transition_limited2=limited2,
+            )
+            return signals, LINEARIZER_INACTIVE, (o1, o2)
         signals = _LoopSignals(
             alpha,
             nom,
@@ -818,4 +844,6 @@ class ControlPipeline:
 
 
 _PROCEDURES = frozenset({PipelinePhase.LAMBDA_RANGE_CALIBRATION, PipelinePhase.LAMBDA_GAIN_TUNING})
-_CLOSED_LOOP = frozenset({PipelinePhase.ANGLE_CONTROL, PipelinePhase.TORQUE_CONTROL})
+_LINEARIZED = frozenset({PipelinePhase.ANGLE_CONTROL, PipelinePhase.TORQUE_CONTROL})
+"""The closed-loop phases whose r_λi the linearizer computes (Sec. IV)."""
+_CLOSED_LOOP = _LINEARIZED | {PipelinePhase.IDENTIFICATION}

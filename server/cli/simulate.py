@@ -16,6 +16,8 @@ if TYPE_CHECKING:
     from control_core.parameters import ParameterSet, PlantParameters
     from control_core.references import Reference
     from control_core.studies import StudyResult
+    from devices.simulated import SubjectConfig
+    from server.simulation import ModelChoice
 
 PRESET_HELP = f"a preset ({', '.join(sorted(PRESETS))}) or a JSON file of named fields"
 
@@ -66,8 +68,10 @@ def register(commands: argparse._SubParsersAction) -> None:
         help="a closed-loop session on a virtual subject",
         description="Runs a session on the virtual subject with simulated devices and a "
         "virtual clock: by default lambda-range calibration and lambda-gain tuning of both "
-        "muscles, then angle control of steps and a slow sine with a co-contraction change. "
-        "Writes DIR/result.csv (one row per tick), DIR/calibration.json and figures.",
+        "muscles, a 60 s identification of the subject's model, then angle control of steps "
+        "and a slow sine with a co-contraction change, controlled with the identified model. "
+        "Writes DIR/result.csv (one row per tick), DIR/calibration.json, "
+        "DIR/identification.json and figures.",
     )
     session.add_argument(
         "--subject",
@@ -79,9 +83,17 @@ def register(commands: argparse._SubParsersAction) -> None:
     session.add_argument(
         "--duration",
         type=float,
-        default=90.0,
+        default=150.0,
         metavar="S",
-        help="simulated seconds at most (default 90)",
+        help="simulated seconds at most (default 150)",
+    )
+    session.add_argument(
+        "--model",
+        default="identified",
+        metavar="identified|truth|table-1a|table-1b|FILE",
+        help="what the controller uses: 'identified' (default: Table I(b) until the "
+        "identification phase, then the model identified there), 'truth' (the virtual "
+        "subject's own parameters), a preset, or a JSON file of named fields",
     )
     session.add_argument(
         "--eemg",
@@ -246,9 +258,12 @@ def run_session_command(args: argparse.Namespace) -> int:
         raise ParameterError(
             "--duration", f"must be a positive number of seconds, got {args.duration}"
         )
+    model = _model_choice(subject, args.model)
     mapping = read_protocol(args.protocol) if args.protocol is not None else None
     try:
-        protocol = session_protocol(subject, mapping, args.duration)
+        protocol = session_protocol(
+            subject, mapping, args.duration, model=model.initial(), identify=True
+        )
     except ParameterError as error:
         if args.protocol is None:
             raise
@@ -261,11 +276,21 @@ def run_session_command(args: argparse.Namespace) -> int:
             eemg_mode=args.eemg,
             protocol=protocol,
             duration_s=args.duration,
+            model=model,
             progress=lambda n: bar.update(n - bar.n),
         )
     write_session(args.out, result)
     rms = tracking_rms(result)
-    print(f"wrote {args.out / 'result.csv'}, calibration.json and figures in {args.out}")
+    written = (
+        "calibration.json, identification.json" if result.identifications else ("calibration.json")
+    )
+    print(f"wrote {args.out / 'result.csv'}, {written} and figures in {args.out}")
+    for found in result.identifications:
+        quality = found.result.quality
+        print(
+            f"identification: verdict {quality.verdict.value} ({quality.reason}); "
+            + ("the controller used it" if found.applied else f"the controller used {model.name}")
+        )
     print(
         f"{len(result.phases)} ticks ({len(result.phases) * SAMPLE_PERIOD_S:.1f} s simulated); "
         f"RMS(theta - theta_nom) in angle control = {rms:.4f} rad"
@@ -274,6 +299,16 @@ def run_session_command(args: argparse.Namespace) -> int:
         print(f"the protocol stopped early: {result.failure}")
         return 1
     return 0
+
+
+def _model_choice(subject: SubjectConfig, name: str) -> ModelChoice:
+    """``--model``: identified, truth, a preset or a parameter file."""
+    from server.simulation import IDENTIFIED, TRUTH, model_choice
+    from server.study_inputs import load_parameter_set
+
+    if name in (IDENTIFIED, TRUTH, *PRESETS):
+        return model_choice(subject, name)
+    return model_choice(subject, name, load_parameter_set(name))
 
 
 def run_presets_command(_args: argparse.Namespace) -> int:

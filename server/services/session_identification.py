@@ -101,11 +101,12 @@ def session_rows(
     try:
         names = identification_columns(source, recording.column_names)
         columns = {name: recording.column(name) for name in names}
-        selected = select_rows(source, columns, start_s=start_s, end_s=end_s)
+        codes = recording.column("phase") if "phase" in recording.column_names else None
+        selected = select_rows(source, columns, start_s=start_s, end_s=end_s, phases=codes)
     except InputError as error:
         raise StateConflictError(str(error)) from None
     rows = slice(selected.first_row, selected.first_row + selected.record.n_samples)
-    phases = recording.column("phase")[rows].tolist() if "phase" in recording.column_names else []
+    phases = [] if codes is None else codes[rows].tolist()
     return SessionRows(session, selected, recording.first_tick, _excitation(session, phases))
 
 

@@ -36,7 +36,7 @@ from devices.station import build_station, load_station_config
 from devices.stimulator_session import CommandCancelled
 from server.runtime.tick import StationDevices, StationTick
 from server.safety.guard import StimulationGuard
-from server.simulation import SIMULATION_CHANNEL_LIMITS, identified_parameters
+from server.simulation import SIMULATION_CHANNEL_LIMITS, true_parameters
 from tests import budgets
 from tests.waiting import wait_until
 
@@ -62,7 +62,7 @@ def test_subject_moves_under_the_real_drivers_and_stop_reaches_the_emulator() ->
         devices = StationDevices(*station.runtime())
 
         subject = drive.subject.config
-        pipeline = ControlPipeline(PipelineConfig(parameters=identified_parameters(subject)))
+        pipeline = ControlPipeline(PipelineConfig(parameters=true_parameters(subject)))
         guard = StimulationGuard(
             devices.stimulator.limits, dict.fromkeys(devices.channels, SIMULATION_CHANNEL_LIMITS)
         )

@@ -22,7 +22,7 @@ import pytest
 from control_core.parameters import parameter_set_to_mapping
 from devices.simulated import load_subject_config
 from devices.station import DEFAULT_SUBJECT
-from server.simulation import identified_parameters
+from server.simulation import true_parameters
 from tests.server.api_settings import PASSWORD
 from tests.server.serve_process import FES_STATION, Served, serving
 
@@ -88,7 +88,7 @@ def api_get(served: Served, path: str) -> Any:
 
 
 def test_the_model_file_is_the_simulated_stations_subject() -> None:
-    station_subject = identified_parameters(load_subject_config(DEFAULT_SUBJECT))
+    station_subject = true_parameters(load_subject_config(DEFAULT_SUBJECT))
     assert json.loads(MODEL.read_text()) == parameter_set_to_mapping(station_subject)
 
 

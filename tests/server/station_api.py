@@ -26,7 +26,7 @@ from server.runtime.tick import StationDevices
 from server.security import Role
 from server.services import users as user_service
 from server.services.live import FIELDS
-from server.simulation import identified_parameters
+from server.simulation import true_parameters
 from server.station_service import Station
 from tests.server.api_settings import PASSWORD, settings_for
 from tests.server.device_wrappers import SpyStimulator
@@ -36,7 +36,7 @@ USERS = {Role.CLINICIAN: "clin", Role.RESEARCHER: "res", Role.VIEWER: "view"}
 DEADLINE_S = 20.0
 """Bound on waiting for a condition (a session's end, the last live message)."""
 
-NOMINAL = parameter_set_to_mapping(identified_parameters(load_subject_config("nominal")))
+NOMINAL = parameter_set_to_mapping(true_parameters(load_subject_config("nominal")))
 """The model of the station's simulated subject, as an identification would find it."""
 
 

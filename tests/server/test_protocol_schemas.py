@@ -332,7 +332,7 @@ def test_stored_profiles_are_replaced_by_their_shapes() -> None:
 def test_every_example_in_the_schema_is_accepted() -> None:
     definitions = ProtocolBody.model_json_schema()["$defs"]
     with_examples = {name: d["examples"] for name, d in definitions.items() if "examples" in d}
-    assert len(with_examples) == 5 + 2 * 6  # the phases, the angle and the torque shapes
+    assert len(with_examples) == 6 + 2 * 6  # the phases, the angle and the torque shapes
     for name, examples in with_examples.items():
         model = getattr(protocol_schemas, name)
         for example in examples:

@@ -46,6 +46,7 @@ FROZEN_PHASE_CODES = {
     2.0: "lambda_gain_tuning",
     3.0: "angle_control",
     4.0: "torque_control",
+    5.0: "identification",
 }
 FROZEN_LINEARIZER_CASE_CODES = {
     0.0: "unconstrained",

@@ -33,7 +33,7 @@ from server.safety.supervisor import (
     SupervisorConfig,
     SupervisorState,
 )
-from server.simulation import SIMULATION_CHANNEL_LIMITS, identified_parameters, session_protocol
+from server.simulation import SIMULATION_CHANNEL_LIMITS, session_protocol, true_parameters
 from tests.server.device_wrappers import FaultyAngle, FaultyEmg, SpyStimulator
 
 SEED = 11
@@ -49,7 +49,7 @@ class Rig:
 
     def __init__(self, *, clock: VirtualClock | None = None, **config: Any) -> None:
         subject = load_subject_config("nominal")
-        plant = identified_parameters(subject).plant
+        plant = true_parameters(subject).plant
         self.clock = clock or VirtualClock()
 
         def wrap(devices: StationDevices) -> StationDevices:
@@ -244,7 +244,7 @@ def test_angle_out_of_the_safe_range() -> None:
 
 
 def test_safe_range_must_lie_inside_the_model_range() -> None:
-    plant = identified_parameters(load_subject_config("nominal")).plant
+    plant = true_parameters(load_subject_config("nominal")).plant
     with pytest.raises(ValueError, match="strictly within"):
         SupervisorConfig.for_plant(plant, angle_range_rad=(plant.theta_max2, 0.0))
 

@@ -29,7 +29,7 @@ from server.safety.events import EventKind, SafetyEvent
 from server.safety.limits import ChannelLimits
 from server.safety.supervisor import FaultKind, SupervisorConfig
 from server.security import Role
-from server.simulation import identified_parameters
+from server.simulation import true_parameters
 from server.station_service import RuntimePlan, Station
 from tests.devices.emulated_devices import DETECT_BOUND_S
 from tests.server.api_settings import settings_for
@@ -47,7 +47,7 @@ LIMITS = ChannelLimits(
 
 
 def _plan() -> RuntimePlan:
-    parameters = identified_parameters(load_subject_config("nominal"))
+    parameters = true_parameters(load_subject_config("nominal"))
     return RuntimePlan(
         PipelineConfig(parameters=parameters),
         {1: LIMITS, 2: LIMITS},

@@ -10,7 +10,7 @@ import pytest
 
 from control_core.pipeline import PipelinePhase
 from devices.simulated import SubjectConfig, list_presets, load_subject_config
-from server.simulation import identified_parameters, run_session, tracking_rms
+from server.simulation import run_session, tracking_rms, true_parameters
 
 TRACKING_RMS_BOUND_RAD = 0.02
 """The issue allows 0.05 rad; the shipped presets reach 0.003-0.007 rad, so 0.02 rad still
@@ -58,7 +58,7 @@ def test_calibration_recovers_the_subjects_curve() -> None:
 
 def test_the_linearizer_model_is_the_subjects_identification() -> None:
     subject = load_subject_config("weak_posterior")
-    plant = identified_parameters(subject).plant
+    plant = true_parameters(subject).plant
     assert plant.ks2_J == 0.3
     assert plant.Km_J == subject.mechanics.Km_J_s2
     assert plant.b1 == plant.b2 == 0.65

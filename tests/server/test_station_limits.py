@@ -20,7 +20,7 @@ from devices.station import station_config_from_mapping
 from server.runtime.headless import simulated_station
 from server.safety.limits import ChannelLimits
 from server.safety.supervisor import SupervisorConfig
-from server.simulation import identified_parameters
+from server.simulation import true_parameters
 from server.station_service import RuntimePlan, Station
 
 SUBJECT = load_subject_config("nominal")
@@ -42,7 +42,7 @@ LIMITS = ChannelLimits(
 
 
 def _plan() -> RuntimePlan:
-    parameters = identified_parameters(SUBJECT)
+    parameters = true_parameters(SUBJECT)
     return RuntimePlan(
         PipelineConfig(parameters=parameters),
         {1: LIMITS, 2: LIMITS},
