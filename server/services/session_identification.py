@@ -129,12 +129,12 @@ def _fit_metrics(result: IdentificationResult) -> dict[str, float]:
 
 
 def _provenance(
-    rows: SessionRows, options: IdentificationOptions, result: IdentificationResult
+    rows: SessionRows, options: IdentificationOptions, result: IdentificationResult, method: str
 ) -> dict[str, Any]:
     record = rows.selected.record
     first = rows.first_tick + rows.selected.first_row
     return {
-        "method": METHOD,
+        "method": method,
         "source_session_ids": [rows.session.id],
         "software_version": package_version(),
         "notes": "",
@@ -165,9 +165,10 @@ def identify_session(
     actor: User,
     *,
     store_redo: bool = False,
+    method: str = METHOD,
 ) -> ModelIdentification:
     """Identify the subject's model from session ``session_id`` and save it as a new, inactive
-    identification version (module docstring)."""
+    identification version (module docstring), ``method`` in its provenance."""
     rows = session_rows(db, session_id, start_s=options.start_s, end_s=options.end_s)
     result = identify_rows(rows, options)
     quality = result.quality
@@ -189,7 +190,7 @@ def identify_session(
         subject=subject,
         parameters=_parameters(db, subject, plant),
         fit_metrics=_fit_metrics(result),
-        provenance=_provenance(rows, options, result),
+        provenance=_provenance(rows, options, result, method),
         actor=actor,
         active=False,
     )

@@ -10,7 +10,9 @@ whether or not the recorder works. The calibration and tuning results of the ses
 as new calibration versions of the subject's muscles as each phase's result is applied (the
 runtime's ``results_applied`` event, stored by the monitor thread, never the control thread),
 and whatever is still unsaved when the session ends (however it ends), so that a crash loses no
-finished calibration and the next session starts from them.
+finished calibration and the next session starts from them. A protocol's identification phase
+is identified and stored (inactive) on a thread of its own once the end is stored
+(:mod:`server.services.identification_phase`).
 
 Recording faults: while armed, the runtime pauses and disarms once nothing was committed for
 ``recording_grace_s`` (:meth:`ControlRuntime.watch_recording`); the monitor then stores the
@@ -57,6 +59,7 @@ from server.safety.events import EventKind, SafetyEvent
 from server.safety.supervisor import FaultKind
 from server.services.actor import Actor, user_row
 from server.services.errors import StateConflictError
+from server.services.identification_phase import store_phase_identification
 from server.services.session_snapshot import MUSCLES, calibration_values
 from server.session_clock import SessionClock
 
@@ -71,6 +74,9 @@ STORE_RETRY_S = 0.5
 END_TIMEOUT_S = 15.0
 """How long a stop waits for an end already under way (the recorder's flush is bounded by
 ``RecorderConfig.stop_timeout_s`` = 10 s)."""
+
+IDENTIFICATION_TIMEOUT_S = 120.0
+"""How long :meth:`SessionRun.join` waits for the identification phase's fit and store."""
 
 ARMED_STATES = (SessionState.ARMED, SessionState.RUNNING)
 """States in which the session's stimulation was armed (a fault or a pause disarms)."""
@@ -93,8 +99,13 @@ class SessionRun:
         muscles: dict[int, str],
         calibrations: dict[int, dict[str, Any] | None],
         session_clock: SessionClock,
+        *,
+        identifies: bool = False,
     ) -> None:
         self.service = service
+        self.identifies = identifies
+        """The protocol has an identification phase: its result is stored after the end."""
+        self.identifier: threading.Thread | None = None
         self.session_id = session_id
         self.clinician = clinician
         self.runtime = runtime
@@ -269,7 +280,14 @@ class SessionRun:
                     for recorder in (self.recorder, self.emg_recorder)
                     for event in recorder.take_unsaved_events()
                 ]
-                self._store(lambda db: self._write_end(db, state, reason, actor, unsaved))
+                ended = self._store(lambda db: self._write_end(db, state, reason, actor, unsaved))
+                if ended and self.identifies:
+                    self.identifier = threading.Thread(
+                        target=store_phase_identification,
+                        args=(self.service.session_factory, self.session_id, self.clinician.id),
+                        name=f"session-{self.session_id}-identification",
+                    )
+                    self.identifier.start()
             finally:
                 self.ended.set()
         return True
@@ -373,9 +391,12 @@ class SessionRun:
         return added
 
     def join(self) -> None:
-        """Wait until the monitor has audited the events of the end."""
+        """Wait until the monitor has audited the events of the end (and the identification
+        phase's result is stored, if there is one)."""
         if threading.current_thread() is not self.monitor:
             self._audited.wait(END_TIMEOUT_S)
+        if self.identifier is not None and threading.current_thread() is not self.identifier:
+            self.identifier.join(IDENTIFICATION_TIMEOUT_S)
 
 
 def _end_of(event: SafetyEvent) -> tuple[SessionState, str] | None:

@@ -29,7 +29,12 @@ from control_core.recruitment import RecruitmentCurve
 from server.db import repository
 from server.db.models import ModelIdentification, Subject
 from server.json_values import json_ready
-from server.protocol_schemas import build_protocol, parse_protocol, resolve_profiles
+from server.protocol_schemas import (
+    build_protocol,
+    identification_plan,
+    parse_protocol,
+    resolve_profiles,
+)
 from server.runtime.assembly import RuntimePlan
 from server.safety.guard import why_limits_never_stimulate
 from server.safety.limits import ChannelLimits
@@ -212,6 +217,8 @@ def parameter_snapshot(
         "heartbeat_timeout_s": heartbeat_timeout_s,
     }
     snapshot["protocol"], snapshot["protocol_profiles"] = resolved_protocol(db, protocol)
+    # Shown before the session starts: what each identification phase does and will give.
+    snapshot["identification_plan"] = identification_plan(snapshot["protocol"])
     plan, _ = session_plan(snapshot)
     snapshot["pipeline"] = json_ready(asdict(plan.config))
     snapshot["supervisor"] = json_ready(asdict(plan.supervisor))

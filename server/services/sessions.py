@@ -60,6 +60,7 @@ from server.safety.supervisor import ArmRefused, LimitsRefused, SupervisorState
 from server.services.actor import Actor, user_row
 from server.services.audit_outbox import AuditOutbox, AuditRecord
 from server.services.errors import EndNotStored, StateConflictError
+from server.services.identification_phase import identification_phases
 from server.services.session_queries import SessionView, get_session, session_view
 from server.services.session_run import ARMED_STATES, SessionRun, emergency_stop_reason
 from server.services.session_snapshot import (
@@ -582,6 +583,7 @@ class SessionService:
             muscles={m: calibrations[str(m)]["muscle"] for m in MUSCLES},
             calibrations={m: calibrations[str(m)]["values"] for m in MUSCLES},
             session_clock=view.session_clock,
+            identifies=bool(identification_phases(row.parameter_snapshot)),
         )
         run.start()
         self._run = run

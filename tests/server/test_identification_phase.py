@@ -1,0 +1,75 @@
+"""A protocol's identification phase on the simulated station (virtual clock): its plan is in
+the session's snapshot before it starts, and when the session ends the phase's rows are
+identified and stored as a new, inactive identification version with its provenance."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from control_core.signals import SAMPLE_PERIOD_S
+from server.services.identification_phase import METHOD
+from tests.server.station_api import PROTOCOL, StationApi
+from tests.waiting import wait_until
+
+SEGMENT_S = 6.0
+PHASE = {"kind": "identification", "segment_s": SEGMENT_S, "seed": 4}
+IDENTIFYING = {"phases": [*PROTOCOL["phases"][:2], PHASE]}
+FIT_WAIT_S = 120.0
+"""The fit takes seconds; on a loaded 2-core machine, tens of them."""
+
+
+def _versions(api: StationApi, code: str) -> list[dict[str, Any]]:
+    return api.ok(api.get(f"/subjects/{code}/identifications"))["versions"]
+
+
+@pytest.fixture(scope="module")
+def identified(api: StationApi) -> tuple[str, int, dict[str, Any]]:
+    """A subject, its identifying session (ended) and the version it stored."""
+    code = api.subject()
+    session_id = api.armed_and_started(code, IDENTIFYING)
+    api.station.run_virtual()
+    assert api.wait_for_end(session_id)["state"] == "finished"
+    wait_until(lambda: len(_versions(api, code)) == 2, FIT_WAIT_S, what="the stored version")
+    return code, session_id, _versions(api, code)[-1]
+
+
+def test_the_plan_is_in_the_snapshot_before_the_session_starts(api: StationApi) -> None:
+    code = api.subject()
+    session_id = api.session(code, IDENTIFYING)
+    session = api.ok(api.get(f"/sessions/{session_id}"))
+    assert session["state"] == "created"
+    (plan,) = session["parameter_snapshot"]["identification_plan"]
+    assert plan["phase"] == 2
+    assert plan["duration_s"] == 6 * SEGMENT_S
+    assert plan["fit_s"] == pytest.approx(0.7 * 6 * SEGMENT_S)
+    assert [s["muscles"] for s in plan["segments"]] == ["1", "2", "both", "1", "2", "both"]
+    assert [s["floor"] for s in plan["segments"]] == [0.0, 0.0, 0.2, 0.2, 0.2, 0.0]
+    # 25.2 s of fit part: below the 40 s of a good one, above the 30 s a usable one needs.
+    assert plan["expected_verdict"] == "usable"
+    assert "25.2 s < 40 s" in plan["expected_reason"]
+    api.end(session_id)
+
+
+def test_the_ended_phase_is_stored_as_an_inactive_version(
+    api: StationApi, identified: tuple[str, int, dict[str, Any]]
+) -> None:
+    code, session_id, stored = identified
+    listed = api.ok(api.get(f"/subjects/{code}/identifications"))
+    assert listed["active_version"] == 1
+    assert [v["version"] for v in listed["versions"]] == [1, 2] == [1, stored["version"]]
+    provenance = stored["provenance"]
+    assert provenance["method"] == METHOD
+    assert provenance["source_session_ids"] == [session_id]
+    ticks = provenance["ticks"]
+    # The phase's ticks but the few of the ramp to v_min before the λ-loops close.
+    planned = round(6 * SEGMENT_S / SAMPLE_PERIOD_S)
+    assert 0.95 * planned <= ticks["count"] <= planned
+    assert provenance["excitation"]["phase_ticks"] == {"identification": ticks["count"]}
+    assert provenance["excitation"]["protocol_phases"][0]["kind"] == "identification"
+    assert provenance["excitation"]["protocol_phases"][0]["seed"] == 4
+    quality = provenance["quality"]
+    assert quality["verdict"] in ("good", "usable", "redo")
+    assert quality["n_fit"] + quality["n_validation"] == ticks["count"]
+    assert stored["fit_metrics"]["nrmse"] == quality["nrmse"]
