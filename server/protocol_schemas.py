@@ -493,10 +493,10 @@ class TorqueControl(_Phase):
 IDENTIFICATION_EXAMPLE: dict[str, Any] = {
     "kind": "identification",
     "segment_s": 10.0,
-    "hold_s": 0.6,
+    "hold_s": 0.4,
     "low": 0.05,
     "high": 0.9,
-    "co_contraction": [0.0, 0.2],
+    "co_contraction": [0.0, 0.1],
     "seed": 1,
 }
 MAX_IDENTIFICATION_SEGMENT_S = 600.0
@@ -526,12 +526,12 @@ class Identification(_Phase):
         10.0, description=f"length of each of the {len(SEGMENTS)} segments [s]"
     )
     hold_s: Annotated[float, Field(ge=0.1, le=MAX_IDENTIFICATION_SEGMENT_S)] = Field(
-        0.6, description="how long each PRBS bit is held [s]"
+        0.4, description="how long each PRBS bit is held [s]"
     )
     low: Recruitment = Field(0.05, description="the PRBS's low level of r_lambda (0 .. 1)")
     high: Recruitment = Field(0.9, description="the PRBS's high level of r_lambda (0 .. 1)")
     co_contraction: list[Recruitment] = Field(
-        [0.0, 0.2],
+        [0.0, 0.1],
         min_length=2,
         max_length=2,
         description="the two floors of r_lambda (0 .. 1, below high): the quiet muscle's level",

@@ -20,9 +20,12 @@ REQUIRED_COLUMNS = [
 
 def test_default_session_writes_results_and_figures(tmp_path: Path, capsys) -> None:
     out = tmp_path / "session"
-    args = ["simulate", "session", "--subject", "strong_fatigue", "--duration", "40"]
+    args = ["simulate", "session", "--subject", "threshold_drift", "--duration", "100"]
     assert main([*args, "--eemg", "feature", "--seed", "4", "--out", str(out)]) == 0
-    assert "RMS(theta - theta_nom)" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "RMS(theta - theta_nom)" in printed
+    assert "identification: verdict " in printed
+    assert "the controller used it" in printed
     with (out / "result.csv").open() as handle:
         rows = list(csv.DictReader(handle))
     assert list(rows[0])[: len(REQUIRED_COLUMNS)] == REQUIRED_COLUMNS
@@ -32,16 +35,35 @@ def test_default_session_writes_results_and_figures(tmp_path: Path, capsys) -> N
     phases = [row["phase"] for row in rows]
     assert phases[0] == "lambda_range_calibration"
     assert "lambda_gain_tuning" in phases
+    assert phases.count("identification") > 0.95 * 60.0 / 0.036
+    assert phases.index("identification") < phases.index("angle_control")
     assert phases.count("angle_control") > 500
     assert float(rows[-1]["t"]) == pytest.approx(len(rows) * 0.036, abs=1e-6)
     report = json.loads((out / "calibration.json").read_text())
-    assert report["subject"] == "strong_fatigue"
+    assert report["subject"] == "threshold_drift"
+    identified = json.loads((out / "identification.json").read_text())
+    assert identified["controller_model"] == "identified"
+    assert identified["applied"] is True
+    fields = ["Km_J", "Rm_J", "theta_max1", "theta_max2", "ks1_J", "ks2_J", "a", "b1", "b2"]
+    assert all(isinstance(identified[name], float) for name in fields)
+    assert identified["quality"]["verdict"] in ("good", "usable", "redo")
+    assert (out / "identification.png").read_bytes()[:8] == PNG_SIGNATURE
     for muscle in ("muscle1", "muscle2"):
         assert 0.1 < report[muscle]["lambda_range"]["curve"]["threshold"] < 0.35
         assert report[muscle]["lambda_gain"] > 0.0
         assert len(report[muscle]["lambda_range"]["v"]) > 100  # the data it came from
     for name in ("angle", "lambda", "stimulation", "recruitment"):
         assert (out / f"{name}.png").read_bytes()[:8] == PNG_SIGNATURE
+
+
+def test_the_model_flag_chooses_what_the_controller_uses(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "fixed"
+    args = ["simulate", "session", "--duration", "85", "--eemg", "feature", "--model", "table-1b"]
+    assert main([*args, "--out", str(out)]) == 0
+    assert "the controller used table-1b" in capsys.readouterr().out
+    identified = json.loads((out / "identification.json").read_text())
+    assert identified["controller_model"] == "table-1b"
+    assert identified["applied"] is False
 
 
 def test_protocol_file_drives_the_session(tmp_path: Path) -> None:
@@ -80,6 +102,7 @@ BAD = {
     "stored profile": (["--protocol", "{stored}"], "{stored}", "phases[0].reference"),
     "missing protocol": (["--protocol", "{missing}"], "{missing}", ""),
     "bad duration": (["--duration", "-5"], "--duration", ""),
+    "missing model file": (["--model", "{missing}"], "{missing}", ""),
 }
 
 

@@ -45,7 +45,7 @@ def test_the_plan_is_in_the_snapshot_before_the_session_starts(api: StationApi) 
     assert plan["duration_s"] == 6 * SEGMENT_S
     assert plan["fit_s"] == pytest.approx(0.7 * 6 * SEGMENT_S)
     assert [s["muscles"] for s in plan["segments"]] == ["1", "2", "both", "1", "2", "both"]
-    assert [s["floor"] for s in plan["segments"]] == [0.0, 0.0, 0.2, 0.2, 0.2, 0.0]
+    assert [s["floor"] for s in plan["segments"]] == [0.0, 0.0, 0.1, 0.1, 0.1, 0.0]
     # 25.2 s of fit part: below the 40 s of a good one, above the 30 s a usable one needs.
     assert plan["expected_verdict"] == "usable"
     assert "25.2 s < 40 s" in plan["expected_reason"]
