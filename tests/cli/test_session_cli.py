@@ -37,7 +37,8 @@ def test_default_session_writes_results_and_figures(tmp_path: Path, capsys) -> N
     assert "lambda_gain_tuning" in phases
     assert phases.count("identification") > 0.95 * 60.0 / 0.036
     assert phases.index("identification") < phases.index("angle_control")
-    assert phases.count("angle_control") > 500
+    # 100 s: about 14 s of procedures, 60 s of identification, 8 s of rest, 18 s of control.
+    assert phases.count("angle_control") > 15.0 / 0.036
     assert float(rows[-1]["t"]) == pytest.approx(len(rows) * 0.036, abs=1e-6)
     report = json.loads((out / "calibration.json").read_text())
     assert report["subject"] == "threshold_drift"
