@@ -8,7 +8,11 @@ from typing import Any
 
 import pytest
 
+from control_core.errors import ParameterError
+from control_core.pipeline import PipelinePhase
 from control_core.signals import SAMPLE_PERIOD_S
+from server.protocol_schemas import build_protocol
+from server.security import Role
 from server.services.identification_phase import METHOD
 from tests.server.station_api import PROTOCOL, StationApi
 from tests.waiting import wait_until
@@ -16,6 +20,7 @@ from tests.waiting import wait_until
 SEGMENT_S = 6.0
 PHASE = {"kind": "identification", "segment_s": SEGMENT_S, "seed": 4}
 IDENTIFYING = {"phases": [*PROTOCOL["phases"][:2], PHASE]}
+RANGE = (-0.5, 0.4)
 FIT_WAIT_S = 120.0
 """The fit takes seconds; on a loaded 2-core machine, tens of them."""
 
@@ -73,3 +78,43 @@ def test_the_ended_phase_is_stored_as_an_inactive_version(
     assert quality["verdict"] in ("good", "usable", "redo")
     assert quality["n_fit"] + quality["n_validation"] == ticks["count"]
     assert stored["fit_metrics"]["nrmse"] == quality["nrmse"]
+
+
+def test_the_phase_is_built_with_its_stop_at_the_safe_range() -> None:
+    protocol = build_protocol(
+        {"phases": [{"kind": "identification"}]}, 0.036, angle_range_rad=RANGE
+    )
+    (phase,) = protocol.phases
+    assert phase.kind is PipelinePhase.IDENTIFICATION
+    assert phase.ticks == round(60.0 / 0.036)
+    assert phase.excitation is not None
+    assert phase.excitation.stop_range_rad == RANGE
+    assert (phase.excitation.hold_s, phase.excitation.co_contraction) == (0.4, (0.0, 0.1))
+
+
+@pytest.mark.parametrize(
+    ("fields", "field"),
+    [
+        ({"low": 0.9, "high": 0.5}, "phases[0].high"),
+        ({"co_contraction": [0.0, 0.95]}, "phases[0].co_contraction"),
+        ({"co_contraction": [0.0]}, "phases[0].co_contraction"),
+        ({"segment_s": 0.5}, "phases[0].segment_s"),
+        ({"amplitude_rad": 0.1}, "phases[0].amplitude_rad"),
+    ],
+)
+def test_a_bad_phase_names_its_field(fields: dict[str, Any], field: str) -> None:
+    with pytest.raises(ParameterError) as raised:
+        build_protocol({"phases": [{"kind": "identification", **fields}]}, 0.036)
+    assert raised.value.field == field
+
+
+def test_a_bad_phase_is_a_422_and_creates_no_session(api: StationApi) -> None:
+    code = api.subject()
+    phase = {"kind": "identification", "low": 0.9, "high": 0.5}
+    body = {"subject_code": code, "protocol": {"phases": [phase]}}
+    response = api.post("/sessions", Role.RESEARCHER, body)
+    assert response.status_code == 422, response.text
+    [error] = response.json()["detail"]
+    assert error["loc"] == ["body", "protocol", "phases", 0, "high"]
+    assert "low < high" in error["msg"]
+    assert api.ok(api.get("/sessions", params={"subject_code": code})) == []
