@@ -2,7 +2,8 @@
 
 A protocol lists what the station does, in order (docs/architecture.md): λ-range calibration,
 λ-gain tuning, angle control of a reference profile at a co-contraction level, torque control
-with Td/Tcc_d profiles, rest. :class:`ProtocolPlayer` turns it into the :class:`Setpoints` of
+with Td/Tcc_d profiles, identification (a PRBS on r_λ, control_core.identification.excitation),
+rest. :class:`ProtocolPlayer` turns it into the :class:`Setpoints` of
 each tick: a timed phase ends after its duration; a calibration or tuning phase ends when the
 pipeline's record says the procedure is done, or fails the session after its time-out.
 
