@@ -1,8 +1,9 @@
 """A station on the virtual subject under the runtime: headless sessions, CI and benches.
 
 The station's own assembly (:func:`~server.runtime.assembly.assemble_runtime`, as
-:func:`server.simulation.run_session` uses it: the identified model, the rig stimulator's limits
-and simulation clinician limits, its default protocol), with the runtime handed to the caller,
+:func:`server.simulation.run_session` uses it: the subject's true model, the rig stimulator's
+limits and simulation clinician limits, its default protocol), with the runtime handed to the
+caller,
 so a headless run exercises exactly what the clinic runs (docs/architecture.md: one pipeline, three
 executors). With a :class:`~server.runtime.clock.VirtualClock` (the default) it runs as fast as
 possible and is deterministic for a seed; with :class:`~server.runtime.clock.MonotonicClock` it
@@ -51,7 +52,8 @@ def simulated_station(
     """A runtime over a new virtual subject, its protocol loaded, devices started, not armed.
 
     ``protocol`` defaults to :func:`server.simulation.session_protocol` for ``duration_s``;
-    ``supervisor_config`` to :meth:`SupervisorConfig.for_plant` of the identified model.
+    ``supervisor_config`` to :meth:`SupervisorConfig.for_plant` of the subject's true model
+    (:func:`server.simulation.true_parameters`).
     ``wrap_devices`` may wrap the rig's devices (e.g. to inject faults in tests). Arming
     stays the caller's explicit action (``runtime.arm(clinician)``).
     """

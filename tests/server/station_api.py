@@ -37,7 +37,8 @@ DEADLINE_S = 20.0
 """Bound on waiting for a condition (a session's end, the last live message)."""
 
 NOMINAL = parameter_set_to_mapping(true_parameters(load_subject_config("nominal")))
-"""The model of the station's simulated subject, as an identification would find it."""
+"""The true model of the station's simulated subject (the truth an identification is judged
+against)."""
 
 
 def limits(channel: int, muscle: str) -> dict[str, Any]:
