@@ -3,8 +3,9 @@ result written as ``identification.json`` and a figure of measured against simul
 
 The recording is the session export's CSV (server.export.csv_export: one row per tick, the
 pipeline record's columns). The rows identified are the longest unbroken run of closed-loop
-rows (``closed_loop`` = 1; every row when the column is absent) within the optional time window:
-the model's λ-loops (eq. 7) hold only while the λ-controllers run.
+rows (``closed_loop`` = 1; every row when the column is absent) within the optional time window,
+among the rows of an identification phase when the recording has some: the model's λ-loops
+(eq. 7) hold only while the λ-controllers run, and the phase's excitation is what the fit needs.
 """
 
 from __future__ import annotations
@@ -36,15 +37,31 @@ def identification_columns(source: Path | str, names: Sequence[str]) -> list[str
     return [name for name in (*REQUIRED_COLUMNS, *OPTIONAL_COLUMNS) if name in names]
 
 
+PHASE_COLUMN = "phase"
+"""The pipeline phase of each row: its code (a session export) or its name (a simulated
+session's ``result.csv``); read as the code."""
+_PHASE_NAMES = {phase.value: code for phase, code in PHASE_CODES.items()}
+
+
+def _value(name: str, text: str) -> float:
+    if name == PHASE_COLUMN and text.strip() in _PHASE_NAMES:
+        return _PHASE_NAMES[text.strip()]
+    return float(text)
+
+
 def read_recording_csv(path: Path) -> dict[str, np.ndarray]:
-    """The identification's columns of a session CSV (``nan`` = a lost tick), by name."""
+    """The identification's columns of a session CSV (``nan`` = a lost tick), by name, and
+    :data:`PHASE_COLUMN` if it has one."""
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as error:
         raise InputError(path, f"cannot read the file: {error}") from None
     reader = csv.reader(text.splitlines())
     header = [name.strip() for name in next(reader, [])]
-    wanted = {name: header.index(name) for name in identification_columns(path, header)}
+    names = identification_columns(path, header)
+    if PHASE_COLUMN in header:
+        names.append(PHASE_COLUMN)
+    wanted = {name: header.index(name) for name in names}
     values: dict[str, list[float]] = {name: [] for name in wanted}
     for line, row in enumerate(reader, start=2):
         if not row:
@@ -53,7 +70,7 @@ def read_recording_csv(path: Path) -> dict[str, np.ndarray]:
             raise InputError(path, f"expected {len(header)} values, got {len(row)}", line=line)
         for name, index in wanted.items():
             try:
-                values[name].append(float(row[index]))
+                values[name].append(_value(name, row[index]))
             except ValueError:
                 raise InputError(
                     path, f"not a number: {row[index].strip()!r}", line=line, field=name

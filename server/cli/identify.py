@@ -64,6 +64,7 @@ def register(commands: argparse._SubParsersAction) -> None:
 def run_identify_command(args: argparse.Namespace) -> int:
     from control_core.identification import Verdict, identify_model
     from server.identification_output import (
+        PHASE_COLUMN,
         read_recording_csv,
         select_rows,
         write_identification,
@@ -72,7 +73,13 @@ def run_identify_command(args: argparse.Namespace) -> int:
     selected: SelectedRows
     if args.session is None:
         columns = read_recording_csv(args.recording)
-        selected = select_rows(args.recording, columns, start_s=args.start, end_s=args.end)
+        selected = select_rows(
+            args.recording,
+            columns,
+            start_s=args.start,
+            end_s=args.end,
+            phases=columns.get(PHASE_COLUMN),
+        )
         source = str(args.recording)
     else:
         selected = _session_rows(args)

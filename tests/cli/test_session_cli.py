@@ -49,6 +49,14 @@ def test_default_session_writes_results_and_figures(tmp_path: Path, capsys) -> N
     assert all(isinstance(identified[name], float) for name in fields)
     assert identified["quality"]["verdict"] in ("good", "usable", "redo")
     assert (out / "identification.png").read_bytes()[:8] == PNG_SIGNATURE
+    # ``fes-station identify`` on the CSV finds the same rows, those of the identification phase.
+    again = tmp_path / "again"
+    main(["identify", str(out / "result.csv"), "--out", str(again)])
+    from_csv = json.loads((again / "identification.json").read_text())
+    assert from_csv["source"]["first_row"] == identified["source"]["first_row"]
+    assert from_csv["source"]["rows"] == identified["source"]["rows"]
+    for name in fields:
+        assert from_csv[name] == pytest.approx(identified[name], rel=1e-6)
     for muscle in ("muscle1", "muscle2"):
         assert 0.1 < report[muscle]["lambda_range"]["curve"]["threshold"] < 0.35
         assert report[muscle]["lambda_gain"] > 0.0

@@ -4,13 +4,17 @@ identified and stored as a new, inactive identification version with its provena
 
 from __future__ import annotations
 
+import csv
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from control_core.errors import ParameterError
-from control_core.pipeline import PipelinePhase
+from control_core.pipeline import PHASE_CODES, PipelinePhase
 from control_core.signals import SAMPLE_PERIOD_S
+from server.identification_output import REQUIRED_COLUMNS, read_recording_csv, select_rows
 from server.protocol_schemas import build_protocol
 from server.security import Role
 from server.services.identification_phase import METHOD
@@ -118,3 +122,22 @@ def test_a_bad_phase_is_a_422_and_creates_no_session(api: StationApi) -> None:
     assert error["loc"] == ["body", "protocol", "phases", 0, "high"]
     assert "low < high" in error["msg"]
     assert api.ok(api.get("/sessions", params={"subject_code": code})) == []
+
+
+def test_the_rows_of_the_phase_are_taken_before_a_longer_closed_loop_run(tmp_path: Path) -> None:
+    n, identifying = 200, 60
+    phase = np.where(np.arange(n) < identifying, "identification", "angle_control")
+    rng = np.random.default_rng(2)
+    signals = {name: rng.uniform(0.0, 0.5, n) for name in REQUIRED_COLUMNS}
+    path = tmp_path / "result.csv"
+    with path.open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow([*REQUIRED_COLUMNS, "closed_loop", "phase"])
+        for k in range(n):
+            writer.writerow([*(signals[name][k] for name in REQUIRED_COLUMNS), 1.0, phase[k]])
+    columns = read_recording_csv(path)
+    assert columns["phase"][0] == PHASE_CODES[PipelinePhase.IDENTIFICATION]
+    selected = select_rows(path, columns, phases=columns["phase"])
+    assert (selected.first_row, selected.record.n_samples) == (0, identifying)
+    # Without the phases: the longest run of closed-loop rows, all of them.
+    assert select_rows(path, columns).record.n_samples == n
