@@ -102,11 +102,12 @@ def session_rows(
     try:
         names = identification_columns(source, recording.column_names)
         columns = {name: recording.column(name) for name in names}
-        selected = select_rows(source, columns, start_s=start_s, end_s=end_s)
+        codes = recording.column("phase") if "phase" in recording.column_names else None
+        selected = select_rows(source, columns, start_s=start_s, end_s=end_s, phases=codes)
     except InputError as error:
         raise StateConflictError(str(error)) from None
     rows = slice(selected.first_row, selected.first_row + selected.record.n_samples)
-    phases = recording.column("phase")[rows].tolist() if "phase" in recording.column_names else []
+    phases = [] if codes is None else codes[rows].tolist()
     return SessionRows(session, selected, recording.first_tick, _excitation(session, phases))
 
 
@@ -129,12 +130,12 @@ def _fit_metrics(result: IdentificationResult) -> dict[str, float]:
 
 
 def _provenance(
-    rows: SessionRows, options: IdentificationOptions, result: IdentificationResult
+    rows: SessionRows, options: IdentificationOptions, result: IdentificationResult, method: str
 ) -> dict[str, Any]:
     record = rows.selected.record
     first = rows.first_tick + rows.selected.first_row
     return {
-        "method": METHOD,
+        "method": method,
         "source_session_ids": [rows.session.id],
         "software_version": package_version(),
         "notes": "",
@@ -175,10 +176,10 @@ def fit_session(db: Session, session_id: int, options: IdentificationOptions) ->
 
 
 def store_fit(
-    db: Session, fit: SessionFit, actor: User, *, store_redo: bool = False
+    db: Session, fit: SessionFit, actor: User, *, store_redo: bool = False, method: str = METHOD
 ) -> ModelIdentification:
-    """Save ``fit`` as a new, inactive identification version of the session's subject
-    (module docstring: what is refused)."""
+    """Save ``fit`` as a new, inactive identification version of the session's subject, ``method``
+    in its provenance (module docstring: what is refused)."""
     rows, result = fit.rows, fit.result
     session_id = rows.session.id
     quality = result.quality
@@ -200,7 +201,7 @@ def store_fit(
         subject=subject,
         parameters=_parameters(db, subject, plant),
         fit_metrics=_fit_metrics(result),
-        provenance=_provenance(rows, fit.options, result),
+        provenance=_provenance(rows, fit.options, result, method),
         actor=actor,
         active=False,
     )
@@ -213,7 +214,9 @@ def identify_session(
     actor: User,
     *,
     store_redo: bool = False,
+    method: str = METHOD,
 ) -> ModelIdentification:
     """Identify the subject's model from session ``session_id`` and save it as a new, inactive
-    identification version (module docstring)."""
-    return store_fit(db, fit_session(db, session_id, options), actor, store_redo=store_redo)
+    identification version (module docstring), ``method`` in its provenance."""
+    fit = fit_session(db, session_id, options)
+    return store_fit(db, fit, actor, store_redo=store_redo, method=method)
