@@ -1,44 +1,48 @@
 """Run the station: the REST/WebSocket API (uvicorn) and the clinician UI (viser).
 
 The composition root, above both ``server`` and ``web``: ``fes-station serve``
-(:mod:`fes_station.serve_command`) starts the app, whose lifespan migrates the database, and
-once the API listens builds the station's devices (all simulated by default) on a thread of
-their own (:mod:`server.station_startup`: until they are ready the health check answers 503
-``starting`` and sessions are refused), then hands them to the app, which runs sessions on them,
-and starts the clinician UI (:mod:`web.clinician_ui`) on its own host and port, with the app's
-services (the device stack and viser take a second or
-more to import and start: the API answers first). A station that fails to build stops the
-server and its error is raised. SIGINT and SIGTERM first latch stimulation off
-(:meth:`StationStartup.shut_down`: a station still being built never starts; a ready one's
-runtime stops and no new one begins), before
-uvicorn's graceful drain, which may wait long for open requests; then uvicorn shuts down as
-usual: the lifespan ends the running session (the recording and the audit flushed), the
-station's devices are closed and the UI stopped. Stimulation is also switched off at
-interpreter exit, whatever else happens (ScienceMode 1 has no watchdog, so the host must
-stop it on every exit path).
+(:mod:`fes_station.serve_command`) starts uvicorn at once on a stand-in for the API
+(:mod:`fes_station.late_api`: until the API has started its health check answers 503
+``starting`` and every other request is refused with 503), which imports and builds the app on
+a thread of its own and runs its lifespan: the database is migrated and opened. A migration
+that fails stops serve with one line naming the database and the cause (exit status 1). Once
+the API has started, the station's devices (all simulated by default) are built on a thread
+of their own (:mod:`server.station_startup`: until they are ready the health check still
+answers 503 ``starting`` and sessions are refused), then handed to the app, which runs
+sessions on them, and the clinician UI (:mod:`web.clinician_ui`) starts on its own host and
+port, with the app's services (the API, the device stack and viser each take a second or more
+to import and start on a small machine: the health check answers first). A station that fails
+to build stops the server and its error is raised. SIGINT and SIGTERM first latch stimulation
+off (:meth:`StationStartup.shut_down`: a station not built yet never starts; a ready one's
+runtime stops and no new one begins), before uvicorn's graceful drain, which may wait long for
+open requests; then uvicorn shuts down as usual: the lifespan ends the running session (the
+recording and the audit flushed), the station's devices are closed and the UI stopped.
+Stimulation is also switched off at interpreter exit, whatever else happens (ScienceMode 1 has
+no watchdog, so the host must stop it on every exit path).
 """
 
 from __future__ import annotations
 
 import atexit
 import signal
-import socket
 import sys
 import threading
-from collections.abc import Callable
 from types import FrameType
 from typing import TYPE_CHECKING, TextIO
 
 import uvicorn
-from fastapi import FastAPI
 
-from devices.station import StationConfig
-from server.api import create_app
+from fes_station.late_api import LateApi
+from server.services.health import api_starting_report
 from server.settings import Settings
-from server.station_service import Station
 from server.station_startup import StationStartup
 
+# The API, the device stack and viser are imported once uvicorn listens (see the docstring).
 if TYPE_CHECKING:
+    from fastapi import FastAPI
+
+    from devices.station import StationConfig
+    from server.station_service import Station
     from web.clinician_ui import ClinicianUi
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -58,29 +62,16 @@ signal interrupted."""
 
 class StationServer(uvicorn.Server):
     """uvicorn, but a stop signal latches the station's stimulation off before anything else
-    (whether the station is still starting or ready),
-    and ``when_listening(server)`` is called once its socket listens (not if start-up failed).
+    (whether the station is still starting or ready).
 
     The latch runs on a thread of its own, because the signal interrupts the event loop's
     thread wherever it is, possibly inside a lock the latch needs.
     """
 
-    def __init__(
-        self,
-        config: uvicorn.Config,
-        station: StationStartup,
-        out: TextIO,
-        when_listening: Callable[[uvicorn.Server], None],
-    ) -> None:
+    def __init__(self, config: uvicorn.Config, station: StationStartup, out: TextIO) -> None:
         super().__init__(config)
         self.station = station
         self.out = out
-        self.when_listening = when_listening
-
-    async def startup(self, sockets: list[socket.socket] | None = None) -> None:
-        await super().startup(sockets)
-        if self.started:
-            self.when_listening(self)
 
     def handle_exit(self, sig: int, frame: FrameType | None) -> None:
         name = signal.Signals(sig).name
@@ -101,21 +92,20 @@ class LateClinicianUi:
     station is ready and attached to ``app``, whose services it uses); a UI that fails to start
     asks the API server to exit, and :meth:`stop` raises its error."""
 
-    def __init__(self, app: FastAPI, out: TextIO) -> None:
-        self.app = app
+    def __init__(self, out: TextIO) -> None:
         self.out = out
         self._ui: ClinicianUi | None = None
         self._error: BaseException | None = None
         self._thread: threading.Thread | None = None
 
-    def start(self, server: uvicorn.Server, station: Station) -> None:
+    def start(self, server: uvicorn.Server, app: FastAPI, station: Station) -> None:
         self._thread = threading.Thread(
-            target=self._run, args=(server, station), name="clinician-ui-start", daemon=True
+            target=self._run, args=(server, app, station), name="clinician-ui-start", daemon=True
         )
         self._thread.start()
 
-    def _run(self, server: uvicorn.Server, station: Station) -> None:
-        state = self.app.state
+    def _run(self, server: uvicorn.Server, app: FastAPI, station: Station) -> None:
+        state = app.state
         try:
             # viser only once the API answers
             from web.clinician_ui import ClinicianUi  # noqa: PLC0415
@@ -150,20 +140,35 @@ def serve(settings: Settings, devices: StationConfig, *, out: TextIO = sys.stdou
     def stop_server(_error: BaseException) -> None:
         server.should_exit = True
 
-    def start_station(listening: uvicorn.Server) -> None:
+    def build_station() -> Station:
+        from server.station_service import Station  # noqa: PLC0415
+
+        return Station.from_config(settings.station_id, devices)
+
+    def build_api() -> FastAPI:
+        from server.api import create_app  # noqa: PLC0415
+
+        return create_app(settings, station_startup=station)
+
+    def start_station(app: FastAPI) -> None:
         # After the app's lifespan asked for the station: the API attaches it before the page.
-        station.when_ready(lambda ready: page.start(listening, ready))
+        station.when_ready(lambda ready: page.start(server, app, ready))
         station.start()
 
-    station = StationStartup(lambda: Station.from_config(settings.station_id, devices), stop_server)
+    station = StationStartup(build_station, stop_server)
     atexit.register(station.close, "the station process exited")
     for stop_signal in STOP_SIGNALS:
         signal.signal(stop_signal, _stop_requested)
-    app = create_app(settings, station_startup=station)
-    page = LateClinicianUi(app, out)
+    api = LateApi(
+        build_api,
+        lambda: api_starting_report(settings),
+        when_started=start_station,
+        when_failed=stop_server,
+    )
+    page = LateClinicianUi(out)
     server = StationServer(
         uvicorn.Config(
-            app,
+            api,
             host=settings.host,
             port=settings.http_port,
             log_level="warning",
@@ -173,7 +178,6 @@ def serve(settings: Settings, devices: StationConfig, *, out: TextIO = sys.stdou
         ),
         station,
         out,
-        when_listening=start_station,
     )
     try:
         print(f"FES Station {settings.station_id}: devices {devices.source}", file=out)
@@ -186,6 +190,13 @@ def serve(settings: Settings, devices: StationConfig, *, out: TextIO = sys.stdou
             page.stop()
         finally:
             station.close("the station server stopped")
+    if api.error is not None:
+        from server.db import MigrationError  # noqa: PLC0415
+
+        if not isinstance(api.error, MigrationError):
+            raise api.error
+        print(f"fes-station: error: {api.error}", file=sys.stderr, flush=True)
+        return 1
     if station.error is not None:
         raise station.error
     return 0 if server.started else 1

@@ -14,8 +14,10 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 from enum import StrEnum
+from typing import TYPE_CHECKING
 
-from server.station_service import Station
+if TYPE_CHECKING:  # the device stack is imported by whoever builds the station, when it does
+    from server.station_service import Station
 
 
 class StartupState(StrEnum):

@@ -6,6 +6,7 @@ deadline, so a slow machine makes a test slower, never wrong.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Iterable
 from typing import TypeVar
@@ -50,3 +51,17 @@ def gathered(into: list[T], more: Iterable[T]) -> list[T]:
     """``into`` after appending ``more``: for a predicate that collects while it waits."""
     into.extend(more)
     return into
+
+
+def held(
+    call: Callable[[], T], timeout_s: float = DEFAULT_TIMEOUT_S
+) -> tuple[threading.Event, Callable[[], T]]:
+    """``call``, made to wait until the returned event is set: a thread that runs it stops at a
+    known point until the test lets it go (failing if the test never does)."""
+    release = threading.Event()
+
+    def held_call() -> T:
+        assert release.wait(timeout_s), f"not released within {timeout_s} s"
+        return call()
+
+    return release, held_call

@@ -2,6 +2,6 @@
 services that own the versioning, audit and recording rules."""
 
 from server.db.engine import make_engine, make_session_factory
-from server.db.migrate import alembic_config, migrate
+from server.db.migrate import MigrationError, alembic_config, migrate
 
-__all__ = ["alembic_config", "make_engine", "make_session_factory", "migrate"]
+__all__ = ["MigrationError", "alembic_config", "make_engine", "make_session_factory", "migrate"]

@@ -32,8 +32,15 @@ def alembic_config(url: str | URL) -> Config:
     return config
 
 
+class MigrationError(RuntimeError):
+    """The database could not be migrated; the message is one line naming the database (its
+    password hidden) and the cause, which is chained."""
+
+
 def migrate(url: str | URL, revision: str = "head") -> None:
-    """Upgrade the database at ``url`` to ``revision`` (default: the newest schema)."""
+    """Upgrade the database at ``url`` to ``revision`` (default: the newest schema); any
+    failure (unreachable, a revision this code does not know, a failing step) is a
+    :class:`MigrationError`."""
     engine = make_engine(url)
     try:
         # One connection and one transaction: on PostgreSQL a failed migration leaves nothing
@@ -42,5 +49,13 @@ def migrate(url: str | URL, revision: str = "head") -> None:
             config = alembic_config(url)
             config.attributes["connection"] = connection
             command.upgrade(config, revision)
+    except Exception as error:
+        # The first line only: a driver's message goes on with the SQL and a link.
+        lines = str(error).strip().splitlines()
+        cause = type(error).__name__ + (f": {lines[0]}" if lines else "")
+        database = make_url(url).render_as_string(hide_password=True)
+        raise MigrationError(
+            f"the database {database} could not be migrated to {revision}: {cause}"
+        ) from error
     finally:
         engine.dispose()

@@ -1,9 +1,9 @@
 """The station's health: database, version, recording, and (once attached) devices and timing.
 
-``starting`` while the station's devices are being built (``fes-station serve`` answers before
-they are ready); ``degraded`` when the database is unreachable or the current session is not
-being stored (``problems`` names why: a failing write, a stopped recorder, a state change not
-stored yet).
+``starting`` while the station's API and database are being opened and then while its devices
+are being built (``fes-station serve`` answers before either is ready); ``degraded`` when the
+database is unreachable or the current session is not being stored (``problems`` names why: a
+failing write, a stopped recorder, a state change not stored yet).
 """
 
 from __future__ import annotations
@@ -14,11 +14,14 @@ from importlib.metadata import PackageNotFoundError, version
 from typing import Any, Protocol
 
 from sqlalchemy import Engine, text
+from sqlalchemy.engine import make_url
 from sqlalchemy.exc import SQLAlchemyError
 
 from server.settings import Settings
 
 PACKAGE_NAME = "fes-station"
+API_STARTING = "the station's API is starting: its database is not open yet"
+DEVICES_STARTING = "the station's devices are starting"
 
 
 class RuntimeStatus(Protocol):
@@ -81,7 +84,7 @@ def check_health(
     if recording is not None:
         problems.append(recording)
     if starting:
-        problems.append("the station's devices are starting")
+        problems.append(DEVICES_STARTING)
     return HealthReport(
         status="starting" if starting else "degraded" if problems else "ok",
         database=DatabaseHealth(reachable=reachable, backend=engine.dialect.name),
@@ -90,4 +93,21 @@ def check_health(
         problems=problems,
         devices=None if runtime is None else runtime.device_status(),
         runtime_timing=None if runtime is None else runtime.timing_statistics(),
+    )
+
+
+def api_starting_report(settings: Settings) -> HealthReport:
+    """The report before the API has opened the database (``fes-station serve`` answers while
+    it imports the API and migrates the database): nothing is probed, so the database counts
+    as not reachable yet, and the devices are not being built yet either."""
+    return HealthReport(
+        status="starting",
+        database=DatabaseHealth(
+            reachable=False, backend=make_url(settings.database_url).get_backend_name()
+        ),
+        version=package_version(),
+        station_id=settings.station_id,
+        problems=[API_STARTING, DEVICES_STARTING],
+        devices=None,
+        runtime_timing=None,
     )

@@ -64,9 +64,9 @@ def test_the_ui_starts_on_start_with_the_apps_services_prints_its_port_and_stops
         SimpleNamespace(should_exit=False),
     )
     app = _app(tmp_path)
-    ui = LateClinicianUi(app, out)
-    assert _Ui.made == []  # nothing before the API listens and the station is ready
-    ui.start(cast(uvicorn.Server, server), station)
+    ui = LateClinicianUi(out)
+    assert _Ui.made == []  # nothing before the API has started and the station is ready
+    ui.start(cast(uvicorn.Server, server), app, station)
     ui.stop()
     [(services, kwargs)] = _Ui.made
     assert services == UiServices(app.state.settings, "factory", "sessions", station)  # type: ignore[arg-type]
@@ -82,13 +82,13 @@ def test_a_ui_that_cannot_start_stops_the_server_and_is_raised(
 ) -> None:
     monkeypatch.setattr(web.clinician_ui, "ClinicianUi", _Unstartable)
     out, server = io.StringIO(), SimpleNamespace(should_exit=False)
-    ui = LateClinicianUi(_app(tmp_path), out)
-    ui.start(cast(uvicorn.Server, server), cast(Station, object()))
+    ui = LateClinicianUi(out)
+    ui.start(cast(uvicorn.Server, server), _app(tmp_path), cast(Station, object()))
     with pytest.raises(OSError, match="cannot bind"):
         ui.stop()
     assert server.should_exit is True
     assert out.getvalue() == ""
 
 
-def test_a_ui_never_started_stops_quietly(tmp_path: Path) -> None:
-    LateClinicianUi(_app(tmp_path), io.StringIO()).stop()
+def test_a_ui_never_started_stops_quietly() -> None:
+    LateClinicianUi(io.StringIO()).stop()

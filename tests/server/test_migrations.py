@@ -13,9 +13,12 @@ from alembic.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Constraint, Index, inspect, text
 from sqlalchemy.engine import URL
+from sqlalchemy.exc import OperationalError
 
-from server.db import alembic_config, make_engine, migrate
+from server.db import MigrationError, alembic_config, make_engine, migrate
 from server.db.base import Base
+from tests.server.db_tables import table_names
+from tests.server.loopback import free_port
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 APP_TABLES = {
@@ -38,14 +41,6 @@ APP_TABLES = {
 POSTGRES_IDENTIFIER_LIMIT = 63
 
 
-def _tables(url: URL) -> set[str]:
-    engine = make_engine(url)
-    try:
-        return set(inspect(engine).get_table_names())
-    finally:
-        engine.dispose()
-
-
 def _scripts() -> ScriptDirectory:
     return ScriptDirectory.from_config(alembic_config("sqlite:///unused.sqlite3"))
 
@@ -65,7 +60,7 @@ def _revision(url: URL) -> str | None:
         engine.dispose()
 
 
-def test_models_cover_exactly_the_app_tables() -> None:
+def test_models_cover_exactly_the_apptable_names() -> None:
     assert set(Base.metadata.tables) == APP_TABLES
 
 
@@ -80,15 +75,15 @@ def test_the_migrations_are_one_line_from_a_single_base_to_a_single_head() -> No
 
 def test_upgrade_downgrade_upgrade(database_url: URL) -> None:
     migrate(database_url)
-    assert _tables(database_url) == APP_TABLES | {"alembic_version"}
+    assert table_names(database_url) == APP_TABLES | {"alembic_version"}
     assert _revision(database_url) == _head()
 
     command.downgrade(alembic_config(database_url), "base")
-    assert _tables(database_url) == {"alembic_version"}
+    assert table_names(database_url) == {"alembic_version"}
     assert _revision(database_url) is None
 
     migrate(database_url)
-    assert _tables(database_url) == APP_TABLES | {"alembic_version"}
+    assert table_names(database_url) == APP_TABLES | {"alembic_version"}
     assert _revision(database_url) == _head()
 
 
@@ -97,10 +92,10 @@ def test_emg_revision_down_and_up(database_url: URL) -> None:
     and its saved rows are immutable for raw SQL too."""
     migrate(database_url)
     command.downgrade(alembic_config(database_url), "0001")
-    assert _tables(database_url) == APP_TABLES - {"emg_chunks"} | {"alembic_version"}
+    assert table_names(database_url) == APP_TABLES - {"emg_chunks"} | {"alembic_version"}
     assert _revision(database_url) == "0001"
     command.upgrade(alembic_config(database_url), "0002")
-    assert _tables(database_url) == APP_TABLES | {"alembic_version"}
+    assert table_names(database_url) == APP_TABLES | {"alembic_version"}
     assert _revision(database_url) == "0002"
     engine = make_engine(database_url)
     try:
@@ -163,7 +158,7 @@ def test_migrate_works_from_any_working_directory(
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
     migrate(sqlite_url)
-    assert _tables(sqlite_url) == APP_TABLES | {"alembic_version"}
+    assert table_names(sqlite_url) == APP_TABLES | {"alembic_version"}
     assert list(elsewhere.iterdir()) == []
 
 
@@ -178,4 +173,22 @@ def test_alembic_ini_reads_the_url_from_settings(
     command.upgrade(Config(str(REPO_ROOT / "alembic.ini")), "head")
     database = data_dir / "fes-station.sqlite3"
     assert database.is_file()
-    assert _tables(URL.create("sqlite", database=str(database))) == APP_TABLES | {"alembic_version"}
+    url = URL.create("sqlite", database=str(database))
+    assert table_names(url) == APP_TABLES | {"alembic_version"}
+
+
+def test_a_failed_migration_is_one_line_naming_the_database_but_not_its_password() -> None:
+    port = free_port()  # nothing listens there
+    url = URL.create(
+        "postgresql+psycopg", "station", "s3cret-pw", "127.0.0.1", port, database="fes"
+    )
+    with pytest.raises(MigrationError) as failed:
+        migrate(url)
+    message = str(failed.value)
+    assert message.startswith(
+        f"the database postgresql+psycopg://station:***@127.0.0.1:{port}/fes could not be "
+        "migrated to head: OperationalError: "
+    )
+    assert "\n" not in message
+    assert "s3cret-pw" not in message
+    assert isinstance(failed.value.__cause__, OperationalError)

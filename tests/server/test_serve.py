@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+import sqlite3
 import stat
 import subprocess
 import threading
@@ -176,4 +177,28 @@ def test_a_station_that_cannot_start_stops_serve_with_its_error(tmp_path: Path) 
     )
     assert result.returncode == 1
     assert "DeviceAbsent: Cannot open /nonexistent/ttyUSB9 for the RehaStim 2" in result.stderr
+    assert "Clinician UI:" not in result.stdout
+
+
+def test_a_database_that_cannot_be_migrated_stops_serve_with_one_line(tmp_path: Path) -> None:
+    # A database migrated by a newer FES Station: its revision is unknown here.
+    data_dir = tmp_path / "var"
+    data_dir.mkdir(mode=0o700)
+    database = data_dir / DATABASE_FILENAME
+    with sqlite3.connect(database) as connection:
+        connection.execute("CREATE TABLE alembic_version (version_num VARCHAR(32) PRIMARY KEY)")
+        connection.execute("INSERT INTO alembic_version VALUES ('deadbeef')")
+    database.chmod(0o600)
+    command = [
+        *FES_STATION, "serve", "--port", str(free_port()), "--ui-port", str(free_port()),
+        "--data-dir", str(data_dir),
+    ]  # fmt: skip
+    result = subprocess.run(
+        command, check=False, capture_output=True, text=True, timeout=START_DEADLINE_S
+    )
+    assert (result.returncode, result.stderr) == (
+        1,
+        f"fes-station: error: the database sqlite:///{database} could not be migrated to "
+        "head: CommandError: Can't locate revision identified by 'deadbeef'\n",
+    )
     assert "Clinician UI:" not in result.stdout

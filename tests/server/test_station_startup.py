@@ -4,7 +4,7 @@ and the app meanwhile (health ``starting`` with 503, sessions refused with 409, 
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import cast
 
@@ -17,7 +17,7 @@ from server.station_service import Station
 from server.station_startup import StartupState, StationStartup
 from tests.server.api_settings import settings_for
 from tests.server.station_api import PROTOCOL, StationApi, Wiring, logged_in
-from tests.waiting import wait_until
+from tests.waiting import held, wait_until
 
 DEADLINE_S = 20.0
 
@@ -35,20 +35,9 @@ class _Station:
         self.calls.append(("close", reason))
 
 
-def _gated(build: Callable[[], Station]) -> tuple[threading.Event, Callable[[], Station]]:
-    """``build``, run only once the returned event is set."""
-    gate = threading.Event()
-
-    def gated_build() -> Station:
-        assert gate.wait(DEADLINE_S)
-        return build()
-
-    return gate, gated_build
-
-
 def test_the_station_is_handed_on_once_built_in_the_order_asked() -> None:
     station = _Station()
-    gate, build = _gated(lambda: cast(Station, station))
+    gate, build = held(lambda: cast(Station, station), DEADLINE_S)
     startup = StationStartup(build)
     handed: list[tuple[str, object]] = []
     startup.when_ready(lambda ready: handed.append(("app", ready)))
@@ -65,7 +54,7 @@ def test_the_station_is_handed_on_once_built_in_the_order_asked() -> None:
 
 def test_a_stop_during_the_build_closes_the_station_and_hands_it_to_no_one() -> None:
     station = _Station()
-    gate, build = _gated(lambda: cast(Station, station))
+    gate, build = held(lambda: cast(Station, station), DEADLINE_S)
     startup = StationStartup(build)
     handed: list[Station] = []
     startup.when_ready(handed.append)
@@ -102,8 +91,9 @@ def starting(sqlite_url: URL, tmp_path: Path) -> Iterator[tuple[StationApi, thre
     """An app whose station is built (simulated, virtual clock) once the event is set."""
     settings = settings_for(tmp_path, sqlite_url)
     wiring = Wiring()
-    gate, build = _gated(
-        lambda: Station.from_config(settings.station_id, virtual=True, wrap_devices=wiring.wrap)
+    gate, build = held(
+        lambda: Station.from_config(settings.station_id, virtual=True, wrap_devices=wiring.wrap),
+        DEADLINE_S,
     )
     startup = StationStartup(build)
     for api in logged_in(create_app(settings, station_startup=startup), wiring):
