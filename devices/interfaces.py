@@ -20,12 +20,13 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from types import TracebackType
-from typing import Protocol, Self, runtime_checkable
-
-import numpy as np
+from typing import TYPE_CHECKING, Protocol, Self, runtime_checkable
 
 from control_core.signals import PulseCommand
 from devices.stimulator_limits import StimulatorLimits
+
+if TYPE_CHECKING:  # in annotations only: the station's configuration imports this, not numpy
+    import numpy as np
 
 
 class DeviceState(StrEnum):

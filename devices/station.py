@@ -62,22 +62,27 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any, NamedTuple, Self, overload
+from typing import TYPE_CHECKING, Any, NamedTuple, Self, overload
 
 from devices.emulator_registry import ROLES, RunningEmulator, start_emulators, stop_emulators
-from devices.framed.codec import FrameSpec, FrameSpecFileError, load_frame_spec
-from devices.framed.driver import (
+from devices.framed.codec import (
     BUILTIN_SPECS,
-    FramedAngleEncoder,
-    FramedEmgAmplifier,
+    FrameSpec,
+    FrameSpecFileError,
     builtin_spec,
+    load_frame_spec,
 )
-from devices.fusion.driver import FusedAngleSource, parse_gyro_axis
 from devices.interfaces import AngleSource, EmgAmplifier, Stimulator
-from devices.razor.driver import SENSOR_OUTPUT, RazorImu, RazorMode
-from devices.simulated.config import load_subject_config
-from devices.simulated.rig import SimulatedRig, make_simulated_rig
-from devices.subject_drive import SubjectDrive, make_subject_drive
+from devices.razor.driver import RazorMode
+
+# The drivers and the simulated subject (numpy, scipy) are imported when a station is built
+# (:func:`_build`): reading a configuration, as ``fes-station serve`` does before it listens,
+# needs none of them.
+if TYPE_CHECKING:
+    from devices.framed.driver import FramedAngleEncoder
+    from devices.razor.driver import RazorImu
+    from devices.simulated.rig import SimulatedRig
+    from devices.subject_drive import SubjectDrive
 
 STIMULATOR, EMG, IMU, ANGLE_ENCODER = "stimulator", "emg", "imu", "angle_encoder"
 DEVICE_ROLES = (STIMULATOR, EMG, IMU, ANGLE_ENCODER)
@@ -293,6 +298,9 @@ def _role(role: str, value: object, base_dir: Path) -> RoleConfig:
                 f"{role}.mode", f"must be one of {modes}, got {table['mode']!r}"
             ) from None
     if "gyro_axis" in table:
+        # The fusion driver imports numpy (see the imports at the top).
+        from devices.fusion.driver import parse_gyro_axis  # noqa: PLC0415
+
         axis = table["gyro_axis"]
         try:
             parse_gyro_axis(axis if isinstance(axis, str) else "")
@@ -485,6 +493,14 @@ def build_station(config: StationConfig = DEFAULT_CONFIG) -> StationDevices:
 
 
 def _build(config: StationConfig, devices: StationDevices) -> None:
+    # Imported here, not with the configuration (see the imports at the top).
+    from devices.framed.driver import FramedAngleEncoder, FramedEmgAmplifier  # noqa: PLC0415
+    from devices.fusion.driver import FusedAngleSource  # noqa: PLC0415
+    from devices.razor.driver import SENSOR_OUTPUT, RazorImu  # noqa: PLC0415
+    from devices.simulated.config import load_subject_config  # noqa: PLC0415
+    from devices.simulated.rig import make_simulated_rig  # noqa: PLC0415
+    from devices.subject_drive import make_subject_drive  # noqa: PLC0415
+
     if any(role.kind == SIMULATED for role in config.roles):
         devices.rig = make_simulated_rig(load_subject_config(config.subject), config.seed)
         devices.channels = _channels_of(devices.rig.channels)

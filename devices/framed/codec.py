@@ -279,6 +279,21 @@ ANGLE_ENCODER_INT16_200HZ = FrameSpec(
 )
 
 
+#: The built-in stream descriptions, by the name used in the station configuration
+#: (``driver = "framed-emg:<name>"`` / ``"framed-angle:<name>"``).
+BUILTIN_SPECS: dict[str, FrameSpec] = {
+    spec.name: spec for spec in (EMG_INT24_2CH_4KHZ, ANGLE_ENCODER_INT16_200HZ)
+}
+
+
+def builtin_spec(name: str) -> FrameSpec:
+    """The built-in FrameSpec called ``name``; the error lists the known names."""
+    try:
+        return BUILTIN_SPECS[name]
+    except KeyError:
+        raise ArgumentRangeError("spec", name, ", ".join(sorted(BUILTIN_SPECS))) from None
+
+
 @dataclass(frozen=True)
 class Frame:
     """One decoded frame: ``samples[i][ch]`` in the spec's unit, per-sample ``triggers``.

@@ -38,12 +38,6 @@ from devices.framed.codec import (
 from devices.interfaces import AngleSample, DeviceFault, DeviceState, DeviceTimeout, EmgFrames
 from devices.serial_sensor import SampleBuffer, SerialSensor
 
-#: The built-in stream descriptions, by the name used in the station configuration
-#: (``driver = "framed-emg:<name>"`` / ``"framed-angle:<name>"``).
-BUILTIN_SPECS: dict[str, FrameSpec] = {
-    spec.name: spec for spec in (EMG_INT24_2CH_4KHZ, ANGLE_ENCODER_INT16_200HZ)
-}
-
 #: 30 kB/s of the built-in EMG spec needs ≥ 300 kbaud; 460 800 is the next standard rate
 #: (docs/devices.md; FrameSpec.min_baud_8n1).
 DEFAULT_EMG_BAUD = 460800
@@ -60,14 +54,6 @@ ANGLE_BUFFER_SAMPLES = 200
 #: Unit of a spec → volts (EMG) or radians (angle).
 _VOLTS_PER_UNIT = {"V": 1.0, "mV": 1e-3, "uV": 1e-6, "µV": 1e-6}
 _RADIANS_PER_UNIT = {"rad": 1.0, "deg": math.pi / 180.0}
-
-
-def builtin_spec(name: str) -> FrameSpec:
-    """The built-in FrameSpec called ``name``; the error lists the known names."""
-    try:
-        return BUILTIN_SPECS[name]
-    except KeyError:
-        raise ArgumentRangeError("spec", name, ", ".join(sorted(BUILTIN_SPECS))) from None
 
 
 class FramedSensor(SerialSensor):

@@ -1,6 +1,6 @@
 """The command line starts at once: its parser and every ``--help`` load none of the heavy
 modules a command uses (those are imported when the command runs), and ``serve`` answers its
-health check before its devices are built."""
+health check before it imports the API, the database's migrations or its devices."""
 
 from __future__ import annotations
 
@@ -59,6 +59,38 @@ def test_the_probe_sees_a_heavy_import() -> None:
     assert "sqlalchemy.orm" in loaded
     assert "numpy" in loaded  # the angle encoder's emulator computes with it
     assert "devices.framed.angle_emulator" in loaded
+
+
+#: What serve imports only once it listens: the API, the ORM and Alembic, the device stack.
+SERVE_LATER_PACKAGES = ("fastapi", "starlette", "alembic", "numpy", "scipy", "viser", "matplotlib")
+
+# Runs `fes-station serve` up to the call that starts the server, then prints the heavy modules
+# loaded by then (the serve command's own imports, its settings and its station file).
+_SERVE_PROBE = """
+import json, sys
+import fes_station.serve
+from fes_station.cli import main
+heavy = set(sys.argv[2:])
+def loaded(*_args, **_kwargs):
+    print(json.dumps(sorted(
+        name for name in sys.modules
+        if name.split(".")[0] in heavy or name == "sqlalchemy.orm"
+        or (name.startswith("devices.") and name.endswith(("emulator", "rig")))
+    )))
+    return 0
+fes_station.serve.serve = loaded
+sys.exit(main(["serve", "--data-dir", sys.argv[1]]))
+"""
+
+
+def test_serve_imports_no_api_migration_or_device_stack_before_it_listens(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [sys.executable, "-c", _SERVE_PROBE, str(tmp_path / "var"), *SERVE_LATER_PACKAGES],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert json.loads(result.stdout) == []
 
 
 @pytest.mark.timing
