@@ -2,10 +2,10 @@
 
 Prints the median wall time of a few runs of ``fes-station --help``, of every sub-command's
 ``--help``, and of ``fes-station serve`` (simulated devices, a temporary data directory, free
-loopback ports) until ``GET /api/v1/health`` first answers (503 ``starting`` while the devices
-are being built) and until it answers 200 (``ok``: the station is ready); each also as a ratio
-to the median of ``python -c pass``. Goals: every ``--help`` <= 0.3 s, ``serve`` answering
-<= 2 s (not met yet; tests/budgets.py guards the figure reached).
+loopback ports) until ``GET /api/v1/health`` first answers (503 ``starting`` while the API and
+then the devices start) and until it answers 200 (``ok``: the station is ready); each also as a
+ratio to the median of ``python -c pass``. Goals (tests/budgets.py): every ``--help`` <= 0.3 s,
+``serve`` answering <= 2 s.
 
     .venv/bin/python bench/cli_startup.py [--repeats 5] [--serve-repeats 3]
 """

@@ -14,14 +14,14 @@ EMERGENCY_STOP_REPLY_S = 0.1
 HELP_REPLY_S = 0.3
 """``fes-station ... --help``, from process start to exit (median of three)."""
 
-SERVE_HEALTH_ANSWER_S = 3.5
+SERVE_HEALTH_ANSWER_S = 2.0
 """``fes-station serve`` (simulated devices), from process start to ``/health`` answering (503
-``starting`` while the devices are built, or 200): median of three.
+``starting`` while the API, the database and then the devices start, or 200): median of three.
 
-The goal is 2 s and is not met yet: on an idle 2-core machine serve first answers after 2.5-2.9 s,
-nearly all of it imports the API needs before it can listen (FastAPI and the request models,
-SQLAlchemy, alembic for the migration, uvicorn). This budget guards against a regression from
-there; ``bench/cli_startup.py`` prints the figure against the goal."""
+The goal for a 2-core machine. serve listens before it imports the API and Alembic, migrates the
+database or builds its devices (``fes_station/late_api.py``), so this is Python's start, the
+command line, the settings (pydantic, SQLAlchemy's URL parsing) and uvicorn: about 1 s of CPU
+time; ``bench/cli_startup.py`` prints the figure beside ``python -c pass``."""
 
 TICK_COMMIT_S = 1.0
 """From a tick entering the ring to its being committed (visible to another connection): so a
