@@ -18,7 +18,8 @@ router = APIRouter(tags=["health"])
     responses={
         status.HTTP_503_SERVICE_UNAVAILABLE: {
             "model": HealthRead,
-            "description": "Degraded: the database is unreachable (``problems`` says so).",
+            "description": "Degraded (the database is unreachable) or starting (the API or "
+            "the station's devices are not ready yet): ``problems`` says which.",
         }
     },
 )
