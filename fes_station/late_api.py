@@ -16,8 +16,8 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
-from collections.abc import Callable, Iterable
-from typing import TYPE_CHECKING, Any, Generic, TypeVar
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Generic, NamedTuple, TypeVar
 
 if TYPE_CHECKING:
     from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -35,14 +35,27 @@ RETRY_AFTER_S = 1
 AppT = TypeVar("AppT", bound="ASGIApp")
 
 
-def _json_answer(status: int, body: object) -> tuple[int, list[tuple[bytes, bytes]], bytes]:
-    content = json.dumps(body).encode()
-    headers = [
-        (b"content-type", b"application/json"),
-        (b"content-length", str(len(content)).encode()),
-        (b"retry-after", str(RETRY_AFTER_S).encode()),
-    ]
-    return status, headers, content
+class _Answer(NamedTuple):
+    """A 503 with a JSON body, and when to ask again."""
+
+    body: bytes
+
+    @classmethod
+    def of(cls, body: object) -> _Answer:
+        return cls(json.dumps(body).encode())
+
+    async def send(self, send: Send, kind: str) -> None:
+        """Send it as an ``http.response`` or a ``websocket.http.response`` (``kind``)."""
+        headers = [
+            (b"content-type", b"application/json"),
+            (b"content-length", str(len(self.body)).encode()),
+            (b"retry-after", str(RETRY_AFTER_S).encode()),
+        ]
+        await send({"type": f"{kind}.start", "status": 503, "headers": headers})
+        await send({"type": f"{kind}.body", "body": self.body})
+
+
+_REFUSAL = _Answer.of({"detail": API_STARTING_DETAIL})
 
 
 class _AppLifespan:
@@ -81,24 +94,25 @@ class _AppLifespan:
 class LateApi(Generic[AppT]):
     """An ASGI app that stands in for ``build()``'s app until that app has started.
 
-    ``build`` runs on a thread of its own once uvicorn's lifespan starts (so uvicorn listens
-    first); ``starting_health`` is the health check's body meanwhile. ``when_started(app)`` runs on
-    the event loop once the app's lifespan has started, ``when_failed`` with the error if the
-    build or the lifespan's start failed. A lifespan shutdown before the app started waits
-    for the build (and the app's start, if under way) to end, then shuts the app down: no
-    start is left half-way, and an app not started yet is never started.
+    ``build`` runs on a thread of its own once uvicorn's lifespan starts, so uvicorn listens
+    without waiting for it; ``starting_health`` is the health check's body meanwhile.
+    ``when_started(app)`` runs on the event loop once the app's lifespan has started,
+    ``when_failed`` with the error if the build or the lifespan's start failed. A lifespan
+    shutdown before the app started waits for the build (and the app's start, if under way)
+    to end, then shuts the app down: no start is left half-way, and an app not started yet is
+    never started.
     """
 
     def __init__(
         self,
         build: Callable[[], AppT],
-        starting_health: Callable[[], HealthReport],
+        starting_health: HealthReport,
         *,
         when_started: Callable[[AppT], None] = lambda _app: None,
         when_failed: Callable[[BaseException], None] = lambda _error: None,
     ) -> None:
         self._build = build
-        self._starting_health = starting_health
+        self._health_answer = _Answer.of(dataclasses.asdict(starting_health))
         self._when_started = when_started
         self._when_failed = when_failed
         self._app: AppT | None = None
@@ -153,21 +167,11 @@ class LateApi(Generic[AppT]):
             self._when_started(app)
 
     async def _refuse(self, scope: Scope, send: Send) -> None:
-        if scope["type"] == "http" and scope["path"] == HEALTH_PATH:
-            answer = _json_answer(503, dataclasses.asdict(self._starting_health()))
-        else:
-            answer = _json_answer(503, {"detail": API_STARTING_DETAIL})
+        is_health = scope["type"] == "http" and scope["path"] == HEALTH_PATH
+        answer = self._health_answer if is_health else _REFUSAL
         if scope["type"] == "http":
-            await _send_http(send, "http.response", answer)
+            await answer.send(send, "http.response")
         elif "websocket.http.response" in scope.get("extensions", {}):
-            await _send_http(send, "websocket.http.response", answer)
+            await answer.send(send, "websocket.http.response")
         else:  # the server cannot answer a handshake with a status: "try again later"
             await send({"type": "websocket.close", "code": 1013})
-
-
-async def _send_http(
-    send: Send, kind: str, answer: tuple[int, Iterable[tuple[bytes, bytes]], bytes]
-) -> None:
-    status, headers, body = answer
-    await send({"type": f"{kind}.start", "status": status, "headers": list(headers)})
-    await send({"type": f"{kind}.body", "body": body})

@@ -161,7 +161,7 @@ def serve(settings: Settings, devices: StationConfig, *, out: TextIO = sys.stdou
         signal.signal(stop_signal, _stop_requested)
     api = LateApi(
         build_api,
-        lambda: api_starting_report(settings),
+        api_starting_report(settings),
         when_started=start_station,
         when_failed=stop_server,
     )

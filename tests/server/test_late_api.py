@@ -54,7 +54,7 @@ def test_until_the_app_started_only_health_answers_and_the_database_is_untouched
     settings = settings_for(tmp_path, sqlite_url)
     gate, build = held(_app_of(settings), DEADLINE_S)
     started: list[FastAPI] = []
-    late = LateApi(build, lambda: api_starting_report(settings), when_started=started.append)
+    late = LateApi(build, api_starting_report(settings), when_started=started.append)
     with served_on_loopback(late) as served, httpx.Client(base_url=served.url) as http:
         health = http.get(HEALTH_PATH)
         assert health.status_code == 503
@@ -101,7 +101,7 @@ def test_a_failed_migration_is_kept_and_reported_and_requests_stay_refused(
     started: list[FastAPI] = []
     late = LateApi(
         _app_of(settings),
-        lambda: api_starting_report(settings),
+        api_starting_report(settings),
         when_started=started.append,
         when_failed=failures.append,
     )
@@ -150,11 +150,13 @@ class _Lifespan:
             await asyncio.sleep(0)
 
 
-def test_a_stop_before_the_app_is_built_never_starts_it() -> None:
+def test_a_stop_before_the_app_is_built_never_starts_it(sqlite_url: URL, tmp_path: Path) -> None:
     app = _RecordingApp()
     gate, build = held(lambda: app, DEADLINE_S)
     started: list[_RecordingApp] = []
-    late = LateApi(build, lambda: pytest.fail("no request"), when_started=started.append)
+    late = LateApi(
+        build, api_starting_report(settings_for(tmp_path, sqlite_url)), when_started=started.append
+    )
 
     async def scenario() -> list[Message]:
         lifespan = _Lifespan(late)
@@ -171,7 +173,9 @@ def test_a_stop_before_the_app_is_built_never_starts_it() -> None:
     assert (app.received, started, late.started, late.error) == ([], [], False, None)
 
 
-def test_a_built_app_is_started_once_and_shut_down_with_the_server() -> None:
+def test_a_built_app_is_started_once_and_shut_down_with_the_server(
+    sqlite_url: URL, tmp_path: Path
+) -> None:
     app = _RecordingApp()
     started: list[_RecordingApp] = []
 
@@ -182,7 +186,11 @@ def test_a_built_app_is_started_once_and_shut_down_with_the_server() -> None:
             started.append(built)
             ready.set()
 
-        late = LateApi(lambda: app, lambda: pytest.fail("no request"), when_started=when_started)
+        late = LateApi(
+            lambda: app,
+            api_starting_report(settings_for(tmp_path, sqlite_url)),
+            when_started=when_started,
+        )
         lifespan = _Lifespan(late)
         await lifespan.ask("lifespan.startup")
         await asyncio.wait_for(ready.wait(), DEADLINE_S)
