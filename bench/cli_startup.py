@@ -48,13 +48,14 @@ def _free_port() -> int:
 
 
 def _health_status(url: str) -> int | None:
-    """The health check's HTTP status, None while nothing listens."""
+    """The health check's HTTP status, None while nothing listens (or nothing answered within
+    the timeout: on a loaded machine a start-up thread may hold the interpreter that long)."""
     try:
         with urllib.request.urlopen(url, timeout=1.0) as response:
             return response.status
     except urllib.error.HTTPError as error:
         return error.code
-    except (urllib.error.URLError, ConnectionError):
+    except (urllib.error.URLError, ConnectionError, TimeoutError):
         return None
 
 
