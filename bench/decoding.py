@@ -7,7 +7,10 @@ costing a CRC; Razor text: random bytes
 without a newline; Razor binary: random bytes before any synch reply). The same measurement
 runs on the decoders of ``--baseline``, a git revision whose ``devices/`` package is extracted
 to a temporary folder that a subprocess imports first; the table prints both in MB/s and their
-ratio.
+ratio, and each goal beside it: one call decodes ScienceMode 2 and the framed sensors at
+≥ 20 MB/s, Razor text at ≥ 10 MB/s. The framed decoder checks all candidates of a call at
+once (devices/framed/candidates.py), so its false-sync stream costs about one error record per
+header, most of it making the record.
 
     .venv/bin/python bench/decoding.py [--mb 4] [--baseline REV | --baseline none]
 
@@ -68,6 +71,17 @@ WORKLOADS: dict[str, tuple[Callable[[], Any], Callable[[int], bytes]]] = {
 }
 
 
+GOALS_MB_S = {
+    "ScienceMode 2, noise": 20.0,
+    "ScienceMode 2, no start byte": 20.0,
+    "framed EMG, noise": 20.0,
+    "framed EMG, no sync": 20.0,
+    "framed EMG, false syncs": 20.0,
+    "Razor text, no newline": 10.0,
+}
+"""The throughput each workload should reach in one call (MB/s)."""
+
+
 def measure(size: int) -> dict[str, float]:
     """MB/s of one feed call of ``size`` bytes, per workload."""
     rates = {}
@@ -114,12 +128,14 @@ def main() -> None:
     after = measure(size)
     before = None if args.baseline == "none" else measure_revision(args.baseline, size)
     print(f"one feed call of {args.mb:g} MB of garbage, MB/s")
-    header = f"{'decoder':<28} {'now':>9}"
+    header = f"{'decoder':<28} {'now':>9} {'goal':>11}"
     if before is not None:
         header += f" {args.baseline:>9} {'ratio':>7}"
     print(header)
     for name, rate in after.items():
-        line = f"{name:<28} {rate:9.1f}"
+        goal = GOALS_MB_S.get(name)
+        verdict = "" if goal is None else f"≥ {goal:g} {'met' if rate >= goal else 'NOT'}"
+        line = f"{name:<28} {rate:9.1f} {verdict:>11}"
         if before is not None:
             line += f" {before[name]:9.2f} {rate / before[name]:6.1f}×"
         print(line)

@@ -5,7 +5,8 @@ protocol (docs/devices.md), so their streams are described by a
 :class:`FrameSpec` — a frozen, validated dataclass — and handled by one encoder (for emulators and
 tests) and one incremental decoder. A real device becomes a new spec; a device with a structure
 this layout cannot express (stuffing, footer, variable length) becomes one small subclass of
-:class:`FrameDecoder` overriding :meth:`FrameDecoder._check` and/or :meth:`FrameDecoder._parse`.
+:class:`FrameDecoder` overriding :meth:`FrameDecoder._valid_candidates` and/or
+:meth:`FrameDecoder._parse`.
 
 Byte layout of one frame (all fields fixed-size, no stuffing)::
 
@@ -49,7 +50,6 @@ enums by name, ``sync`` as an array of byte values; unknown keys are errors that
 
 from __future__ import annotations
 
-import binascii
 import dataclasses
 import math
 import struct
@@ -57,77 +57,21 @@ import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
+from itertools import repeat
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
 
 from devices.errors import ArgumentRangeError
-from devices.stream_decoding import DiscardedBytes
+from devices.framed.candidates import checksums_match, sync_positions
+from devices.framed.checksums import Checksum
+from devices.stream_decoding import MAX_DISCARD_RECORD_BYTES, DiscardedBytes
 
 #: Serial bits per byte with 8N1 framing (start + 8 data + stop).
 BITS_PER_BYTE_8N1 = 10
 TRIGGER_STIMULUS_BIT = 0x01
-
-
-# --- Checksums --------------------------------------------------------------------------------
-
-
-def _crc_table(polynomial: int, width: int) -> tuple[int, ...]:
-    top, mask = 1 << (width - 1), (1 << width) - 1
-    table = []
-    for value in range(256):
-        crc = value << (width - 8)
-        for _ in range(8):
-            crc = ((crc << 1) ^ polynomial) & mask if crc & top else (crc << 1) & mask
-        table.append(crc)
-    return tuple(table)
-
-
-_CRC8_TABLE = _crc_table(0x07, 8)
-
-
-def crc8_07(data: bytes) -> int:
-    """CRC-8, polynomial 0x07, init 0, no reflection, no final XOR ("123456789" → 0xF4)."""
-    crc = 0
-    for byte in data:
-        crc = _CRC8_TABLE[crc ^ byte]
-    return crc
-
-
-def crc16_xmodem(data: bytes) -> int:
-    """CRC-16/XMODEM: polynomial 0x1021, init 0, no reflection ("123456789" → 0x31C3); the
-    standard library's CRC-CCITT with initial value 0 is exactly this one, in C."""
-    return binascii.crc_hqx(data, 0)
-
-
-def xor8(data: bytes) -> int:
-    """XOR of all bytes (detects every single-bit error, but not two flips in one bit column)."""
-    value = 0
-    for byte in data:
-        value ^= byte
-    return value
-
-
-class Checksum(Enum):
-    """Frame checksum; ``value`` is (name, size in bytes)."""
-
-    NONE = ("none", 0)
-    XOR8 = ("xor8", 1)
-    CRC8 = ("crc8-07", 1)
-    CRC16 = ("crc16-xmodem", 2)
-
-    @property
-    def size(self) -> int:
-        return self.value[1]
-
-    def compute(self, data: bytes) -> bytes:
-        """The checksum bytes for ``data`` (empty for NONE)."""
-        if self is Checksum.XOR8:
-            return bytes((xor8(data),))
-        if self is Checksum.CRC8:
-            return bytes((crc8_07(data),))
-        if self is Checksum.CRC16:
-            return crc16_xmodem(data).to_bytes(2, "big")
-        return b""
 
 
 class SampleFormat(Enum):
@@ -293,9 +237,13 @@ class Frame:
     dropped_frames: int
 
 
-@dataclass(frozen=True)
-class FrameDecodeError:
-    """Bytes the decoder discarded, and why. Returned by :class:`FrameDecoder`, never raised."""
+class FrameDecodeError(NamedTuple):
+    """Bytes the decoder discarded, and why. Returned by :class:`FrameDecoder`, never raised.
+
+    A named tuple, not a dataclass: noise with a false sync header every few bytes yields one
+    per header, and tuples of a string and bytes are the cheapest record to make and to
+    collect (the garbage collector stops tracking them).
+    """
 
     reason: str
     data: bytes
@@ -361,6 +309,11 @@ def encode_frame(
     return spec.sync + bytes(body) + spec.checksum.compute(bytes(body))
 
 
+_OUTSIDE = "bytes outside a frame (no sync header)"
+_FRAME, _FAILED, _INCOMPLETE = 0, 1, 2
+"""What a candidate the decoder visits is: a frame, a failed check, or not yet complete."""
+
+
 class FrameDecoder:
     """Incremental decoder: ``feed(bytes) -> list[Frame | FrameDecodeError]``, never raises.
 
@@ -370,6 +323,9 @@ class FrameDecoder:
     record when the next candidate header is found (or by :meth:`flush`), which makes the output
     independent of how the stream is split into chunks.
     """
+
+    failure_reason = "checksum mismatch"
+    """What a candidate that failed :meth:`_valid_candidates` is reported as."""
 
     def __init__(self, spec: FrameSpec) -> None:
         self.spec = spec
@@ -387,37 +343,52 @@ class FrameDecoder:
     def feed(self, data: bytes) -> list[Frame | FrameDecodeError]:
         """Add received bytes; return every frame and error record completed by them.
 
-        The scan runs by offset and drops the consumed bytes once per call, so one call costs
-        time linear in its input however much garbage it holds.
+        Every candidate of the buffer (a sync header) and its check are found at once
+        (:meth:`_walk`); the walk from candidate to candidate then only decides, in order,
+        which become frames and which are reported, and the consumed bytes are dropped once
+        per call, so one call costs time linear in its input however much garbage it holds.
+        Consecutive failed candidates, each reported up to the next one, become their records
+        in one step.
         """
         buf = self._buffer
         buf += data
         out: list[Frame | FrameDecodeError] = []
-        sync, frame_size = self.spec.sync, self.spec.frame_bytes
+        frame_size = self.spec.frame_bytes
+        held = bytes(buf)  # numpy reads and slices this copy; ``buf`` stays resizable
+        visited, kinds, run_ends = self._walk(held)
+        discards = self._discards
         position = 0
-        size = len(buf)
-        while position < size:
-            start = buf.find(sync, position)
-            if start != position:
-                # Keep a possible partial header at the end of the buffer.
-                end = start if start >= 0 else max(position, size - len(sync) + 1)
-                reason = "bytes outside a frame (no sync header)"
-                self._discards.add(buf, position, end, reason, out)
-                position = end
-                if start < 0:
-                    break
-                continue
-            self._discards.flush(out)
-            if size - position < frame_size:
+        i = 0
+        while i < len(visited):
+            start = visited[i]
+            if start > position:
+                discards.add(buf, position, start, _OUTSIDE, out)
+            discards.flush(out)
+            kind = kinds[i]
+            if kind == _INCOMPLETE:  # kept for the next call
+                position = start
                 break
-            frame = bytes(buf[position : position + frame_size])
-            reason = self._check(frame)
-            if reason:
-                self._discards.add(buf, position, position + 1, reason, out)
-                position += 1
+            if kind == _FRAME:
+                out.append(self._parse(held[start : start + frame_size]))
+                position = start + frame_size
+                i += 1
                 continue
-            out.append(self._parse(frame))
-            position += frame_size
+            end = run_ends[i]
+            if end > i:  # failed candidates each followed within one record by the next one
+                runs = map(held.__getitem__, map(slice, visited[i:end], visited[i + 1 : end + 1]))
+                out.extend(map(FrameDecodeError, repeat(self.failure_reason), runs))
+                position = visited[end]
+                i = end
+                continue
+            discards.add(buf, start, start + 1, self.failure_reason, out)
+            position = start + 1
+            i += 1
+        else:
+            # Keep a possible partial header at the end of the buffer.
+            end = max(position, len(held) - len(self.spec.sync) + 1)
+            if end > position:
+                discards.add(buf, position, end, _OUTSIDE, out)
+            position = end
         del buf[:position]
         return out
 
@@ -431,13 +402,59 @@ class FrameDecoder:
         self._discards.flush(out)
         return out
 
-    def _check(self, frame: bytes) -> str:
-        """Reason why a complete candidate frame is invalid, or "" if it is valid."""
-        checksum = self.spec.checksum
-        if not checksum.size:
-            return ""
-        body = frame[len(self.spec.sync) : -checksum.size]
-        return "" if checksum.compute(body) == frame[-checksum.size :] else "checksum mismatch"
+    def _walk(self, held: bytes) -> tuple[list[int], list[int], list[int]]:
+        """The candidates the walk of :meth:`feed` visits, in order, up to the first that is
+        incomplete: their positions, their kinds and, per candidate, where its run of failed
+        candidates each reported up to the next one ends (itself if it starts none).
+
+        The walk visits a frame's candidate and resumes at the frame's end, so candidates
+        inside a frame are never visited; after a failed candidate it resumes one byte
+        further, at the next candidate. So the frames are the valid candidates taken greedily
+        from the start, and every other candidate outside them is visited as failed.
+        """
+        spec = self.spec
+        frame_size = spec.frame_bytes
+        array = np.frombuffer(held, dtype=np.uint8)
+        starts = sync_positions(array, spec.sync)
+        n_complete = int(np.searchsorted(starts, len(held) - frame_size, side="right"))
+        valid = np.zeros(len(starts), dtype=bool)
+        valid[:n_complete] = self._valid_candidates(array, starts[:n_complete])
+        frames: list[int] = []
+        free = 0
+        for start in starts[valid].tolist():
+            if start >= free:
+                frames.append(start)
+                free = start + frame_size
+        framed = np.asarray(frames, dtype=starts.dtype)
+        before = np.maximum(np.searchsorted(framed, starts, side="right") - 1, 0)
+        frame_start = framed[before] if len(framed) else starts
+        indices = np.flatnonzero((starts <= frame_start) | (starts >= frame_start + frame_size))
+        kinds = np.where(valid[indices], _FRAME, _FAILED)
+        incomplete = np.flatnonzero(indices >= n_complete)
+        if len(incomplete):
+            indices, kinds = indices[: incomplete[0] + 1], kinds[: incomplete[0] + 1]
+            kinds[-1] = _INCOMPLETE
+        visited = starts[indices]
+        followed = np.zeros(len(visited), dtype=bool)
+        followed[:-1] = np.diff(visited) < MAX_DISCARD_RECORD_BYTES
+        stops = np.append(np.flatnonzero((kinds != _FAILED) | ~followed), len(visited))
+        run_ends = stops[np.searchsorted(stops, np.arange(len(visited)))]
+        return visited.tolist(), kinds.tolist(), run_ends.tolist()
+
+    def _valid_candidates(
+        self, array: NDArray[np.uint8], starts: NDArray[np.intp]
+    ) -> NDArray[np.bool_]:
+        """Per complete candidate frame at ``starts`` of the buffer ``array``: whether it is
+        valid (its checksum matches), all at once. A failed one is reported with
+        :attr:`failure_reason`."""
+        spec = self.spec
+        return checksums_match(
+            array,
+            starts,
+            body_offset=len(spec.sync),
+            frame_bytes=spec.frame_bytes,
+            checksum=spec.checksum,
+        )
 
     def _parse(self, frame: bytes) -> Frame:
         spec = self.spec

@@ -29,7 +29,7 @@ from enum import IntEnum
 from control_core.signals import PulseCommand, PulseMode
 from devices.codec_arguments import channel_mask, check_int, check_pulse, time_code
 from devices.errors import ArgumentRangeError, FrameError
-from devices.framed.codec import crc8_07
+from devices.framed.checksums import crc8_07
 from devices.stimulator_limits import CHANNEL_LIST_PULSES, StimulatorLimits
 from devices.stream_decoding import DiscardedBytes
 

@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from devices.errors import ArgumentRangeError
+from devices.framed import checksums
 from devices.framed import codec as framing
 from devices.framed.codec import (
     ANGLE_ENCODER_INT16_200HZ,
@@ -40,9 +41,9 @@ def _frames(records: list) -> list[Frame]:
 
 
 def test_checksum_check_values() -> None:
-    assert framing.crc8_07(b"123456789") == 0xF4
-    assert framing.crc16_xmodem(b"123456789") == 0x31C3
-    assert framing.xor8(b"\x01\x02\x04") == 0x07
+    assert checksums.crc8_07(b"123456789") == 0xF4
+    assert checksums.crc16_xmodem(b"123456789") == 0x31C3
+    assert checksums.xor8(b"\x01\x02\x04") == 0x07
 
 
 def test_emg_spec_layout_and_bandwidth() -> None:
@@ -62,7 +63,7 @@ def test_emg_frame_golden_bytes() -> None:
     lsb = spec.scales[0]
     samples = [(lsb, -lsb)] + [(0.0, 0.0)] * 7
     body = b"\x07" + b"\x00\x00\x01\xff\xff\xff\x01" + b"\x00" * 7 * 7
-    expected = b"\xa5\x5a" + body + bytes((framing.crc8_07(body),))
+    expected = b"\xa5\x5a" + body + bytes((checksums.crc8_07(body),))
     triggers = [framing.TRIGGER_STIMULUS_BIT] + [0] * 7
     assert encode_frame(spec, samples, counter=7, triggers=triggers) == expected
     (frame,) = _decode_all(spec, expected)
@@ -75,7 +76,7 @@ def test_angle_encoder_golden_bytes() -> None:
     spec = ANGLE_ENCODER_INT16_200HZ
     # −π/2 rad = −16384 counts = 0xC000, little-endian 00 C0; counter 0x0102 big-endian.
     body = b"\x01\x02\x00\xc0"
-    expected = b"\xaa\x55" + body + framing.crc16_xmodem(body).to_bytes(2, "big")
+    expected = b"\xaa\x55" + body + checksums.crc16_xmodem(body).to_bytes(2, "big")
     assert encode_frame(spec, [(-math.pi / 2,)], counter=0x0102) == expected
     (frame,) = _decode_all(spec, expected)
     assert frame.samples == ((pytest.approx(-math.pi / 2),),)
