@@ -84,15 +84,18 @@ RUNTIME_FIELDS = (
     "wake_s",
     "lateness_s",
     "compute_s",
+    "command_latency_s",
     "overrun",
     "armed",
     "fault",
     "paused",
 )
 """Per tick: the wake-up time on the runtime's clock, how late it was for its deadline, the
-work's duration, the periods skipped after it (0 = none), whether stimulation was armed when it
-sent, the supervisor's fault code (:data:`~server.safety.supervisor.FAULT_CODES`, 0 = none) and
-whether the protocol was paused."""
+work's duration, the command latency (from the tick's deadline to the return of its stimulator
+update, or of the guard when nothing is sent; NaN when the update failed), the periods skipped
+after it (0 = none), whether stimulation was armed when it sent, the supervisor's fault code
+(:data:`~server.safety.supervisor.FAULT_CODES`, 0 = none) and whether the protocol was
+paused."""
 
 RUNTIME_RECORD_FIELDS = TICK_FIELDS + RUNTIME_FIELDS
 """The ring buffer's schema: one schema for recorder, live view and UI."""
@@ -515,8 +518,10 @@ class ControlRuntime:
         try:
             record = tick.actuate(result, budget_end_ns=budget_end, send=permit is not None)
         except DeviceError as error:
+            result.record["command_latency_s"] = math.nan
             supervisor.stimulator_error(error)
             return result.record
+        record["command_latency_s"] = (self.clock.now_ns() - deadline_ns) / 1e9
         if permit is not None:
             supervisor.confirm_sent(permit)
         return record

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from control_core.pipeline import PipelinePhase, Setpoints
+from devices.interfaces import DeviceTimeout
 from devices.simulated import load_subject_config
 from server.runtime.clock import MonotonicClock, VirtualClock
 from server.runtime.headless import simulated_station
@@ -139,6 +140,32 @@ def test_an_overrun_skips_to_the_next_slot_keeping_the_phase() -> None:
     stats = runtime.timing_statistics()
     assert (stats["overruns"], stats["missed_slots"]) == (1.0, 2.0)
     assert station.supervisor.conditions == frozenset()  # one overrun is no fault (K = 3)
+
+
+def test_command_latency_runs_from_the_deadline_to_the_stimulator_update_returning() -> None:
+    subject = load_subject_config("nominal")
+    clock = VirtualClock()
+    holder: dict[str, FaultyAngle | SpyStimulator] = {}
+
+    def wrap(devices: StationDevices) -> StationDevices:
+        holder["angle"] = FaultyAngle(devices.angle)
+        holder["stimulator"] = SpyStimulator(devices.stimulator)
+        return StationDevices(holder["stimulator"], devices.emg, holder["angle"])
+
+    station = simulated_station(
+        subject, seed=SEED, eemg_mode="feature", clock=clock, wrap_devices=wrap
+    )
+    runtime = station.runtime
+    runtime.arm("Dr. Test")
+    holder["angle"].on_read = lambda: clock.advance(3_000_000)  # the reads take 3 ms
+    runtime.run_ticks(3)
+    holder["stimulator"].fail_update = DeviceTimeout("no acknowledgement")
+    runtime.run_ticks(1)
+    rows = runtime.ring.read(0).rows
+    latency = rows[:, runtime.ring.column("command_latency_s")]
+    assert rows[:3, runtime.ring.column("armed")].tolist() == [1.0, 1.0, 1.0]
+    np.testing.assert_allclose(latency[:3], 0.003)  # on time: 3 ms of reads, then the update
+    assert np.isnan(latency[3])  # the update failed: no command reached the stimulator
 
 
 def test_run_until_done_without_a_protocol_runs_nothing() -> None:
