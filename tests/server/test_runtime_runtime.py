@@ -145,21 +145,22 @@ def test_an_overrun_skips_to_the_next_slot_keeping_the_phase() -> None:
 def test_command_latency_runs_from_the_deadline_to_the_stimulator_update_returning() -> None:
     subject = load_subject_config("nominal")
     clock = VirtualClock()
-    holder: dict[str, FaultyAngle | SpyStimulator] = {}
+    angles: list[FaultyAngle] = []
+    stimulators: list[SpyStimulator] = []
 
     def wrap(devices: StationDevices) -> StationDevices:
-        holder["angle"] = FaultyAngle(devices.angle)
-        holder["stimulator"] = SpyStimulator(devices.stimulator)
-        return StationDevices(holder["stimulator"], devices.emg, holder["angle"])
+        angles.append(FaultyAngle(devices.angle))
+        stimulators.append(SpyStimulator(devices.stimulator))
+        return StationDevices(stimulators[0], devices.emg, angles[0])
 
     station = simulated_station(
         subject, seed=SEED, eemg_mode="feature", clock=clock, wrap_devices=wrap
     )
     runtime = station.runtime
     runtime.arm("Dr. Test")
-    holder["angle"].on_read = lambda: clock.advance(3_000_000)  # the reads take 3 ms
+    angles[0].on_read = lambda: clock.advance(3_000_000)  # the reads take 3 ms
     runtime.run_ticks(3)
-    holder["stimulator"].fail_update = DeviceTimeout("no acknowledgement")
+    stimulators[0].fail_update = DeviceTimeout("no acknowledgement")
     runtime.run_ticks(1)
     rows = runtime.ring.read(0).rows
     latency = rows[:, runtime.ring.column("command_latency_s")]
