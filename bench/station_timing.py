@@ -60,6 +60,7 @@ from tqdm import tqdm
 from websockets.sync.client import connect as ws_connect
 
 from examples.scripted_session import Refused, Station, identification, setup, subject
+from server.safety.supervisor import FAULT_CODES
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "examples" / "simulated-subject-model.json"
@@ -304,12 +305,11 @@ def recorded_columns(station: Station, session_id: int) -> dict[str, np.ndarray]
 # -- the figures --------------------------------------------------------------------------------
 
 
-def missed_updates(wake_s: np.ndarray) -> int:
-    """Periods without a tick: a gap of n periods between two wake-ups misses n − 1."""
-    if len(wake_s) < 2:
-        return 0
+def missed_updates(wake_s: np.ndarray) -> np.ndarray:
+    """Per tick, the periods without a tick just before it: a gap of n periods between two
+    wake-ups misses n − 1 (0 for the first tick)."""
     periods = np.rint(np.diff(wake_s) / PERIOD_S)
-    return int(np.sum(np.maximum(periods - 1, 0)))
+    return np.concatenate(([0], np.maximum(periods - 1, 0))).astype(int)
 
 
 def _ms(values: np.ndarray, q: float | None) -> float:
@@ -324,12 +324,13 @@ def _goal(value: float, goal: float) -> str:
 
 def report(columns: dict[str, np.ndarray], statistics: dict[str, Any], load: Load) -> None:
     armed = columns["armed"] == 1.0
+    missed_before = missed_updates(columns["wake_s"])
     print(f"{'loop':28} {'ticks':>6} {'latency p50':>11} {'p99':>7} {'max':>7} "
           f"{'missed':>6} {'late p99':>8} {'comp p99':>8}  (ms)")  # fmt: skip
     for label, chosen in (("stimulating (frame-locked)", armed), ("paused (timer)", ~armed)):
         latency = columns["command_latency_s"][chosen]
         latency = latency[np.isfinite(latency)]
-        missed = missed_updates(columns["wake_s"][chosen])
+        missed = int(missed_before[chosen].sum())
         print(
             f"{label:28} {int(chosen.sum()):6d} {_ms(latency, 50):11.3f} {_ms(latency, 99):7.3f} "
             f"{_ms(latency, None):7.3f} {missed:6d} {_ms(columns['lateness_s'][chosen], 99):8.3f} "
@@ -344,7 +345,9 @@ def report(columns: dict[str, np.ndarray], statistics: dict[str, Any], load: Loa
             )
     print(f"session: {statistics['ended']}")
     timing = statistics["timing"]
-    faults = ", ".join(f"{int(code)}" for code in np.unique(columns["fault"]) if code) or "none"
+    names = {code: kind.value for kind, code in FAULT_CODES.items()}
+    codes = np.unique(columns["fault"][np.isfinite(columns["fault"])])
+    faults = ", ".join(names.get(int(code), str(code)) for code in codes if code) or "none"
     print(
         f"runtime: {int(timing['overruns'])} overruns ({int(timing['missed_slots'])} slots "
         f"skipped), SCHED_FIFO {'granted' if timing['sched_fifo'] else 'not granted'}, "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -40,8 +41,10 @@ def run_serve_command(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from control_core.errors import ParameterError
+    from devices.interfaces import DeviceError
     from devices.station import DEFAULT_CONFIG, StationConfigError, load_station_config
     from fes_station.serve import serve
+    from server.cli.devices import EXIT_DEVICE_FAILED
     from server.input_error import InputError
     from server.private_files import make_files_private
     from server.settings import settings_from_cli
@@ -69,4 +72,8 @@ def run_serve_command(args: argparse.Namespace) -> int:
         devices = DEFAULT_CONFIG if args.devices is None else load_station_config(args.devices)
     except StationConfigError as error:
         raise InputError(args.devices, str(error)) from None
-    return serve(settings, devices)
+    try:
+        return serve(settings, devices)
+    except DeviceError as error:  # a device that cannot start: its one line, as devices check
+        print(f"fes-station: error: {error}", file=sys.stderr)
+        return EXIT_DEVICE_FAILED

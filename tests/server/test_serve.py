@@ -162,7 +162,7 @@ def test_sigterm_latches_stimulation_off_before_the_drain(tmp_path: Path) -> Non
     assert any(e.kind == "annotation" and e.message == "sent during the drain" for e in events)
 
 
-def test_a_station_that_cannot_start_stops_serve_with_its_error(tmp_path: Path) -> None:
+def test_a_station_that_cannot_start_stops_serve_with_its_error_in_one_line(tmp_path: Path) -> None:
     station_file = tmp_path / "station.toml"
     station_file.write_text(
         '[stimulator]\ndriver = "sciencemode2"\nport = "/nonexistent/ttyUSB9"\n'
@@ -175,5 +175,6 @@ def test_a_station_that_cannot_start_stops_serve_with_its_error(tmp_path: Path) 
         command, check=False, capture_output=True, text=True, timeout=START_DEADLINE_S
     )
     assert result.returncode == 1
-    assert "DeviceAbsent: Cannot open /nonexistent/ttyUSB9 for the RehaStim 2" in result.stderr
+    (line,) = result.stderr.splitlines()  # one line, no traceback
+    assert line.startswith("fes-station: error: Cannot open /nonexistent/ttyUSB9 for the RehaStim")
     assert "Clinician UI:" not in result.stdout
