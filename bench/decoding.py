@@ -2,15 +2,14 @@
 
 Each decoder gets one ``feed`` of ``--mb`` megabytes of the noise that makes it work hardest
 (ScienceMode 2: random bytes, a start byte every 256 on average, and zeros, one run of garbage;
-framed EMG: random bytes, zeros, and a false sync header every half frame, each candidate
-costing a CRC; Razor text: random bytes
-without a newline; Razor binary: random bytes before any synch reply). The same measurement
-runs on the decoders of ``--baseline``, a git revision whose ``devices/`` package is extracted
-to a temporary folder that a subprocess imports first; the table prints both in MB/s and their
-ratio, and each goal beside it: one call decodes ScienceMode 2 and the framed sensors at
-≥ 20 MB/s, Razor text at ≥ 10 MB/s. The framed decoder checks all candidates of a call at
-once (devices/framed/candidates.py), so its false-sync stream costs about one error record per
-header, most of it making the record.
+framed EMG: random bytes, zeros, and a false sync header every half frame, each one a candidate
+frame that fails its CRC and an error record; Razor text: random bytes without a newline; Razor
+binary: random bytes before any synch reply). The same measurement runs on the decoders of
+``--baseline``, a git revision whose ``devices/`` package is extracted to a temporary folder
+that a subprocess imports first. The table prints both in MB/s of this process's CPU time, the
+best of three calls (other processes on a shared machine do not count, and a garbage
+collection owed by earlier work is done first), their ratio, and each goal beside them: one
+call decodes ScienceMode 2 and the framed sensors at ≥ 20 MB/s, Razor text at ≥ 10 MB/s.
 
     .venv/bin/python bench/decoding.py [--mb 4] [--baseline REV | --baseline none]
 
@@ -20,7 +19,9 @@ The default baseline is the revision before the decoders scanned by offset.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
+import math
 import os
 import subprocess
 import sys
@@ -82,15 +83,24 @@ GOALS_MB_S = {
 """The throughput each workload should reach in one call (MB/s)."""
 
 
+REPEATS = 3
+"""Calls per workload, each on a new decoder; the fastest counts."""
+
+
 def measure(size: int) -> dict[str, float]:
-    """MB/s of one feed call of ``size`` bytes, per workload."""
+    """MB/s of one feed call of ``size`` bytes, per workload: this process's CPU time, the best
+    of :data:`REPEATS` calls, so that other processes on a shared machine do not count."""
     rates = {}
     for name, (make, workload) in WORKLOADS.items():
         stream = workload(size)
-        decoder = make()
-        start = time.perf_counter()
-        decoder.feed(stream)
-        rates[name] = size / MB / (time.perf_counter() - start)
+        fastest = math.inf
+        for _ in range(REPEATS):
+            decoder = make()
+            gc.collect()  # a collection the previous call left due is not this call's
+            start = time.process_time()
+            decoder.feed(stream)
+            fastest = min(fastest, time.process_time() - start)
+        rates[name] = size / MB / fastest
     return rates
 
 
@@ -127,7 +137,7 @@ def main() -> None:
         return
     after = measure(size)
     before = None if args.baseline == "none" else measure_revision(args.baseline, size)
-    print(f"one feed call of {args.mb:g} MB of garbage, MB/s")
+    print(f"one feed call of {args.mb:g} MB of garbage, MB/s of CPU time (best of {REPEATS})")
     header = f"{'decoder':<28} {'now':>9} {'goal':>11}"
     if before is not None:
         header += f" {args.baseline:>9} {'ratio':>7}"
