@@ -25,7 +25,11 @@ The figures come from the session's recording (its CSV export), one row per tick
   the timer; the frame's arrival when frame-locked) to the return of its stimulator update;
 * **missed updates**: periods without a tick, from the gaps of the ticks' wake-up times
   (``wake_s``; a gap of n periods misses n − 1), beside the runtime's own overrun count;
-* lateness (wake-up − deadline) and compute time, for reference.
+* lateness (wake-up − deadline) and compute time, for reference;
+* the host's share: meanwhile a probe process, a thread alone in its process waking every Ta
+  as the control thread does (SCHED_FIFO where permitted), measures its own lateness: what the
+  machine's scheduler costs without the server's other threads and their hold on Python's
+  interpreter lock. Run with ``--rest-clients 0 --live-clients 0`` to see what the clients add.
 
 Goals: latency p99 ≤ 2 ms, max ≤ 10 ms, no missed update; each printed beside its figure. An
 arming the station refuses ends the bench with one line naming the refusal (exit status 1).
@@ -40,6 +44,7 @@ import argparse
 import contextlib
 import csv
 import io
+import multiprocessing
 import os
 import secrets
 import socket
@@ -60,6 +65,7 @@ from tqdm import tqdm
 from websockets.sync.client import connect as ws_connect
 
 from examples.scripted_session import Refused, Station, identification, setup, subject
+from server.runtime.runtime import FIFO_PRIORITY
 from server.safety.supervisor import FAULT_CODES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,6 +88,9 @@ STIMULATING_SHARE = 0.75
 REST_INTERVAL_S = 0.1
 """Pause between two requests of one REST client (10 requests a second each)."""
 EMULATOR_ROLES = ("stimulator", "imu", "emg", "angle_encoder")
+FRAME_COUNTS = ("frame_ticks", "missing_frames", "late_frames")
+"""The tick clock's counts of stimulus-locked frames, printed where the timing statistics
+have them: a missing frame's tick runs on the watchdog, without the frame."""
 
 
 # -- the devices and the server -----------------------------------------------------------------
@@ -233,6 +242,44 @@ class Load:
             thread.join(5.0)
 
 
+# -- the host's share ---------------------------------------------------------------------------
+
+
+def probe(duration_s: float, results: Any) -> None:
+    """A thread alone in its process waking at absolute deadlines every Ta, SCHED_FIFO where
+    permitted, as the control thread does: its lateness is what the host's scheduler costs,
+    without the server's other threads (and their hold on the interpreter lock)."""
+    fifo = True
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY))
+    except OSError:
+        fifo = False
+    period_ns = round(PERIOD_S * 1e9)
+    deadline = time.monotonic_ns() + period_ns
+    lateness = []
+    for _ in range(round(duration_s / PERIOD_S)):
+        time.sleep(max(deadline - time.monotonic_ns(), 0) / 1e9)
+        lateness.append((time.monotonic_ns() - deadline) / 1e9)
+        deadline += period_ns
+    results.put((fifo, lateness))
+
+
+@contextlib.contextmanager
+def host_probe(duration_s: float) -> Iterator[list[Any]]:
+    """:func:`probe` in a process of its own for the block; yields a list that then holds
+    (SCHED_FIFO granted, lateness per wake-up)."""
+    context = multiprocessing.get_context("spawn")
+    results = context.Queue()
+    process = context.Process(target=probe, args=(duration_s, results), daemon=True)
+    process.start()
+    outcome: list[Any] = []
+    try:
+        yield outcome
+    finally:
+        outcome.extend(results.get(timeout=duration_s + 30.0))
+        process.join(5.0)
+
+
 # -- the session --------------------------------------------------------------------------------
 
 
@@ -271,10 +318,12 @@ def run_session(
         station.call("POST", f"/sessions/{session_id}/start")
         load.start(args, url, station.token, session_id)
         stimulating_s = args.duration_s * STIMULATING_SHARE
-        if wait(stimulating_s, "stimulating", station, session_id):
-            station.call("POST", f"/sessions/{session_id}/pause")
-            wait(args.duration_s - stimulating_s, "paused (timer)", station, session_id)
+        with host_probe(args.duration_s) as host:
+            if wait(stimulating_s, "stimulating", station, session_id):
+                station.call("POST", f"/sessions/{session_id}/pause")
+                wait(args.duration_s - stimulating_s, "paused (timer)", station, session_id)
         statistics = station.call("GET", f"/sessions/{session_id}/live-statistics")
+        statistics["host_probe"] = host
         with contextlib.suppress(Refused):  # it may have ended on its own
             station.call("POST", f"/sessions/{session_id}/stop")
         load.end()
@@ -343,11 +392,21 @@ def report(columns: dict[str, np.ndarray], statistics: dict[str, Any], load: Loa
                 f"max {_goal(1e3 * top, 1e3 * LATENCY_MAX_GOAL_S)}, "
                 f"missed {'(goal 0: met)' if missed == 0 else '(goal 0: NOT met)'}"
             )
+    fifo, lateness = statistics["host_probe"]
+    lateness = np.asarray(lateness)
+    print(
+        f"{'host alone (probe process)':28} {len(lateness):6d} lateness p50 "
+        f"{_ms(lateness, 50):.3f} p99 {_ms(lateness, 99):.3f} max {_ms(lateness, None):.3f} ms, "
+        f"SCHED_FIFO {'granted' if fifo else 'not granted'}"
+    )
     print(f"session: {statistics['ended']}")
     timing = statistics["timing"]
     names = {code: kind.value for kind, code in FAULT_CODES.items()}
     codes = np.unique(columns["fault"][np.isfinite(columns["fault"])])
     faults = ", ".join(names.get(int(code), str(code)) for code in codes if code) or "none"
+    frame_counts = [f"{key} {int(timing[key])}" for key in FRAME_COUNTS if key in timing]
+    if frame_counts:
+        print("stimulus-locked frames: " + ", ".join(frame_counts))
     print(
         f"runtime: {int(timing['overruns'])} overruns ({int(timing['missed_slots'])} slots "
         f"skipped), SCHED_FIFO {'granted' if timing['sched_fifo'] else 'not granted'}, "
