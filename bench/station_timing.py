@@ -315,7 +315,14 @@ def run_session(
             station.call("POST", f"/sessions/{session_id}/arm")
         except Refused as refusal:
             raise SystemExit(f"arming refused: {refusal}") from None
-        station.call("POST", f"/sessions/{session_id}/start")
+        try:
+            station.call("POST", f"/sessions/{session_id}/start")
+        except Refused as refusal:  # e.g. a fault ended it between the arming and the start
+            session = station.call("GET", f"/sessions/{session_id}")
+            raise SystemExit(
+                f"start refused: {refusal} (the session ended {session['state']}: "
+                f"{session['end_reason']})"
+            ) from None
         load.start(args, url, station.token, session_id)
         stimulating_s = args.duration_s * STIMULATING_SHARE
         with host_probe(args.duration_s) as host:
@@ -443,7 +450,10 @@ def main() -> None:
             elif args.station != "simulated":
                 station = Path(args.station).resolve()
             url = stack.enter_context(serving(station, data_dir, folder / "serve.log"))
-            columns, statistics, load = run_session(args, url, password)
+            try:
+                columns, statistics, load = run_session(args, url, password)
+            except Refused as refusal:  # any other request the station refused: its one line
+                raise SystemExit(str(refusal)) from None
     report(columns, statistics, load)
 
 
