@@ -376,7 +376,11 @@ class FrameDecoder:
             end = run_ends[i]
             if end > i:  # failed candidates each followed within one record by the next one
                 runs = map(held.__getitem__, map(slice, visited[i:end], visited[i + 1 : end + 1]))
-                out.extend(map(FrameDecodeError, repeat(self.failure_reason), runs))
+                # The named tuples made by tuple.__new__, in C: the class's own __new__ is a
+                # Python function, a fifth of the cost of noise with a false header every half
+                # frame.
+                records = zip(repeat(self.failure_reason), runs)
+                out.extend(map(tuple.__new__, repeat(FrameDecodeError), records))
                 position = visited[end]
                 i = end
                 continue
