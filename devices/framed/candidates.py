@@ -26,6 +26,9 @@ from devices.framed.checksums import CRC8_TABLE, CRC16_TABLE, Checksum
 
 _CRC8 = np.array(CRC8_TABLE, dtype=np.uint8)
 _CRC16 = np.array(CRC16_TABLE, dtype=np.uint16)
+FEW_CANDIDATES = 16
+"""Up to this many candidates are checked one by one, in Python: fewer than numpy's fixed cost
+per call is worth."""
 
 
 def sync_positions(data: NDArray[np.uint8], sync: bytes) -> NDArray[np.intp]:
@@ -81,13 +84,22 @@ def checksums_match(
     ``body_offset`` … the checksum equals the frame's last ``checksum.size`` bytes."""
     if checksum is Checksum.NONE or not len(starts):
         return np.ones(len(starts), dtype=bool)
-    frames = sliding_window_view(data, frame_bytes)[starts]  # one row per candidate
     end = frame_bytes - checksum.size
+    if len(starts) <= FEW_CANDIDATES:
+        held = data.tobytes()
+        return np.array(
+            [
+                checksum.compute(held[s + body_offset : s + end]) == held[s + end : s + frame_bytes]
+                for s in starts.tolist()
+            ],
+            dtype=bool,
+        )
+    frames = sliding_window_view(data, frame_bytes)[starts]  # one row per candidate
     if checksum is Checksum.XOR8:
         return np.bitwise_xor.reduce(frames[:, body_offset:end], axis=1) == frames[:, end]
     length = end - body_offset
     single, pairs = contributions(checksum, length)
-    words = frames[:, body_offset : body_offset + 2 * len(pairs)].view(">u2")
+    words = frames[:, body_offset : body_offset + 2 * len(pairs)].view(">u2").astype(np.uint16)
     crc = np.zeros(len(starts), dtype=single.dtype)
     for k in range(len(pairs)):
         crc ^= pairs[k][words[:, k]]

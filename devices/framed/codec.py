@@ -50,6 +50,7 @@ enums by name, ``sync`` as an array of byte values; unknown keys are errors that
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 import struct
@@ -326,6 +327,10 @@ class FrameDecoder:
 
     failure_reason = "checksum mismatch"
     """What a candidate that failed :meth:`_valid_candidates` is reported as."""
+    all_at_once_bytes = 4096
+    """Buffers at least this long are walked with numpy over all candidates at once, shorter
+    ones (what one serial read brings) in Python, for which numpy's fixed cost per call is
+    larger than the work."""
 
     def __init__(self, spec: FrameSpec) -> None:
         self.spec = spec
@@ -416,6 +421,8 @@ class FrameDecoder:
         further, at the next candidate. So the frames are the valid candidates taken greedily
         from the start, and every other candidate outside them is visited as failed.
         """
+        if len(held) < self.all_at_once_bytes:
+            return self._walk_one_at_a_time(held)
         spec = self.spec
         frame_size = spec.frame_bytes
         array = np.frombuffer(held, dtype=np.uint8)
@@ -444,6 +451,36 @@ class FrameDecoder:
         stops = np.append(np.flatnonzero((kinds != _FAILED) | ~followed), len(visited))
         run_ends = stops[np.searchsorted(stops, np.arange(len(visited)))]
         return visited.tolist(), kinds.tolist(), run_ends.tolist()
+
+    def _walk_one_at_a_time(self, held: bytes) -> tuple[list[int], list[int], list[int]]:
+        """:meth:`_walk` in Python, for a short buffer (a serial read's few frames), where
+        numpy's cost per call would outweigh the work; no run of failed candidates is made in
+        one step."""
+        sync, frame_size = self.spec.sync, self.spec.frame_bytes
+        starts = []
+        start = held.find(sync)
+        while start >= 0:
+            starts.append(start)
+            start = held.find(sync, start + 1)
+        n_complete = bisect.bisect_right(starts, len(held) - frame_size)
+        array = np.frombuffer(held, dtype=np.uint8)
+        valid = self._valid_candidates(array, np.array(starts[:n_complete], dtype=np.intp))
+        visited: list[int] = []
+        kinds: list[int] = []
+        free = 0
+        for k, start in enumerate(starts):
+            if start < free:  # inside the last frame
+                continue
+            visited.append(start)
+            if k >= n_complete:
+                kinds.append(_INCOMPLETE)
+                break
+            if valid[k]:
+                kinds.append(_FRAME)
+                free = start + frame_size
+            else:
+                kinds.append(_FAILED)
+        return visited, kinds, list(range(len(visited)))
 
     def _valid_candidates(
         self, array: NDArray[np.uint8], starts: NDArray[np.intp]

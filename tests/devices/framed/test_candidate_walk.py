@@ -119,22 +119,26 @@ def pieces(draw: st.DrawFn, spec: FrameSpec) -> bytes:
     return header + filler * draw(st.sampled_from([near, 2 * near]))
 
 
-def _both(spec: FrameSpec, chunks: list[bytes]) -> tuple[list, list]:
+def _both(spec: FrameSpec, chunks: list[bytes], *, all_at_once: bool = False) -> tuple[list, list]:
+    """The records of the decoder and of the reference; ``all_at_once``: the decoder walks
+    even a short buffer with numpy (by default it walks those in Python)."""
     new, old = FrameDecoder(spec), OneCandidateAtATime(spec)
+    if all_at_once:
+        new.all_at_once_bytes = 0
     new_records = [r for chunk in chunks for r in new.feed(chunk)] + list(new.flush())
     old_records = [r for chunk in chunks for r in old.feed(chunk)] + list(old.flush())
     return new_records, old_records
 
 
 @settings(max_examples=300)
-@given(specs(), st.data())
+@given(specs(), st.data(), st.booleans())
 def test_all_at_once_decodes_like_one_candidate_at_a_time(
-    spec: FrameSpec, data: st.DataObject
+    spec: FrameSpec, data: st.DataObject, all_at_once: bool
 ) -> None:
     stream = b"".join(data.draw(st.lists(pieces(spec), max_size=12)))
     cuts = sorted(data.draw(st.lists(st.integers(0, len(stream)), max_size=6)))
     chunks = [stream[a:b] for a, b in itertools.pairwise([0, *cuts, len(stream)])]
-    new_records, old_records = _both(spec, chunks)
+    new_records, old_records = _both(spec, chunks, all_at_once=all_at_once)
     # repr: a float32 channel may decode garbage to NaN, which equals nothing, itself included
     assert repr(new_records) == repr(old_records)
 
