@@ -528,7 +528,7 @@ class ControlRuntime:
             result.record["command_latency_s"] = math.nan
             supervisor.stimulator_error(error)
             return result.record
-        record["command_latency_s"] = (self.clock.now_ns() - deadline_ns) / 1e9
+        record["command_latency_s"] = (self.clock.now_ns() - start.deadline_ns) / 1e9
         if permit is not None:
             supervisor.confirm_sent(permit)
         return record
