@@ -98,7 +98,8 @@ def test_hdf5_reads_back_exactly_with_its_metadata(
         assert json.loads(handle.attrs["session"]) == METADATA.to_json()
         assert json.loads(handle.attrs["legends"]) == legends_document()
         phase = handle["ticks"]["phase"].attrs
-        assert (phase["legend"], list(phase["codes"])) == ("phase", [0.0, 1.0, 2.0, 3.0, 4.0])
+        every_phase = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]  # idle … identification
+        assert (phase["legend"], list(phase["codes"])) == ("phase", every_phase)
         assert list(phase["code_names"])[3] == "angle_control"
         assert "legend" not in handle["ticks"]["theta"].attrs
         events = handle["events"][()]
