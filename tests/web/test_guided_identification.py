@@ -216,19 +216,25 @@ def test_the_fit_shown_is_the_services_and_accepting_it_activates_it(
     ]
 
 
-def test_a_viewer_sees_a_fit_but_can_neither_start_nor_accept(
-    api: StationApi, server: viser.ViserServer
-) -> None:
+def identification_run(api: StationApi) -> tuple[str, int]:
+    """A calibrated subject and its finished session of the step's protocol, run over REST."""
     code = api.calibrated_subject()
     session_id = api.armed_and_started(code, identification_protocol())
     api.station.run_virtual()
     assert api.wait_for_end(session_id)["state"] == "finished"
+    return code, session_id
+
+
+def test_a_viewer_sees_a_fit_but_can_neither_start_nor_accept(
+    api: StationApi, server: viser.ViserServer
+) -> None:
+    code, session_id = identification_run(api)
     for panel, context in tab_of(api, server, Role.VIEWER):
         panel.subject.reload(select=code)
         step = panel.steps[IDENTIFY]
         assert step.needs == ["needs a role that runs protocols"]
         assert step.start.disabled
-        step.session_id = session_id  # as if the viewer's tab had run it
+        step.session_id = session_id  # as if this tab had run it
         panel.update()
         assert panel.fit_view.numbers.content.startswith("**Verdict: usable**")
         assert step.accept is not None
@@ -245,14 +251,11 @@ def test_a_viewer_sees_a_fit_but_can_neither_start_nor_accept(
 def test_a_researchers_accepted_fit_is_saved_inactive_for_a_clinician(
     api: StationApi, server: viser.ViserServer
 ) -> None:
-    code = api.calibrated_subject()
-    session_id = api.armed_and_started(code, identification_protocol())
-    api.station.run_virtual()
-    assert api.wait_for_end(session_id)["state"] == "finished"
+    code, session_id = identification_run(api)
     for panel, context in tab_of(api, server, Role.RESEARCHER):
         panel.subject.reload(select=code)
         step = panel.steps[IDENTIFY]
-        step.session_id = session_id  # as if the researcher's tab had run it
+        step.session_id = session_id  # as if this tab had run it
         panel.update()
         assert step.accept is not None
         assert not step.accept.disabled
