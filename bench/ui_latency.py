@@ -3,48 +3,71 @@
 In this process: the real app (lifespan, SQLite in a temporary directory) with a simulated station
 on the wall clock, the live publisher, and the clinician UI on a free loopback port; a subject
 with the simulated subject's model and limits, and one session of angle control following a
-sine, armed and started over REST. The control loop is measured for ``--duration`` seconds with
-the UI up and no tab connected (the baseline), then ``--tabs`` tabs connect, log in as a
-clinician through the login form, and it is measured again for ``--duration`` seconds.
+sine, armed and started over REST (and stopped at the end). The control loop is measured for
+``--duration`` seconds with the UI up and no tab connected (the baseline), then ``--tabs`` tabs
+connect and log in as a clinician through the login form, and it is measured again for
+``--duration`` seconds.
 
-The tabs are websocket clients that speak viser's protocol (bench/viser_tab_client.py), in a
-process of their own as browsers would be; each records when an update of its ``θ (rad)``
-number arrives, on this host's monotonic clock. The runtime's ring has every tick's wake-up on
-the same clock and its θ: a displayed value (three decimals) is matched to the latest tick at or
-before its arrival whose θ rounds to it, and the delay is arrival − that tick's wake-up (while θ
-holds still to three decimals this is a lower bound; the sine keeps it moving). The update rate
-is a tab's θ updates over the measured window. Lateness (wake-up − deadline) p50/p99 comes from
-the ring's rows of each window; the runtime's own timing statistics (overruns) are printed too.
+The tabs run in a process of their own, as browsers would:
 
-    .venv/bin/python bench/ui_latency.py [--duration 20] [--tabs 3]
+* by default, websocket clients that speak viser's protocol (bench/viser_tab_client.py): each
+  records when an update of its ``θ (rad)`` number arrives; cheap, so the figures are the
+  server's alone;
+* with ``--browser``, pages of Debian's chromium (bench/browser_tabs.py, software WebGL): each
+  records, at every frame it draws, when the value shown in its ``θ (rad)`` input changed. Three
+  pages drawing viser's 3D view in software cost far more CPU than the server does; on a small
+  machine they compete with it for the cores.
 
-Goals: ≥ 10 Hz per tab, delay p95 ≤ 150 ms, lateness p99 with tabs − baseline ≤ 0.2 ms.
+Times are on this host's monotonic clock, as the ring's wake-ups are. A value shown (three
+decimals) is matched to the latest tick at or before it whose θ rounds to it, and the delay is
+shown − that tick's wake-up (while θ holds still to three decimals this is a lower bound; the
+sine keeps it moving). The rate is a tab's changes of the shown value per second of the window.
+Lateness (wake-up − deadline) p50/p99/max comes from the ring's rows of each window. Also
+printed: the CPU used by the server's threads per group in each window, and the garbage
+collector's pauses (every thread waits for one), to show what the tabs cost and where.
+
+    .venv/bin/python bench/ui_latency.py [--duration 20] [--tabs 3] [--browser]
+
+Goals: ≥ 10 Hz per tab, delay p95 ≤ 150 ms, lateness p99 with tabs − baseline ≤ 0.2 ms. Loop
+lateness is a property of the whole machine: measure on an idle one (``uptime`` is printed).
 """
 
 from __future__ import annotations
 
 import argparse
 import multiprocessing
+import os
 import secrets
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from fastapi.testclient import TestClient
+from playwright.sync_api import sync_playwright
 from pydantic import SecretStr
 from tqdm import tqdm
 
+from bench.browser_tabs import (
+    CHROMIUM,
+    CHROMIUM_FLAGS,
+    logged_in_page,
+    record_changes,
+    shown_values,
+)
+from bench.thread_load import GcPauses, cpu_share, thread_cpu_s
 from bench.viser_tab_client import TabClient
 from control_core.parameters import parameter_set_to_mapping
 from control_core.pipeline import PHASE_CODES, PipelinePhase
+from control_core.signals import SAMPLE_PERIOD_S
 from devices.simulated import load_subject_config
 from server.api import create_app
 from server.runtime.ring_buffer import RingBuffer
 from server.security import Role
 from server.services import users as user_service
-from server.services.live import POLL_INTERVAL_S
+from server.services.live import DECIMATION, POLL_INTERVAL_S, POLL_TICKS
 from server.settings import Settings
 from server.simulation import identified_parameters
 from server.station_service import Station
@@ -59,12 +82,18 @@ DELAY_P95_GOAL_S = 0.150
 LATENESS_P99_CHANGE_GOAL_S = 0.0002
 SETTLE_S = 2.0
 """After the session starts, and after the tabs connect, before measuring."""
-POLL_TICKS = 3
-"""Ticks (108 ms) about one poll of the live publisher (100 ms) apart."""
+CONNECT_TIMEOUT_S = 180.0
+"""Bound on the tabs' start and login (chromium's three pages take a while on a busy machine)."""
+ANGLE_CONTROL_S = 600.0
+"""The session's angle control: longer than any run (the bench stops it when done)."""
 CALIBRATION_TIMEOUT_S = 60.0
 """Bound on each of the session's λ-range calibration and λ-gain tuning (wall clock)."""
-SINE = {"shape": "sine", "amplitude_rad": 0.2, "frequency_hz": 0.25, "offset_rad": 0.1}
-"""θ_ref of the session: θ changes every tick at three decimals."""
+SINE = {"shape": "sine", "amplitude_rad": 0.12, "frequency_hz": 0.25, "offset_rad": 0.08}
+"""θ_ref of the session, within what the simulated arm reaches at the bench's limits (about
+−0.08 to 0.23 rad; a wider sine makes θ rest at the upper end): θ moves by about 0.01 rad per
+poll, so the shown value changes at every poll but near the sine's turning points."""
+MIN_TICKS_SHARE = 0.9
+"""A window in which the loop ran fewer ticks than this share of its span is not measured."""
 
 
 def _limits(channel: int, muscle: str) -> dict[str, Any]:
@@ -79,12 +108,16 @@ def _limits(channel: int, muscle: str) -> dict[str, Any]:
     }
 
 
-def tabs_process(
-    url: str, tabs: int, password: str, connected: Any, stop: Any, results: Any
+def socket_tabs_process(
+    port: int, tabs: int, password: str, connected: Any, stop: Any, results: Any
 ) -> None:
-    """``tabs`` tab clients until ``stop`` (manager proxies); puts each one's arrivals."""
-    origin = url.replace("ws", "http", 1)
-    clients = [TabClient(url, origin, USERNAME, password, THETA_LABEL) for _ in range(tabs)]
+    """``tabs`` protocol clients until ``stop`` (manager proxies); puts each one's arrivals."""
+    clients = [
+        TabClient(
+            f"ws://127.0.0.1:{port}", f"http://127.0.0.1:{port}", USERNAME, password, THETA_LABEL
+        )
+        for _ in range(tabs)
+    ]
     for client in clients:
         client.start()
     connected.set()
@@ -94,36 +127,114 @@ def tabs_process(
         results.put(client.arrivals)
 
 
-def _token(client: TestClient) -> dict[str, str]:
-    response = client.post("/api/v1/auth/token", data={"username": USERNAME, "password": PASSWORD})
-    response.raise_for_status()
-    return {"Authorization": f"Bearer {response.json()['access_token']}"}
+def browser_tabs_process(
+    port: int, tabs: int, password: str, connected: Any, stop: Any, results: Any
+) -> None:
+    """``tabs`` chromium pages until ``stop``; puts each one's changes of the shown θ."""
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
+        try:
+            pages = [logged_in_page(browser, port, USERNAME, password) for _ in range(tabs)]
+            for page in pages:
+                record_changes(page, THETA_LABEL)
+            connected.set()
+            stop.wait()
+            for page in pages:
+                results.put(shown_values(page))
+        finally:
+            browser.close()
 
 
-def _start_session(client: TestClient, duration_s: float) -> int:
-    headers = _token(client)
+@dataclass(frozen=True, slots=True)
+class Window:
+    """One measured window: its span (monotonic s), its ticks, its threads' CPU and gc."""
 
-    def post(path: str, body: Any = None) -> Any:
-        response = client.post(f"/api/v1{path}", headers=headers, json=body)
-        assert response.status_code in (200, 201), response.text
+    label: str
+    span: tuple[float, float]
+    ticks: np.ndarray
+    cpu: dict[str, float]
+    gc_pauses: list[tuple[float, int, float]]
+
+    @property
+    def seconds(self) -> float:
+        return self.span[1] - self.span[0]
+
+
+class Bench:
+    """The app, its station and UI, and what the bench measured."""
+
+    def __init__(self, client: TestClient, station: Station, ui: ClinicianUi) -> None:
+        self.client = client
+        self.station = station
+        self.ui = ui
+        response = client.post(
+            "/api/v1/auth/token", data={"username": USERNAME, "password": PASSWORD}
+        )
+        response.raise_for_status()
+        self.headers = {"Authorization": f"Bearer {response.json()['access_token']}"}
+        self.gc = GcPauses()
+        viser_thread = ui.server._websock_server._server_thread
+        self.thread_names: dict[int, str] = {}
+        if viser_thread is not None and viser_thread.native_id is not None:
+            self.thread_names[viser_thread.native_id] = "viser event loop"
+
+    def post(self, path: str, body: Any = None) -> Any:
+        response = self.client.post(f"/api/v1{path}", headers=self.headers, json=body)
+        if response.status_code not in (200, 201):
+            raise SystemExit(f"POST {path}: {response.status_code} {response.text}")
         return response.json()
 
-    code = f"BENCH-{secrets.token_hex(4)}"
-    post("/subjects", {"code": code})
-    parameters = parameter_set_to_mapping(identified_parameters(load_subject_config("nominal")))
-    identification = {"parameters": parameters, "provenance": {"method": "simulation"}}
-    post(f"/subjects/{code}/identifications", identification)
-    setup = {"channel_limits": [_limits(1, "anterior_deltoid"), _limits(2, "posterior_deltoid")]}
-    post(f"/subjects/{code}/setups", setup)
-    phases = [
-        {"kind": "lambda_range_calibration", "timeout_s": CALIBRATION_TIMEOUT_S},
-        {"kind": "lambda_gain_tuning", "timeout_s": CALIBRATION_TIMEOUT_S},
-        {"kind": "angle_control", "duration_s": duration_s, "reference": SINE},
-    ]
-    session = post("/sessions", {"subject_code": code, "protocol": {"phases": phases}})
-    post(f"/sessions/{session['id']}/arm")
-    post(f"/sessions/{session['id']}/start")
-    return int(session["id"])
+    def start_session(self) -> int:
+        code = f"BENCH-{secrets.token_hex(4)}"
+        self.post("/subjects", {"code": code})
+        model = identified_parameters(load_subject_config("nominal"))
+        identification = {
+            "parameters": parameter_set_to_mapping(model),
+            "provenance": {"method": "simulation"},
+        }
+        self.post(f"/subjects/{code}/identifications", identification)
+        limits = [_limits(1, "anterior_deltoid"), _limits(2, "posterior_deltoid")]
+        self.post(f"/subjects/{code}/setups", {"channel_limits": limits})
+        phases = [
+            {"kind": "lambda_range_calibration", "timeout_s": CALIBRATION_TIMEOUT_S},
+            {"kind": "lambda_gain_tuning", "timeout_s": CALIBRATION_TIMEOUT_S},
+            {"kind": "angle_control", "duration_s": ANGLE_CONTROL_S, "reference": SINE},
+        ]
+        session = self.post("/sessions", {"subject_code": code, "protocol": {"phases": phases}})
+        self.post(f"/sessions/{session['id']}/arm")
+        self.post(f"/sessions/{session['id']}/start")
+        return int(session["id"])
+
+    @property
+    def ring(self) -> RingBuffer:
+        view = self.station.view
+        if view is None:
+            raise SystemExit("the session's runtime did not start")
+        return view.ring
+
+    def wait_for_angle_control(self) -> None:
+        """Until the session's calibration and tuning are done (θ moves only then)."""
+        angle_control = PHASE_CODES[PipelinePhase.ANGLE_CONTROL]
+        deadline = time.monotonic() + 2 * CALIBRATION_TIMEOUT_S
+        with tqdm(desc="calibrating and tuning", unit="s", leave=False) as progress:
+            while (latest := self.ring.latest()) is None or latest["phase"] != angle_control:
+                if time.monotonic() > deadline:
+                    raise SystemExit("the session did not reach angle control")
+                time.sleep(1.0)
+                progress.update()
+
+    def measure(self, label: str, seconds: float) -> Window:
+        """``seconds`` of the running session, with a progress bar."""
+        before = thread_cpu_s(self.thread_names)
+        span = _wait(seconds, label)
+        share = cpu_share(before, thread_cpu_s(self.thread_names), span[1] - span[0])
+        ring = self.ring
+        rows = ring.read(max(ring.written - ring.capacity, 0)).rows
+        wake = rows[:, ring.column("wake_s")]
+        ticks = rows[(wake >= span[0]) & (wake < span[1])]
+        if len(ticks) < MIN_TICKS_SHARE * (span[1] - span[0]) / SAMPLE_PERIOD_S:
+            raise SystemExit(f"{label}: the loop ran only {len(ticks)} ticks; did it stop?")
+        return Window(label, span, ticks, share, self.gc.within(span))
 
 
 def _wait(seconds: float, label: str) -> tuple[float, float]:
@@ -132,24 +243,6 @@ def _wait(seconds: float, label: str) -> tuple[float, float]:
     for _ in tqdm(range(round(seconds)), desc=label, unit="s", leave=False):
         time.sleep(1.0)
     return start, time.monotonic()
-
-
-def _wait_for_angle_control(ring: RingBuffer) -> None:
-    """Until the session's calibration and tuning are done (θ moves only then)."""
-    angle_control = PHASE_CODES[PipelinePhase.ANGLE_CONTROL]
-    deadline = time.monotonic() + 2 * CALIBRATION_TIMEOUT_S
-    with tqdm(desc="calibrating and tuning", unit="s", leave=False) as progress:
-        while (latest := ring.latest()) is None or latest["phase"] != angle_control:
-            if time.monotonic() > deadline:
-                raise SystemExit("the session did not reach angle control")
-            time.sleep(1.0)
-            progress.update()
-
-
-def _window(ring: RingBuffer, window: tuple[float, float]) -> np.ndarray:
-    rows = ring.read(max(ring.written - ring.capacity, 0)).rows
-    wake = rows[:, ring.column("wake_s")]
-    return rows[(wake >= window[0]) & (wake < window[1])]
 
 
 def delays(
@@ -170,10 +263,20 @@ def _ms(values: np.ndarray | list[float], q: float) -> float:
     return float(np.percentile(values, q)) * 1e3 if len(values) else float("nan")
 
 
+def _load() -> str:
+    return "/".join(f"{load:.2f}" for load in os.getloadavg())
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--duration", type=float, default=20.0, help="seconds per measurement")
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        epilog="Goals: >= 10 Hz per tab, delay p95 <= 150 ms, lateness p99 change <= 0.2 ms.",
+    )
+    parser.add_argument("--duration", type=float, default=20.0, help="seconds per window")
     parser.add_argument("--tabs", type=int, default=3, help="UI tabs connected")
+    parser.add_argument(
+        "--browser", action="store_true", help="chromium pages instead of protocol clients"
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as directory:
         settings = Settings(
@@ -200,87 +303,110 @@ def main() -> None:
                 port=0,
             )
             try:
-                run(args, client, station, ui)
+                run(args, Bench(client, station, ui))
             finally:
                 ui.stop()
 
 
-def run(args: argparse.Namespace, client: TestClient, station: Station, ui: ClinicianUi) -> None:
-    session_id = _start_session(client, 2 * args.duration + 4 * SETTLE_S + 10.0)
-    view = station.view
-    if view is None:
-        raise SystemExit("the session's runtime did not start")
-    ring = view.ring
-    _wait_for_angle_control(ring)
+def run(args: argparse.Namespace, bench: Bench) -> None:
+    load_before = _load()
+    session_id = bench.start_session()
+    bench.wait_for_angle_control()
     _wait(SETTLE_S, "settling")
-    baseline = _window(ring, _wait(args.duration, "no tabs"))
+    target = browser_tabs_process if args.browser else socket_tabs_process
     context = multiprocessing.get_context("spawn")
-    with context.Manager() as manager:
+    with bench.gc.recording(), context.Manager() as manager:
+        baseline = bench.measure("no tabs", args.duration)
         connected, stop, results = manager.Event(), manager.Event(), manager.Queue()
-        url = f"ws://127.0.0.1:{ui.port}"
         tabs = context.Process(
-            target=tabs_process, args=(url, args.tabs, PASSWORD, connected, stop, results)
+            target=target, args=(bench.ui.port, args.tabs, PASSWORD, connected, stop, results)
         )
         tabs.start()
-        connected.wait(30.0)
-        _wait(SETTLE_S, "tabs logging in")
-        window = _wait(args.duration, f"{args.tabs} tabs")
-        loaded = _window(ring, window)
+        with tqdm(desc="tabs starting and logging in", unit="s", leave=False) as progress:
+            started = time.monotonic()
+            while not connected.wait(1.0):
+                if not tabs.is_alive() or time.monotonic() - started > CONNECT_TIMEOUT_S:
+                    raise SystemExit("the tabs did not start")
+                progress.update()
+        _wait(SETTLE_S, "tabs settling")
+        loaded = bench.measure(f"{args.tabs} tabs", args.duration)
         stop.set()
-        arrivals = [results.get(timeout=30.0) for _ in range(args.tabs)]
-        tabs.join(10.0)
-    timing = station.timing_statistics()
-    report(args, ring, baseline, loaded, arrivals, window, timing, session_id)
+        shown = [results.get(timeout=60.0) for _ in range(args.tabs)]
+        tabs.join(30.0)
+    bench.post(f"/sessions/{session_id}/stop")
+    kind = "chromium pages" if args.browser else "protocol clients (no browser)"
+    print(
+        f"session {session_id}: {args.tabs} tabs ({kind}), {args.duration:.0f} s per window; "
+        f"load average (1/5/15 min) {load_before} before, {_load()} after, "
+        f"{os.cpu_count()} CPUs"
+    )
+    print(
+        f"live publisher: a poll every {POLL_INTERVAL_S * 1e3:.0f} ms "
+        f"({1 / POLL_INTERVAL_S:.1f} Hz, {POLL_TICKS} ticks), in step with the ticks; "
+        f"WebSocket rows every {DECIMATION}rd tick"
+    )
+    report(bench.ring, baseline, loaded, shown, bench.station.timing_statistics())
 
 
 def report(
-    args: argparse.Namespace,
     ring: RingBuffer,
-    baseline: np.ndarray,
-    loaded: np.ndarray,
-    arrivals: list[list[tuple[float, float]]],
-    window: tuple[float, float],
+    baseline: Window,
+    loaded: Window,
+    shown: list[list[tuple[float, float]]],
     timing: dict[str, float],
-    session_id: int,
 ) -> None:
-    span = window[1] - window[0]
-    all_delays: list[float] = []
-    print(f"session {session_id}: {args.tabs} tabs, {args.duration:.0f} s per window")
+    wake, theta = ring.column("wake_s"), ring.column("theta")
+    ticks = np.concatenate([baseline.ticks, loaded.ticks])
+    print(f"\nθ (rad) on screen per tab (delay: the tick's wake-up → shown), {loaded.label}")
     print(
-        f"{'tab':>4} {'updates':>8} {'rate Hz':>8} {'matched':>8} {'delay p50':>10} {'p95':>8} (ms)"
+        f"{'tab':>4} {'changes':>8} {'rate Hz':>8} {'matched':>8} {'delay p50':>10} {'p95':>8} (ms)"
     )
-    for k, tab in enumerate(arrivals):
-        shown = [(t, v) for t, v in tab if window[0] <= t < window[1]]
-        ticks = np.concatenate([baseline, loaded])
-        found = delays(ticks[:, ring.column("wake_s")], ticks[:, ring.column("theta")], shown)
+    rates, all_delays = [], []
+    for k, tab in enumerate(shown):
+        within = [(t, v) for t, v in tab if loaded.span[0] <= t < loaded.span[1]]
+        found = delays(ticks[:, wake], ticks[:, theta], within)
+        rates.append(len(within) / loaded.seconds)
         all_delays += found
         print(
-            f"{k:4d} {len(shown):8d} {len(shown) / span:8.2f} {len(found):8d} "
+            f"{k:4d} {len(within):8d} {rates[-1]:8.2f} {len(found):8d} "
             f"{_ms(found, 50):10.1f} {_ms(found, 95):8.1f}"
         )
-    theta = np.round(loaded[:, ring.column("theta")], 3)
-    still = float(np.mean(theta[POLL_TICKS:] == theta[:-POLL_TICKS])) if len(theta) else 0.0
+    rounded = np.round(loaded.ticks[:, theta], 3)
+    still = float(np.mean(rounded[POLL_TICKS:] == rounded[:-POLL_TICKS]))
     print(
-        f"θ unchanged (3 decimals) over {POLL_TICKS} ticks in {still:.1%} of the window: "
-        "viser sends no update for a value that did not change, so a tab's rate can be at most "
-        f"{(1.0 - still) / POLL_INTERVAL_S:.2f} Hz here"
+        f"θ unchanged (3 decimals) over {POLL_TICKS} ticks (one poll) in {still:.1%} of the "
+        f"window (viser sends no unchanged value): at most {(1 - still) / POLL_INTERVAL_S:.2f} Hz"
     )
-    rates = [len([1 for t, _ in tab if window[0] <= t < window[1]]) / span for tab in arrivals]
     late = ring.column("lateness_s")
-    base_p50, base_p99 = (_ms(baseline[:, late], q) for q in (50, 99))
-    tab_p50, tab_p99 = (_ms(loaded[:, late], q) for q in (50, 99))
-    delay_p95 = _ms(all_delays, 95)
-    print(f"{'':14}{'ticks':>6} {'late p50':>9} {'p99':>8} (ms)")
-    print(f"{'no tabs':14}{len(baseline):6d} {base_p50:9.3f} {base_p99:8.3f}")
-    print(f"{f'{args.tabs} tabs':14}{len(loaded):6d} {tab_p50:9.3f} {tab_p99:8.3f}")
+    print("\ncontrol loop lateness (wake-up − deadline) from the ring")
+    print(f"{'window':>14} {'ticks':>6} {'p50':>8} {'p99':>8} {'max':>8} (ms)")
+    for window in (baseline, loaded):
+        column = window.ticks[:, late]
+        print(
+            f"{window.label:>14} {len(column):6d} {_ms(column, 50):8.3f} {_ms(column, 99):8.3f} "
+            f"{float(np.max(column)) * 1e3:8.3f}"
+        )
     print(
-        f"ratios tabs/no tabs: lateness p50 {tab_p50 / base_p50:.2f}, p99 {tab_p99 / base_p99:.2f}"
-    )
-    print(
-        f"runtime statistics: {timing.get('ticks', 0):.0f} ticks, "
+        f"runtime, whole session: {timing.get('ticks', 0):.0f} ticks, "
         f"{timing.get('overruns', 0):.0f} overruns, max lateness "
         f"{timing.get('lateness_max_s', 0) * 1e3:.3f} ms"
     )
+    print("\nthis process's threads: CPU in % of one core; gc pauses (every thread waits)")
+    groups = sorted(set(baseline.cpu) | set(loaded.cpu), key=lambda g: -loaded.cpu.get(g, 0.0))
+    print(f"{'':>22} {baseline.label:>9} {loaded.label:>9}")
+    for group in groups:
+        if max(baseline.cpu.get(group, 0.0), loaded.cpu.get(group, 0.0)) >= 0.001:
+            print(
+                f"{group:>22} {baseline.cpu.get(group, 0.0):9.1%} {loaded.cpu.get(group, 0.0):9.1%}"
+            )
+    for window in (baseline, loaded):
+        pauses = [pause for _, _, pause in window.gc_pauses]
+        print(
+            f"gc, {window.label}: {len(pauses)} collections, {sum(pauses) * 1e3:.1f} ms in all, "
+            f"longest {max(pauses, default=0.0) * 1e3:.2f} ms"
+        )
+    change = _ms(loaded.ticks[:, late], 99) - _ms(baseline.ticks[:, late], 99)
+    delay_p95 = _ms(all_delays, 95)
     goals = [
         (
             f"rate >= {RATE_GOAL_HZ:.0f} Hz per tab",
@@ -294,12 +420,13 @@ def report(
         ),
         (
             f"lateness p99 change <= {LATENESS_P99_CHANGE_GOAL_S * 1e3:.1f} ms",
-            f"{tab_p99 - base_p99:+.3f} ms",
-            tab_p99 - base_p99 <= LATENESS_P99_CHANGE_GOAL_S * 1e3,
+            f"{change:+.3f} ms",
+            change <= LATENESS_P99_CHANGE_GOAL_S * 1e3,
         ),
     ]
+    print()
     for goal, measured, met in goals:
-        print(f"goal {goal}: {measured} {'met' if met else 'NOT met'}")
+        print(f"goal {goal}: {measured}, {'met' if met else 'NOT met'}")
 
 
 if __name__ == "__main__":

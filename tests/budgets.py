@@ -85,4 +85,5 @@ at load 3.5 on 2 CPUs)."""
 
 UI_LIVE_PLOTS_REFRESH_P95_S = 0.01
 """One tab's live plots refreshed with a new tick (six charts of a 10 s window and their
-numbers), p95: a tenth of the UI publisher's 100 ms period."""
+numbers), p95: well inside the 27 ms between a poll of the UI publisher (9 ms after a tick's
+deadline) and the next tick."""

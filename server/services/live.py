@@ -20,6 +20,8 @@ is handed one :class:`~server.services.live_window.LiveSnapshot` (the last 10 s 
 status, the events newest first), built once for all of them; a listener only hands it on, so
 the UI's tabs never slow the WebSocket clients. Polls run on a fixed schedule (not a pause after
 each), so the rate is the poll rate whatever a poll costs, and a late poll is not made up for.
+The schedule keeps in step with the control loop's ticks (:func:`next_poll`): a poll, and the
+UI work it sets off, falls between two ticks, not on one.
 """
 
 from __future__ import annotations
@@ -46,8 +48,20 @@ from server.station_service import LiveView, Station, StationStatus
 DECIMATION = 3
 """Every 3rd tick: ≈ 9.3 Hz at Ta = 36 ms, smooth for a plot, a third of the bandwidth."""
 
-POLL_INTERVAL_S = 0.1
-"""How often the publisher reads the ring (≈ 3 ticks: about one row per message)."""
+POLL_TICKS = 2
+"""Control periods between two polls of the publisher."""
+
+POLL_INTERVAL_S = POLL_TICKS * SAMPLE_PERIOD_S
+"""How often the publisher reads the ring (72 ms, 13.9 Hz): every poll brings a new tick, so
+the UI's live numbers can change 13.9 times a second, above its 10 Hz goal with a margin for a
+late poll; a WebSocket message still holds at most one decimated row (every 3rd tick), and a
+poll without one sends none."""
+
+POLL_PHASE_S = SAMPLE_PERIOD_S / 4
+"""While a session runs on the wall clock, polls fall this long (9 ms) after a tick's deadline:
+the tick is computed by then (about 1 ms), and the UI's refreshes that follow the poll (a few
+ms) end long before the next deadline, so the control thread does not wake up to a GIL that the
+UI's threads hold."""
 
 CLIENT_QUEUE_MESSAGES = 64
 """Messages a client may fall behind (≈ 6 s) before its oldest are dropped."""
@@ -73,6 +87,25 @@ class Subscription:
             self.queue.get_nowait()
             self.dropped += 1
         self.queue.put_nowait(message)
+
+
+def next_poll(
+    previous: float, now: float, period: float, tick_deadline: float | None = None
+) -> float:
+    """When the poll after the one due at ``previous`` is due (``now``: the time it ended).
+
+    One ``period`` later; while ticks run on the same clock (``tick_deadline``: the newest
+    tick's deadline), moved to the nearest :data:`POLL_PHASE_S` after a tick deadline (by at
+    most half a control period). A poll that ends past the next one's time skips to the next
+    time still ahead: polls are never made up for.
+    """
+    due = previous + period
+    if tick_deadline is not None:
+        ticks = round((due - tick_deadline - POLL_PHASE_S) / SAMPLE_PERIOD_S)
+        due = tick_deadline + POLL_PHASE_S + ticks * SAMPLE_PERIOD_S
+    if due <= now:
+        due += math.floor((now - due) / period + 1.0) * period
+    return due
 
 
 def _number(value: float) -> float | None:
@@ -129,6 +162,9 @@ class LivePublisher:
         """Messages published so far (to all clients)."""
         self.window = LiveWindow()
         self._listeners: list[LiveListener] = []
+        self.tick_deadline: float | None = None
+        """The newest tick's deadline on this thread's clock (``time.monotonic``) at the last
+        poll; None while no runtime ticks on the wall clock."""
 
     def listen(self, listener: LiveListener) -> None:
         """Call ``listener`` with a snapshot at every poll from now on (on this thread)."""
@@ -163,13 +199,10 @@ class LivePublisher:
             self._thread.join()
 
     def _run(self) -> None:
-        deadline = time.monotonic()
+        due = time.monotonic()
         while True:
-            deadline += self.poll_interval_s
-            now = time.monotonic()
-            if now > deadline:  # a late poll: the next one on the schedule, none made up
-                deadline += (now - deadline) // self.poll_interval_s * self.poll_interval_s
-            if self._stopping.wait(max(0.0, deadline - now)):
+            due = next_poll(due, time.monotonic(), self.poll_interval_s, self.tick_deadline)
+            if self._stopping.wait(max(0.0, due - time.monotonic())):
                 return
             self.publish_once()
 
@@ -179,6 +212,13 @@ class LivePublisher:
         # The status before the rows: if it says the runtime stopped, every row it wrote is
         # read below.
         status = self.station.status()
+        latest = status.latest
+        wall_clock = view is not None and not view.runtime.clock.virtual
+        self.tick_deadline = (
+            latest["wake_s"] - latest["lateness_s"]
+            if wall_clock and status.running and latest is not None
+            else None
+        )
         if view is not None and status.session_id == view.session_id:
             self._publish_view(view, status)
         # else a session began in between: its view next time

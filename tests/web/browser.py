@@ -14,10 +14,9 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-from playwright.sync_api import Browser, Locator, Page, expect, sync_playwright
+from playwright.sync_api import Browser, Page, expect, sync_playwright
 
-CHROMIUM_FLAGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader"]
-"""No sandbox (containers, root), and WebGL in software (no GPU)."""
+from bench.browser_tabs import CHROMIUM_FLAGS, labelled_input
 
 FIGURES = Path(__file__).resolve().parents[2] / "docs" / "figures"
 SCREENSHOTS_VARIABLE = "FES_UI_SCREENSHOTS"
@@ -48,19 +47,6 @@ def open_page(browser: Browser, port: int) -> Page:
     page.set_default_timeout(EXPECT_TIMEOUT_MS)
     page.goto(f"http://127.0.0.1:{port}/")
     return page
-
-
-def labelled_input(page: Page, label: str) -> Locator:
-    """The input of the row labelled exactly ``label``.
-
-    viser 1.1.1 points each ``<label for=…>`` at the handle's id, not at the input's (Mantine
-    gives the input an id of its own), so Playwright's ``get_by_label`` finds nothing; the row
-    holds the label and its input together.
-    """
-    row = page.locator(".mantine-Flex-root").filter(
-        has=page.locator("label").get_by_text(label, exact=True)
-    )
-    return row.locator("input")
 
 
 def log_in(page: Page, username: str, password: str) -> None:

@@ -1,20 +1,25 @@
-"""One live feed: the live publisher's thread hands the UI one frame per poll at a bounded rate;
-every logged-in tab gets the same frame, a slow tab skips to the latest (no backlog) without
-holding up the publisher, and a panel that raises is shown and does not stop the others."""
+"""One live feed: the live publisher hands the UI one frame per poll at a bounded rate and the
+WebSocket every third tick; every logged-in tab gets the same frame, a slow tab skips to the
+latest (no backlog) without holding up the publisher, and a panel that raises is shown and does
+not stop the others."""
 
 from __future__ import annotations
 
+import asyncio
+import itertools
+import json
 import threading
-import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
 
+from bench.viser_tab_client import TabClient
+from control_core.signals import SAMPLE_PERIOD_S
 from server.runtime.runtime import RUNTIME_RECORD_FIELDS
 from server.security import Role
-from server.services.live import POLL_INTERVAL_S
+from server.services.live import DECIMATION, POLL_TICKS, LivePublisher
 from server.services.live_window import WINDOW_TICKS, LiveSnapshot
 from tests.server.api_settings import PASSWORD
 from tests.server.station_api import USERS, StationApi
@@ -25,6 +30,8 @@ from web.clinician_ui import ClinicianUi
 from web.panel_context import LiveFrame, PanelContext
 from web.panels import PANELS
 from web.panels.emergency_stop import EmergencyStopPanel
+from web.panels.session_control import THETA_LABEL
+from web.ui_tab import UiTab
 
 
 @dataclass
@@ -115,25 +122,91 @@ def test_a_panel_that_raises_is_shown_once_and_the_others_refresh(
     assert stop.state.content.startswith("Stimulation: **disarmed")
 
 
-def test_the_publisher_feeds_the_ui_at_its_poll_rate_not_faster(
-    api: StationApi, clock: FakeClock, sockets: list[SocketTab]
+SINE_CONTROL = {
+    "phases": [
+        {
+            "kind": "angle_control",
+            "duration_s": 20.0,
+            "reference": {
+                "shape": "sine",
+                "offset_rad": 0.08,
+                "amplitude_rad": 0.12,
+                "frequency_hz": 0.25,
+            },
+        }
+    ]
+}
+"""Angle control following a sine: θ moves by about 0.01 rad per poll."""
+SETTLE_TICKS = 56
+"""2 s of angle control before the polls counted: θ follows the sine by then."""
+POLLS = 30
+"""Polls counted: 60 ticks, 2.16 s of the virtual clock."""
+
+
+def _showing(browser: TabClient, value: float) -> Callable[[], bool]:
+    return lambda: bool(browser.arrivals) and browser.arrivals[-1][1] == value
+
+
+def _poll(api: StationApi, publisher: LivePublisher, tab: UiTab, browser: TabClient) -> float:
+    """POLL_TICKS ticks on the virtual clock, one poll; θ as the tab then shows it, once its
+    socket has it (viser would merge two updates the socket has not taken yet into one)."""
+    assert api.station.run_virtual(max_ticks=POLL_TICKS) == POLL_TICKS
+    refreshes = tab.refreshes
+    publisher.publish_once()
+    wait_until(lambda: tab.refreshes == refreshes + 1, what="the tab's refresh")
+    value: float = handle(tab, THETA_LABEL).value
+    wait_until(_showing(browser, value), what=f"θ {value} on the tab's socket")
+    return value
+
+
+def test_each_poll_of_a_moving_session_sends_a_new_theta_and_every_third_tick_once(
+    api: StationApi, clock: FakeClock
 ) -> None:
-    ui = ui_on(api, clock, live=True, panels=[recording_panel])
+    """One publisher polled by the test, POLL_TICKS ticks of the virtual clock apart: messages
+    counted per virtual second, on the UI's socket and on the WebSocket's queue."""
+    publisher = LivePublisher(api.station)
+    loop = asyncio.new_event_loop()
+    stream = publisher.subscribe(loop)
     RECORDERS.clear()
+    ui = ui_on(api, clock, live=False, panels=[*PANELS, recording_panel])
+    publisher.listen(ui.publish)
+    origin = f"http://127.0.0.1:{ui.port}"
+    browser = TabClient(
+        f"ws://127.0.0.1:{ui.port}", origin, USERS[Role.CLINICIAN], PASSWORD, THETA_LABEL
+    )
+    session_id = api.armed_and_started(api.calibrated_subject(), SINE_CONTROL)
+    browser.start()
     try:
-        tab = open_tab(ui, sockets)
-        log_in(tab, USERS[Role.VIEWER], PASSWORD)
-        [panel] = RECORDERS
-        panel.release.set()
-        start, first = time.monotonic(), tab.refreshes
-        wait_until(lambda: tab.refreshes >= first + 10, what="ten refreshes")
-        elapsed, frames = time.monotonic() - start, tab.refreshes - first
-        # At most one frame per poll (+1 for a poll already under way at the start).
-        assert frames <= elapsed / POLL_INTERVAL_S + 1
-        # Panels refresh on the tab's own thread, never the publisher's (nor the control's).
-        assert panel.threads == {f"ui-tab-{tab.client.client_id}"}
+        wait_until(lambda: len(RECORDERS) == 1, what="the tab's login")
+        [tab] = ui.tabs.values()
+        RECORDERS[0].release.set()
+        api.station.run_virtual(max_ticks=SETTLE_TICKS)
+        first = _poll(api, publisher, tab, browser)
+        before = len(browser.arrivals)
+        loop.run_until_complete(asyncio.sleep(0))
+        while not stream.queue.empty():  # what the session sent before the polls counted
+            stream.queue.get_nowait()
+        shown = [_poll(api, publisher, tab, browser) for _ in range(POLLS)]
+        loop.run_until_complete(asyncio.sleep(0))
+        messages = [json.loads(stream.queue.get_nowait()) for _ in range(stream.queue.qsize())]
+        assert RECORDERS[0].threads == {f"ui-tab-{tab.client.client_id}"}  # not the publisher's
     finally:
+        browser.stop()
         ui.stop()
+        loop.close()
+        api.end(session_id)
+    virtual_s = POLLS * POLL_TICKS * SAMPLE_PERIOD_S
+    # The UI: a new θ at every poll but at the sine's turning points, each sent once.
+    changed = [b for a, b in itertools.pairwise([first, *shown]) if a != b]
+    assert len(changed) >= POLLS - 3
+    assert [value for _, value in browser.arrivals[before:]] == changed
+    assert len(changed) / virtual_s >= 10.0
+    # The WebSocket: every third tick, one row a message, no message from a poll without one.
+    ticks = [message for message in messages if message["type"] == "ticks"]
+    assert [len(message["rows"]) for message in ticks] == [1] * (POLLS * POLL_TICKS // DECIMATION)
+    seqs = [int(message["rows"][0][0]) for message in ticks]
+    assert all(seq % DECIMATION == 0 for seq in seqs)
+    assert np.diff(seqs).tolist() == [DECIMATION] * (len(seqs) - 1)
 
 
 def test_the_station_state_reaches_a_tab_through_the_publisher(

@@ -24,6 +24,7 @@ from control_core.reference_shaping import NominalResponseShaper
 from control_core.signals import SAMPLE_PERIOD_S
 from server.runtime.runtime import ControlRuntime
 from server.security import Role
+from server.services.live import POLL_TICKS
 from server.services.live_window import WINDOW_TICKS
 from server.station_service import StationStatus
 from tests import budgets
@@ -324,7 +325,7 @@ def test_a_live_plots_refresh_stays_within_its_budget(
 ) -> None:
     context, _ = tab(Role.VIEWER)
     panel = live_plots.build(context)
-    refreshes, ticks_per_refresh = 100, 3  # the publisher's period: about three new ticks
+    refreshes, ticks_per_refresh = 100, POLL_TICKS  # the publisher's period
     # Every refresh shows a running session's full 10 s window (the session outlasts them all).
     assert BEFORE + WINDOW_TICKS + refreshes * ticks_per_refresh < HOLD_TICKS
     api.station.run_virtual(max_ticks=WINDOW_TICKS)

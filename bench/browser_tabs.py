@@ -1,0 +1,107 @@
+"""Real browser tabs for benchmarks: Debian's chromium (Playwright) pages of the clinician UI,
+logged in through the login form, each recording when the value shown by one labelled number
+changes, read from the page at every frame it draws.
+
+A page keeps, from when :func:`record_changes` is called, the input's value at each animation
+frame (``requestAnimationFrame``) at which it differs from the frame before, with the page's
+time (``performance.timeOrigin + performance.now()``). :func:`shown_values` maps those times to
+this host's monotonic clock (the offset read with the shortest round trip of a few) and the
+values to numbers.
+"""
+
+from __future__ import annotations
+
+import time
+
+from playwright.sync_api import Browser, Locator, Page
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_FLAGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader"]
+"""No sandbox (containers, root), and WebGL in software (no GPU)."""
+PAGE_TIMEOUT_MS = 30_000
+"""Bound on each wait for the page (viser's client decodes itself, then the socket connects)."""
+OFFSET_READINGS = 5
+"""Round trips to the page when its clock is compared with this host's."""
+
+RECORD_CHANGES_JS = """
+label => {
+  const shown = [];
+  window.__shownValues = shown;
+  const find = () => {
+    for (const candidate of document.querySelectorAll("label")) {
+      if (candidate.textContent.trim() !== label) continue;
+      const row = candidate.closest(".mantine-Flex-root");
+      const input = row && row.querySelector("input");
+      if (input) return input;
+    }
+    return null;
+  };
+  let input = null;
+  let last = null;
+  const frame = () => {
+    if (input === null || !input.isConnected) input = find();
+    if (input !== null && input.value !== last) {
+      last = input.value;
+      shown.push([performance.timeOrigin + performance.now(), last]);
+    }
+    requestAnimationFrame(frame);
+  };
+  requestAnimationFrame(frame);
+}
+"""
+"""Installs the frame-by-frame recorder of the input labelled ``label`` in a page."""
+
+
+def labelled_input(page: Page, label: str) -> Locator:
+    """The input of the row labelled exactly ``label``.
+
+    viser 1.1.1 points each ``<label for=…>`` at the handle's id, not at the input's (Mantine
+    gives the input an id of its own), so Playwright's ``get_by_label`` finds nothing; the row
+    holds the label and its input together.
+    """
+    row = page.locator(".mantine-Flex-root").filter(
+        has=page.locator("label").get_by_text(label, exact=True)
+    )
+    return row.locator("input")
+
+
+def logged_in_page(browser: Browser, port: int, username: str, password: str) -> Page:
+    """A new tab (a context of its own) of the UI on ``port``, logged in through the form."""
+    page = browser.new_context(viewport={"width": 1280, "height": 800}).new_page()
+    page.set_default_timeout(PAGE_TIMEOUT_MS)
+    page.goto(f"http://127.0.0.1:{port}/")
+    labelled_input(page, "Username").fill(username)
+    labelled_input(page, "Password").fill(password)
+    page.get_by_role("button", name="Log in", exact=True).click()
+    page.get_by_role("button", name="EMERGENCY STOP", exact=True).wait_for()
+    return page
+
+
+def record_changes(page: Page, label: str) -> None:
+    """From now on, ``page`` records every change of the value shown labelled ``label``."""
+    page.evaluate(RECORD_CHANGES_JS, label)
+
+
+def _page_clock_offset_s(page: Page) -> float:
+    """The page's clock (s) minus this host's monotonic clock, from the quickest round trip."""
+    readings = []
+    for _ in range(OFFSET_READINGS):
+        before = time.monotonic()
+        page_s = page.evaluate("performance.timeOrigin + performance.now()") / 1e3
+        after = time.monotonic()
+        readings.append((after - before, page_s - (before + after) / 2))
+    return min(readings)[1]
+
+
+def shown_values(page: Page) -> list[tuple[float, float]]:
+    """(monotonic s, value) of every change :func:`record_changes` saw that is a number."""
+    offset = _page_clock_offset_s(page)
+    shown: list[list[object]] = page.evaluate("window.__shownValues")
+    changes = []
+    for page_ms, text in shown:
+        try:
+            value = float(str(text))
+        except ValueError:  # an empty or partial input between two values
+            continue
+        changes.append((float(str(page_ms)) / 1e3 - offset, value))
+    return changes
