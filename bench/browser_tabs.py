@@ -1,10 +1,12 @@
 """Real browser tabs for benchmarks: Debian's chromium (Playwright) pages of the clinician UI,
 logged in through the login form, each recording when the value shown by one labelled number
-changes, read from the page at every frame it draws.
+changes.
 
-A page keeps, from when :func:`record_changes` is called, the input's value at each animation
-frame (``requestAnimationFrame``) at which it differs from the frame before, with the page's
-time (``performance.timeOrigin + performance.now()``). :func:`shown_values` maps those times to
+A page keeps, from when :func:`record_changes` is called, two series of (page time, value) at
+which the input's value differs from the reading before: one read at each animation frame
+(``requestAnimationFrame``: what was painted, so what a person saw), one read every few ms
+(what the page held, drawn or not: the difference is the browser's own frame rate). Times are
+the page's (``performance.timeOrigin + performance.now()``); :func:`shown_values` maps them to
 this host's monotonic clock (the offset read with the shortest round trip of a few) and the
 values to numbers.
 """
@@ -18,15 +20,16 @@ from playwright.sync_api import Browser, Locator, Page
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_FLAGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader"]
 """No sandbox (containers, root), and WebGL in software (no GPU)."""
-PAGE_TIMEOUT_MS = 30_000
+PAGE_TIMEOUT_MS = 120_000
 """Bound on each wait for the page (viser's client decodes itself, then the socket connects)."""
 OFFSET_READINGS = 5
 """Round trips to the page when its clock is compared with this host's."""
 
+SAMPLE_MS = 5
+"""How often a page also reads the value between frames (what the page holds, drawn or not)."""
+
 RECORD_CHANGES_JS = """
-label => {
-  const shown = [];
-  window.__shownValues = shown;
+([label, sampleMs]) => {
   const find = () => {
     for (const candidate of document.querySelectorAll("label")) {
       if (candidate.textContent.trim() !== label) continue;
@@ -37,19 +40,28 @@ label => {
     return null;
   };
   let input = null;
-  let last = null;
+  const recorder = shown => {
+    let last = null;
+    return () => {
+      if (input === null || !input.isConnected) input = find();
+      if (input !== null && input.value !== last) {
+        last = input.value;
+        shown.push([performance.timeOrigin + performance.now(), last]);
+      }
+    };
+  };
+  window.__shownValues = {painted: [], "in the page": []};
+  const painted = recorder(window.__shownValues.painted);
   const frame = () => {
-    if (input === null || !input.isConnected) input = find();
-    if (input !== null && input.value !== last) {
-      last = input.value;
-      shown.push([performance.timeOrigin + performance.now(), last]);
-    }
+    painted();
     requestAnimationFrame(frame);
   };
   requestAnimationFrame(frame);
+  setInterval(recorder(window.__shownValues["in the page"]), sampleMs);
 }
 """
-"""Installs the frame-by-frame recorder of the input labelled ``label`` in a page."""
+"""Installs the recorders of the input labelled ``label`` in a page: at every animation frame
+(``painted``: the value on screen) and every :data:`SAMPLE_MS` (``in the page``)."""
 
 
 def labelled_input(page: Page, label: str) -> Locator:
@@ -79,7 +91,7 @@ def logged_in_page(browser: Browser, port: int, username: str, password: str) ->
 
 def record_changes(page: Page, label: str) -> None:
     """From now on, ``page`` records every change of the value shown labelled ``label``."""
-    page.evaluate(RECORD_CHANGES_JS, label)
+    page.evaluate(RECORD_CHANGES_JS, [label, SAMPLE_MS])
 
 
 def _page_clock_offset_s(page: Page) -> float:
@@ -93,15 +105,19 @@ def _page_clock_offset_s(page: Page) -> float:
     return min(readings)[1]
 
 
-def shown_values(page: Page) -> list[tuple[float, float]]:
-    """(monotonic s, value) of every change :func:`record_changes` saw that is a number."""
+def shown_values(page: Page) -> dict[str, list[tuple[float, float]]]:
+    """Per series (``painted``, ``in the page``), (monotonic s, value) of every change
+    :func:`record_changes` saw that is a number."""
     offset = _page_clock_offset_s(page)
-    shown: list[list[object]] = page.evaluate("window.__shownValues")
-    changes = []
-    for page_ms, text in shown:
-        try:
-            value = float(str(text))
-        except ValueError:  # an empty or partial input between two values
-            continue
-        changes.append((float(str(page_ms)) / 1e3 - offset, value))
-    return changes
+    recorded: dict[str, list[list[object]]] = page.evaluate("window.__shownValues")
+    series = {}
+    for name, shown in recorded.items():
+        changes = []
+        for page_ms, text in shown:
+            try:
+                value = float(str(text))
+            except ValueError:  # an empty or partial input between two values
+                continue
+            changes.append((float(str(page_ms)) / 1e3 - offset, value))
+        series[name] = changes
+    return series

@@ -111,7 +111,8 @@ def _limits(channel: int, muscle: str) -> dict[str, Any]:
 def socket_tabs_process(
     port: int, tabs: int, password: str, connected: Any, stop: Any, results: Any
 ) -> None:
-    """``tabs`` protocol clients until ``stop`` (manager proxies); puts each one's arrivals."""
+    """``tabs`` protocol clients until ``stop`` (manager proxies); puts each one's arrivals
+    (the series ``arrived``)."""
     clients = [
         TabClient(
             f"ws://127.0.0.1:{port}", f"http://127.0.0.1:{port}", USERNAME, password, THETA_LABEL
@@ -120,17 +121,23 @@ def socket_tabs_process(
     ]
     for client in clients:
         client.start()
+    deadline = time.monotonic() + CONNECT_TIMEOUT_S
+    while not all(THETA_LABEL in client.uuids for client in clients):  # all logged in
+        if time.monotonic() > deadline:
+            return
+        time.sleep(0.1)
     connected.set()
     stop.wait()
     for client in clients:
         client.stop()
-        results.put(client.arrivals)
+        results.put({"arrived": client.arrivals})
 
 
 def browser_tabs_process(
     port: int, tabs: int, password: str, connected: Any, stop: Any, results: Any
 ) -> None:
-    """``tabs`` chromium pages until ``stop``; puts each one's changes of the shown θ."""
+    """``tabs`` chromium pages until ``stop``; puts each one's changes of the shown θ (the
+    series ``painted`` and ``in the page``: bench/browser_tabs.py)."""
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
         try:
@@ -352,25 +359,30 @@ def report(
     ring: RingBuffer,
     baseline: Window,
     loaded: Window,
-    shown: list[list[tuple[float, float]]],
+    shown: list[dict[str, list[tuple[float, float]]]],
     timing: dict[str, float],
 ) -> None:
+    """The figures and the goals; a tab's first series (``arrived``, or a browser's
+    ``painted``) is the one the goals are judged on."""
     wake, theta = ring.column("wake_s"), ring.column("theta")
     ticks = np.concatenate([baseline.ticks, loaded.ticks])
-    print(f"\nθ (rad) on screen per tab (delay: the tick's wake-up → shown), {loaded.label}")
+    print(f"\nθ (rad) shown per tab (delay: the tick's wake-up → shown), {loaded.label}")
     print(
-        f"{'tab':>4} {'changes':>8} {'rate Hz':>8} {'matched':>8} {'delay p50':>10} {'p95':>8} (ms)"
+        f"{'tab':>4} {'series':>12} {'changes':>8} {'rate Hz':>8} {'matched':>8} "
+        f"{'delay p50':>10} {'p95':>8} (ms)"
     )
     rates, all_delays = [], []
     for k, tab in enumerate(shown):
-        within = [(t, v) for t, v in tab if loaded.span[0] <= t < loaded.span[1]]
-        found = delays(ticks[:, wake], ticks[:, theta], within)
-        rates.append(len(within) / loaded.seconds)
-        all_delays += found
-        print(
-            f"{k:4d} {len(within):8d} {rates[-1]:8.2f} {len(found):8d} "
-            f"{_ms(found, 50):10.1f} {_ms(found, 95):8.1f}"
-        )
+        for n, (series, changes) in enumerate(tab.items()):
+            within = [(t, v) for t, v in changes if loaded.span[0] <= t < loaded.span[1]]
+            found = delays(ticks[:, wake], ticks[:, theta], within)
+            if n == 0:
+                rates.append(len(within) / loaded.seconds)
+                all_delays += found
+            print(
+                f"{k:4d} {series:>12} {len(within):8d} {len(within) / loaded.seconds:8.2f} "
+                f"{len(found):8d} {_ms(found, 50):10.1f} {_ms(found, 95):8.1f}"
+            )
     rounded = np.round(loaded.ticks[:, theta], 3)
     still = float(np.mean(rounded[POLL_TICKS:] == rounded[:-POLL_TICKS]))
     print(
