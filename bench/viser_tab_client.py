@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import msgspec
+import numpy as np
 import viser
 import zstandard
 from viser._messages import GuiUpdateMessage, Message, ViewerCameraMessage
@@ -43,12 +44,30 @@ def encoded(message: Message) -> bytes:
 
 
 def decoded(frame: bytes) -> list[dict[str, Any]]:
-    """The messages of one frame viser sent: a header (sizes), then zstd-compressed msgpack."""
+    """The messages of one frame viser sent: a header (sizes), zstd-compressed msgpack, then
+    the numpy arrays' raw bytes (each 8-byte aligned), which replace their placeholders."""
     size = int.from_bytes(frame[:8], "little")
     compressed = int.from_bytes(frame[8:16], "little")
     inner = zstandard.ZstdDecompressor().decompress(frame[16 : 16 + compressed], size)
-    messages: list[dict[str, Any]] = msgspec.msgpack.decode(inner)["messages"]
+    payload = msgspec.msgpack.decode(inner)
+    arrays, offset = [], 16 + compressed
+    for length in payload.get("binaryBufferLengths", ()):
+        offset += -offset % 8
+        arrays.append(frame[offset : offset + length])
+        offset += length
+    messages: list[dict[str, Any]] = _with_arrays(payload["messages"], arrays)
     return messages
+
+
+def _with_arrays(value: Any, arrays: list[bytes]) -> Any:
+    """``value`` with every binary placeholder replaced by its numpy array."""
+    if isinstance(value, dict):
+        if "__binary_index" in value:
+            return np.frombuffer(arrays[value["__binary_index"]], dtype=value["dtype"])
+        return {key: _with_arrays(item, arrays) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_with_arrays(item, arrays) for item in value]
+    return value
 
 
 @dataclass

@@ -127,6 +127,33 @@ def test_live_plots_show_the_window_and_the_newest_numbers(
     assert -10.0 <= chart.data[0][0] < -10.0 + 0.036
 
 
+def test_each_chart_s_window_reaches_the_tab_s_socket_as_float64_arrays(
+    api: StationApi, tab: OpenTab, running: int
+) -> None:
+    context, socket = tab(Role.VIEWER)
+    panel = live_plots.build(context)
+    frame = frame_of(api.station)
+    panel.refresh(frame)
+    charts = {chart._impl.uuid: fields for chart, fields in panel._charts}
+
+    def sent() -> dict[str, Any]:
+        return {
+            message["uuid"]: message["updates"]["data"]
+            for message in socket.received()
+            if message["type"] == "GuiUpdateMessage"
+            and message["uuid"] in charts
+            and "data" in message["updates"]
+        }
+
+    wait_until(lambda: len(sent()) == len(charts), what="every chart's data on the socket")
+    for uuid, data in sent().items():
+        expected = live_plots.uplot_data(frame.window, charts[uuid])
+        assert len(data) == len(expected) == len(charts[uuid]) + 1
+        for received, series in zip(data, expected, strict=True):
+            assert received.dtype == np.float64
+            np.testing.assert_array_equal(received, series)
+
+
 def test_the_target_slider_holds_the_angle_along_the_nominal_response(
     api: StationApi, tab: OpenTab, running: int
 ) -> None:

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import viser
 from viser import uplot
+from viser._messages import GuiUplotProps
 
 from web.panel_context import LiveFrame, PanelContext
 from web.panels.assign import assign
@@ -105,13 +107,25 @@ def uplot_data(
     window: Mapping[str, np.ndarray], fields: Sequence[str], span_s: float = WINDOW_S
 ) -> tuple[np.ndarray, ...]:
     """uPlot's data tuple for ``fields``: seconds relative to the newest tick (<= 0), then each
-    field's values over the last ``span_s``, all of one length (empty before any tick)."""
+    field's values over the last ``span_s``, all of one length (empty before any tick); each a
+    contiguous float64 array of its own, as viser sends it."""
     t = window.get("t")
     if t is None or len(t) == 0:
         return tuple(np.zeros(0) for _ in range(len(fields) + 1))
     start = window_start(t, span_s)
     x = t[start:] - t[-1]
-    return (x, *(np.asarray(window[name][start:], dtype=np.float64) for name in fields))
+    return (x, *(np.ascontiguousarray(window[name][start:], dtype=np.float64) for name in fields))
+
+
+def send_data(chart: viser.GuiUplotHandle, data: tuple[np.ndarray, ...]) -> None:
+    """``chart.data = data``, without the cast viser 1.1.1's setter makes of every array of every
+    assignment (it rebuilds numpy's typing generics each time: a third of a refresh's cost).
+    ``data`` is what that cast would give (:func:`uplot_data`: contiguous float64 arrays of its
+    own, which nothing changes afterwards), so the message may hold them as they are."""
+    if chart._impl.removed:
+        raise RuntimeError("Cannot assign to 'data' on a removed GuiUplotHandle.")
+    cast(GuiUplotProps, chart._impl.props).data = data
+    chart._queue_update("data", data)
 
 
 class LivePlots:
@@ -155,7 +169,7 @@ class LivePlots:
         self._last_t = t
         with self._client.atomic():  # one wake-up of viser's loop, one update in the tab
             for chart, fields in self._charts:
-                chart.data = uplot_data(window, fields)
+                send_data(chart, uplot_data(window, fields))
             for number, series in self._numbers:
                 value = newest(window, series.field)
                 if value is not None:
