@@ -35,6 +35,7 @@ lateness is a property of the whole machine: measure on an idle one (``uptime`` 
 from __future__ import annotations
 
 import argparse
+import gc
 import multiprocessing
 import os
 import secrets
@@ -92,6 +93,9 @@ SINE = {"shape": "sine", "amplitude_rad": 0.12, "frequency_hz": 0.25, "offset_ra
 """θ_ref of the session, within what the simulated arm reaches at the bench's limits (about
 −0.08 to 0.23 rad; a wider sine makes θ rest at the upper end): θ moves by about 0.01 rad per
 poll, so the shown value changes at every poll but near the sine's turning points."""
+SLOW_WAKE_S = 0.0005
+"""A wake-up this late waited for more than the kernel's wake-up: for the GIL (its switch
+interval is 0.5 ms) or for a core. The share of such ticks moves less than a p99 does."""
 MIN_TICKS_SHARE = 0.9
 """A window in which the loop ran fewer ticks than this share of its span is not measured."""
 
@@ -340,6 +344,7 @@ def run(args: argparse.Namespace, bench: Bench) -> None:
         stop.set()
         shown = [results.get(timeout=60.0) for _ in range(args.tabs)]
         tabs.join(30.0)
+    timing = bench.station.timing_statistics()  # while it runs: the mitigations in effect
     bench.post(f"/sessions/{session_id}/stop")
     kind = "chromium pages" if args.browser else "protocol clients (no browser)"
     print(
@@ -352,7 +357,7 @@ def run(args: argparse.Namespace, bench: Bench) -> None:
         f"({1 / POLL_INTERVAL_S:.1f} Hz, {POLL_TICKS} ticks), in step with the ticks; "
         f"WebSocket rows every {DECIMATION}rd tick"
     )
-    report(bench.ring, baseline, loaded, shown, bench.station.timing_statistics())
+    report(bench.ring, baseline, loaded, shown, timing)
 
 
 def report(
@@ -391,17 +396,23 @@ def report(
     )
     late = ring.column("lateness_s")
     print("\ncontrol loop lateness (wake-up − deadline) from the ring")
-    print(f"{'window':>14} {'ticks':>6} {'p50':>8} {'p99':>8} {'max':>8} (ms)")
+    print(
+        f"{'window':>14} {'ticks':>6} {'p50':>8} {'p99':>8} {'max':>8} (ms)  "
+        f"late > {SLOW_WAKE_S * 1e3:.1f} ms (the GIL held elsewhere, or no free core)"
+    )
     for window in (baseline, loaded):
         column = window.ticks[:, late]
         print(
             f"{window.label:>14} {len(column):6d} {_ms(column, 50):8.3f} {_ms(column, 99):8.3f} "
-            f"{float(np.max(column)) * 1e3:8.3f}"
+            f"{float(np.max(column)) * 1e3:8.3f}       {float(np.mean(column > SLOW_WAKE_S)):.1%}"
         )
     print(
         f"runtime, whole session: {timing.get('ticks', 0):.0f} ticks, "
         f"{timing.get('overruns', 0):.0f} overruns, max lateness "
-        f"{timing.get('lateness_max_s', 0) * 1e3:.3f} ms"
+        f"{timing.get('lateness_max_s', 0) * 1e3:.3f} ms; GIL switch interval "
+        f"{timing.get('switch_interval_s', 0) * 1e3:.1f} ms, SCHED_FIFO "
+        f"{'granted' if timing.get('sched_fifo') else 'not granted'}, "
+        f"{gc.get_freeze_count()} objects frozen out of gc (as `fes-station serve` runs it)"
     )
     print("\nthis process's threads: CPU in % of one core; gc pauses (every thread waits)")
     groups = sorted(set(baseline.cpu) | set(loaded.cpu), key=lambda g: -loaded.cpu.get(g, 0.0))
