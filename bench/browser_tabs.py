@@ -33,6 +33,8 @@ RECORD_CHANGES_JS = """
   const find = () => {
     for (const candidate of document.querySelectorAll("label")) {
       if (candidate.textContent.trim() !== label) continue;
+      const wired = candidate.htmlFor ? document.getElementById(candidate.htmlFor) : null;
+      if (wired instanceof HTMLInputElement) return wired;  // a number input's label is wired
       const row = candidate.closest(".mantine-Flex-root");
       const input = row && row.querySelector("input");
       if (input) return input;

@@ -84,7 +84,8 @@ LATENESS_P99_CHANGE_GOAL_S = 0.0002
 SETTLE_S = 2.0
 """After the session starts, and after the tabs connect, before measuring."""
 CONNECT_TIMEOUT_S = 180.0
-"""Bound on the tabs' start and login (chromium's three pages take a while on a busy machine)."""
+"""Default bound on the tabs' start and login (chromium's pages take a while on a busy
+machine)."""
 ANGLE_CONTROL_S = 600.0
 """The session's angle control: longer than any run (the bench stops it when done)."""
 CALIBRATION_TIMEOUT_S = 60.0
@@ -288,6 +289,12 @@ def main() -> None:
     parser.add_argument(
         "--browser", action="store_true", help="chromium pages instead of protocol clients"
     )
+    parser.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=CONNECT_TIMEOUT_S,
+        help="seconds the tabs may take to start and log in",
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as directory:
         settings = Settings(
@@ -330,14 +337,20 @@ def run(args: argparse.Namespace, bench: Bench) -> None:
         baseline = bench.measure("no tabs", args.duration)
         connected, stop, results = manager.Event(), manager.Event(), manager.Queue()
         tabs = context.Process(
-            target=target, args=(bench.ui.port, args.tabs, PASSWORD, connected, stop, results)
+            target=target,
+            args=(bench.ui.port, args.tabs, PASSWORD, connected, stop, results),
+            daemon=True,  # ended with the bench, also when it gives up on them
         )
         tabs.start()
         with tqdm(desc="tabs starting and logging in", unit="s", leave=False) as progress:
             started = time.monotonic()
             while not connected.wait(1.0):
-                if not tabs.is_alive() or time.monotonic() - started > CONNECT_TIMEOUT_S:
-                    raise SystemExit("the tabs did not start")
+                if not tabs.is_alive() or time.monotonic() - started > args.connect_timeout:
+                    raise SystemExit(
+                        f"the tabs did not all log in within {args.connect_timeout:.0f} s "
+                        "(chromium draws viser's 3D view in software: a busy machine may need "
+                        "a longer --connect-timeout, or fewer --tabs)"
+                    )
                 progress.update()
         _wait(SETTLE_S, "tabs settling")
         loaded = bench.measure(f"{args.tabs} tabs", args.duration)
