@@ -290,6 +290,11 @@ def main() -> None:
         "--browser", action="store_true", help="chromium pages instead of protocol clients"
     )
     parser.add_argument(
+        "--polls-out-of-step",
+        action="store_true",
+        help="the live publisher's polls not in step with the ticks (to compare the lateness)",
+    )
+    parser.add_argument(
         "--connect-timeout",
         type=float,
         default=CONNECT_TIMEOUT_S,
@@ -312,6 +317,7 @@ def main() -> None:
                     db, username=USERNAME, password=PASSWORD, role=Role.CLINICIAN, actor=None
                 )
             state.users.reload()
+            state.live.in_step = not args.polls_out_of_step
             services = UiServices(settings, state.session_factory, state.sessions, station)
             ui = ClinicianUi(
                 services,
@@ -367,7 +373,8 @@ def run(args: argparse.Namespace, bench: Bench) -> None:
     )
     print(
         f"live publisher: a poll every {POLL_INTERVAL_S * 1e3:.0f} ms "
-        f"({1 / POLL_INTERVAL_S:.1f} Hz, {POLL_TICKS} ticks), in step with the ticks; "
+        f"({1 / POLL_INTERVAL_S:.1f} Hz, {POLL_TICKS} ticks), "
+        f"{'NOT in step' if args.polls_out_of_step else 'in step'} with the ticks; "
         f"WebSocket rows every {DECIMATION}rd tick"
     )
     report(bench.ring, baseline, loaded, shown, timing)

@@ -134,9 +134,13 @@ class LivePublisher:
         *,
         decimation: int = DECIMATION,
         poll_interval_s: float = POLL_INTERVAL_S,
+        in_step: bool = True,
         recording_problem: Callable[[], str | None] = lambda: None,
     ) -> None:
+        """``in_step``: polls keep in step with the ticks (:func:`next_poll`); False only to
+        measure what that is worth (bench/ui_latency.py)."""
         self.station = station
+        self.in_step = in_step
         self.recording_problem = recording_problem
         self.decimation = decimation
         self.poll_interval_s = poll_interval_s
@@ -216,7 +220,7 @@ class LivePublisher:
         wall_clock = view is not None and not view.runtime.clock.virtual
         self.tick_deadline = (
             latest["wake_s"] - latest["lateness_s"]
-            if wall_clock and status.running and latest is not None
+            if self.in_step and wall_clock and status.running and latest is not None
             else None
         )
         if view is not None and status.session_id == view.session_id:

@@ -1,16 +1,26 @@
 """The live publisher's schedule (``next_poll``), on a fake clock: a poll every two control
 periods (13.9 Hz, each bringing a new tick), POLL_PHASE_S after a tick's deadline while ticks
-run, and a late poll skips ahead on the same grid instead of being made up for."""
+run (on the wall clock: the publisher's own time base), and a late poll skips ahead on the same
+grid instead of being made up for."""
 
 from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import dataclass
+from typing import Any, cast
 
 import pytest
 
 from control_core.signals import SAMPLE_PERIOD_S
-from server.services.live import POLL_INTERVAL_S, POLL_PHASE_S, POLL_TICKS, next_poll
+from server.services.live import (
+    POLL_INTERVAL_S,
+    POLL_PHASE_S,
+    POLL_TICKS,
+    LivePublisher,
+    next_poll,
+)
+from server.station_service import Station, StationStatus
 
 FIRST_TICK_S = 0.0123
 """The fake runtime's first deadline: an arbitrary phase against the publisher's start."""
@@ -72,3 +82,45 @@ def test_a_late_poll_skips_to_the_next_time_ahead_on_the_same_grid() -> None:
     alone = next_poll(due, now, POLL_INTERVAL_S)
     assert now < alone <= now + POLL_INTERVAL_S
     assert (alone - due) / POLL_INTERVAL_S == pytest.approx(round((alone - due) / POLL_INTERVAL_S))
+
+
+@dataclass
+class _Clock:
+    virtual: bool
+
+
+@dataclass
+class _Runtime:
+    clock: _Clock
+
+
+@dataclass
+class _View:
+    runtime: _Runtime
+    session_id: int = 2  # not the status's session: the poll reads no ring
+
+
+@dataclass
+class _Station:
+    """A station whose newest tick woke 0.5 ms after its deadline at 10 s."""
+
+    view: _View
+    running: bool = True
+
+    def status(self) -> StationStatus:
+        latest = {"wake_s": 10.0005, "lateness_s": 0.0005}
+        return StationStatus("s", 1, self.running, "armed", True, False, [], 7, None, latest)
+
+
+def _deadline_seen(*, virtual: bool = False, running: bool = True, in_step: bool = True) -> Any:
+    station = _Station(_View(_Runtime(_Clock(virtual))), running)
+    publisher = LivePublisher(cast(Station, station), in_step=in_step)
+    publisher.publish_once()
+    return publisher.tick_deadline
+
+
+def test_a_poll_takes_the_newest_tick_s_deadline_only_from_a_running_wall_clock_runtime() -> None:
+    assert _deadline_seen() == pytest.approx(10.0)
+    assert _deadline_seen(virtual=True) is None  # another time base than the publisher's
+    assert _deadline_seen(running=False) is None
+    assert _deadline_seen(in_step=False) is None  # the bench's comparison
