@@ -188,6 +188,9 @@ class SessionService:
         self.recording_grace_s = recording_grace_s
         self._lock = threading.Lock()  # creating sessions and runs
         self._run: SessionRun | None = None
+        self.created = 0
+        """Sessions created so far: a UI tab reads the station's open session again when this
+        changes (one created over REST or in another tab), not at every frame."""
         self.audit = AuditOutbox(session_factory).start()
         """Audit entries of the safety paths, written when the database accepts them."""
 
@@ -256,7 +259,10 @@ class SessionService:
                 protocol=protocol,
                 parameter_snapshot=snapshot,
             )
-            return session_view(db, row)
+            view = session_view(db, row)
+        with self._lock:  # counted once committed: whoever sees the count can read the row
+            self.created += 1
+        return view
 
     # -- arm, start, pause, resume ---------------------------------------------------------
 

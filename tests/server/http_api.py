@@ -12,6 +12,7 @@ from server.security import Role
 from server.services import users as user_service
 from tests.server.api_settings import PASSWORD
 from tests.server.station_api import PROTOCOL, USERS, new_subject
+from tests.waiting import wait_until
 
 
 def create_users(session_factory: sessionmaker[Session]) -> None:
@@ -53,6 +54,17 @@ class HttpApi:
         self.ok(self.post(f"/sessions/{session_id}/arm", Role.CLINICIAN))
         self.ok(self.post(f"/sessions/{session_id}/start", Role.RESEARCHER))
         return session_id
+
+    def wait_for_end(self, session_id: int) -> dict[str, Any]:
+        """The session once it has ended (its end stored)."""
+        session: dict[str, Any] = {}
+
+        def ended() -> bool:
+            session.update(self.ok(self.get(f"/sessions/{session_id}")))
+            return session["ended_at"] is not None
+
+        wait_until(ended, what=f"session {session_id} to end")
+        return session
 
     def log_in(self, users: dict[Role, str]) -> None:
         for role, username in users.items():

@@ -101,10 +101,15 @@ def new_subject(api: PostsAs[Any], code: str | None = None) -> str:
     channels."""
     code = code or f"S-{uuid.uuid4().hex[:8]}"
     api.ok(api.post("/subjects", Role.CLINICIAN, {"code": code}), 201)
-    identification = {"parameters": NOMINAL, "provenance": {"method": "simulation"}}
-    api.ok(api.post(f"/subjects/{code}/identifications", Role.RESEARCHER, identification), 201)
+    identify(api, code)
     api.ok(api.post(f"/subjects/{code}/setups", Role.CLINICIAN, SETUP), 201)
     return code
+
+
+def identify(api: PostsAs[Any], code: str) -> None:
+    """Store the station subject's model as the subject's identification (a researcher's)."""
+    identification = {"parameters": NOMINAL, "provenance": {"method": "simulation"}}
+    api.ok(api.post(f"/subjects/{code}/identifications", Role.RESEARCHER, identification), 201)
 
 
 @dataclass

@@ -8,6 +8,7 @@ the reason; CI (``FES_REQUIRE_OPTIONAL=1``) turns that skip into a failure.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -16,6 +17,10 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Browser, Locator, Page, expect, sync_playwright
 
+from server.security import Role
+from tests.server.api_settings import PASSWORD
+from tests.server.station_api import USERS
+
 CHROMIUM_FLAGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader"]
 """No sandbox (containers, root), and WebGL in software (no GPU)."""
 
@@ -23,8 +28,22 @@ FIGURES = Path(__file__).resolve().parents[2] / "docs" / "figures"
 SCREENSHOTS_VARIABLE = "FES_UI_SCREENSHOTS"
 """Set to 1 to write the docs' screenshots (``make ui-screenshots``); unset, nothing is written."""
 
-EXPECT_TIMEOUT_MS = 15_000
-"""Bound on waiting for the page (viser's client decodes itself, then the socket connects)."""
+EXPECT_TIMEOUT_MS = 30_000
+"""Bound on waiting for the page (viser's client decodes itself, then the socket connects): over
+15 s on the 2-CPU machine shared with other jobs (load 13)."""
+FIRST_FRAME_TIMEOUT_MS = 120_000
+"""Bound on a logged-in tab's first drawn frame. The arm's 3D view compiles its shaders in
+software (swiftshader, in chromium's GPU process), and the page draws no frame and takes no
+click meanwhile: 2 s on an idle machine, 20-40 s on the 2-CPU machine shared with other jobs
+(load 9-11)."""
+DRAWN = """() => {
+    if (window.fesDrawn === undefined) {
+        window.fesDrawn = false;
+        requestAnimationFrame(() => { window.fesDrawn = true; });
+    }
+    return window.fesDrawn;
+}"""
+"""True once the page has drawn a frame since it was first asked."""
 
 
 @contextmanager
@@ -50,17 +69,37 @@ def open_page(browser: Browser, port: int) -> Page:
     return page
 
 
-def labelled_input(page: Page, label: str) -> Locator:
-    """The input of the row labelled exactly ``label``.
+def labelled_input(scope: Page | Locator, label: str) -> Locator:
+    """The input of the row labelled exactly ``label`` (in ``scope``: the page or a folder).
 
     viser 1.1.1 points each ``<label for=…>`` at the handle's id, not at the input's (Mantine
     gives the input an id of its own), so Playwright's ``get_by_label`` finds nothing; the row
-    holds the label and its input together.
+    holds the label and its input together. A slider's row holds the slider's hidden value and
+    the number input beside it: the number input is the one a person types in.
     """
-    row = page.locator(".mantine-Flex-root").filter(
+    page = scope if isinstance(scope, Page) else scope.page  # ``has`` is relative to each row
+    row = scope.locator(".mantine-Flex-root").filter(
         has=page.locator("label").get_by_text(label, exact=True)
     )
-    return row.locator("input")
+    return row.locator("input:not([type='hidden'])")
+
+
+def folder(page: Page, title: str) -> Locator:
+    """The GUI folder titled exactly ``title``: a bordered box whose first child is its title
+    bar (the text of a label or a button named the same is not a title)."""
+    return page.locator(
+        "xpath=//div[@data-with-border='true']"
+        f"[./div[1][contains(@class, 'mantine-Paper-root') and normalize-space(.)='{title}']]"
+    )
+
+
+def choose(page: Page, scope: Locator, label: str, option: str) -> None:
+    """Choose ``option`` in the dropdown labelled ``label`` in ``scope``, as a person does:
+    open its list and click the option (the list opens in a layer of the page's own)."""
+    dropdown = labelled_input(scope, label)
+    dropdown.click()
+    page.get_by_role("option", name=option, exact=True).click()
+    expect(dropdown).to_have_value(option)
 
 
 def log_in(page: Page, username: str, password: str) -> None:
@@ -68,6 +107,45 @@ def log_in(page: Page, username: str, password: str) -> None:
     labelled_input(page, "Username").fill(username)
     labelled_input(page, "Password").fill(password)
     page.get_by_role("button", name="Log in", exact=True).click()
+
+
+def login_page(browser: Browser, port: int) -> Page:
+    """A new tab of the UI on ``port``, showing its login form."""
+    page = open_page(browser, port)
+    expect(page.get_by_role("button", name="Log in", exact=True)).to_be_visible()
+    return page
+
+
+def logged_in(page: Page, role: Role) -> None:
+    """Log in through the form as the test user of ``role``; returns once the tab says so."""
+    log_in(page, USERS[role], PASSWORD)
+    expect(page.get_by_text(f"Logged in as {USERS[role]} ({role.value})")).to_be_visible()
+    expect(folder(page, "Events")).to_be_visible()  # the last panel: every panel is built
+    page.wait_for_function(DRAWN, timeout=FIRST_FRAME_TIMEOUT_MS)
+
+
+def button(scope: Page | Locator, name: str) -> Locator:
+    """The button named exactly ``name`` in ``scope``."""
+    return scope.get_by_role("button", name=name, exact=True)
+
+
+def arm_and_start(page: Page, session_id: int) -> None:
+    """Arm the station's session ``session_id`` (``Arm``, then ``Arm now`` in the modal) and
+    start it, in the session-control panel; returns once the panel shows it running, or over
+    (a short session may end before a slow page draws it running).
+
+    Each button waits for the panel to show the state the previous one reached: viser runs the
+    callbacks of one tab's clicks on worker threads, so a ``Start`` clicked at once could be
+    handled before the arming is done.
+    """
+    control = folder(page, "Session control")
+    shown = f"Session {session_id} of subject "
+    expect(control).to_contain_text(re.compile(f"{shown}.*: created"))
+    button(control, "Arm").click()
+    button(page, "Arm now").click()
+    expect(control).to_contain_text(re.compile(f"{shown}.*: armed"))
+    button(control, "Start").click()
+    expect(control).to_contain_text(re.compile(f"{shown}.*: running|none open on this station"))
 
 
 def screenshot(page: Page, name: str) -> None:

@@ -1,25 +1,46 @@
-"""The clinician UI in a real browser: Debian's chromium (Playwright) on the UI of the real app,
-its simulated station on the virtual clock and its live publisher feeding the tabs.
+"""The clinician UI in a real browser: Debian's chromium (Playwright) on the UI of the real app.
 
-A person's view: the login form alone before login; a clinician logs in through the form and
+A person's view, on the app's simulated station on the virtual clock and its live publisher
+feeding the tabs: the login form alone before login; a clinician logs in through the form and
 sees the EMERGENCY STOP; a viewer's ``Arm`` is disabled; during a session the live ``θ (rad)``
 moves on screen, and the EMERGENCY STOP aborts the session (read back over REST) and says so.
+
+And a therapist's whole guided session on ``fes-station serve``, its station on the wall
+clock: a subject registered with its limits, both calibrations and the gain tuning accepted,
+angle control steered with the target slider until θ follows, then the EMERGENCY STOP.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
+from pathlib import Path
 
+import httpx
 import pytest
-from playwright.sync_api import Browser, Page, expect
+from playwright.sync_api import Browser, Locator, Page, expect
 
+from server.db import make_engine, make_session_factory
 from server.security import Role
-from tests.server.api_settings import PASSWORD
-from tests.server.station_api import USERS, StationApi
+from tests.server.http_api import HttpApi, create_users
+from tests.server.serve_process import Served, serving
+from tests.server.station_api import USERS, StationApi, identify, limits
 from tests.waiting import wait_until
-from tests.web.browser import chromium, labelled_input, log_in, open_page, screenshot
+from tests.web.browser import (
+    arm_and_start,
+    button,
+    choose,
+    chromium,
+    folder,
+    labelled_input,
+    logged_in,
+    login_page,
+    screenshot,
+)
 from tests.web.ui_harness import FakeClock, ui_on
 from web.clinician_ui import ClinicianUi
+from web.panels.subject import DEFAULT_CHANNELS
+from web.panels.subject_record import LIMIT_LABELS
 
 pytestmark = pytest.mark.browser
 
@@ -54,8 +75,7 @@ def ui(api: StationApi, clock: FakeClock) -> Iterator[ClinicianUi]:
 
 @pytest.fixture
 def page(browser: Browser, ui: ClinicianUi) -> Iterator[Page]:
-    page = open_page(browser, ui.port)
-    expect(page.get_by_role("button", name="Log in", exact=True)).to_be_visible()
+    page = login_page(browser, ui.port)
     yield page
     page.close()
 
@@ -73,11 +93,6 @@ def _state(api: StationApi, session_id: int) -> str:
     return state
 
 
-def _logged_in(page: Page, role: Role) -> None:
-    log_in(page, USERS[role], PASSWORD)
-    expect(page.get_by_text(f"Logged in as {USERS[role]} ({role.value})")).to_be_visible()
-
-
 def test_before_login_the_page_shows_the_login_form_only(page: Page, session_id: int) -> None:
     expect(labelled_input(page, "Username")).to_be_visible()
     expect(labelled_input(page, "Password")).to_be_visible()
@@ -91,14 +106,14 @@ def test_before_login_the_page_shows_the_login_form_only(page: Page, session_id:
 def test_a_clinician_logs_in_through_the_form_and_sees_the_emergency_stop_and_can_arm(
     page: Page, session_id: int
 ) -> None:
-    _logged_in(page, Role.CLINICIAN)
+    logged_in(page, Role.CLINICIAN)
     expect(page.get_by_role("button", name="EMERGENCY STOP", exact=True)).to_be_visible()
     expect(page.get_by_role("button", name="Arm", exact=True)).to_be_enabled()
     expect(labelled_input(page, "Username")).to_have_count(0)  # the form is gone
 
 
 def test_a_viewer_sees_arm_disabled(page: Page, session_id: int) -> None:
-    _logged_in(page, Role.VIEWER)
+    logged_in(page, Role.VIEWER)
     expect(page.get_by_role("button", name="EMERGENCY STOP", exact=True)).to_be_enabled()
     for label in ("Arm", "Start", "Stop"):
         expect(page.get_by_role("button", name=label, exact=True)).to_be_disabled()
@@ -107,7 +122,7 @@ def test_a_viewer_sees_arm_disabled(page: Page, session_id: int) -> None:
 def test_theta_moves_on_screen_during_a_session_and_the_emergency_stop_aborts_it(
     api: StationApi, page: Page, session_id: int
 ) -> None:
-    _logged_in(page, Role.CLINICIAN)
+    logged_in(page, Role.CLINICIAN)
     page.get_by_role("button", name="Arm", exact=True).click()
     page.get_by_role("button", name="Arm now", exact=True).click()
     start = page.get_by_role("button", name="Start", exact=True)
@@ -133,3 +148,143 @@ def test_theta_moves_on_screen_during_a_session_and_the_emergency_stop_aborts_it
     expect(confirmation).to_contain_text("Supervisor faulted: a fault latched stimulation off")
     screenshot(page, "emergency-stop")
     assert api.wait_for_end(session_id)["state"] == "aborted"
+
+
+# -- a therapist's whole guided session, on the station `fes-station serve` runs ------------------
+
+TARGET_RAD = 0.15
+"""Where the target-angle slider is moved in angle control: 0.15 rad from the reference the
+protocol holds (0 rad), inside the simulated subject's safe range (-2.24, 0.68) rad."""
+SETTLED_RAD = 0.02
+"""How close the shown θ must come to the target."""
+SESSION_TIMEOUT_MS = 60_000
+"""Bound on a step's session on the wall clock: a calibration runs 166 ticks (6 s), the tuning
+one; the λ- and angle loops settle within seconds."""
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[Served]:
+    """``fes-station serve`` (simulated station, wall clock) with one user per role."""
+    with serving(tmp_path, "station-e2e") as served:
+        engine = make_engine(served.database_url)
+        try:
+            create_users(make_session_factory(engine))
+        finally:
+            engine.dispose()
+        yield served
+
+
+@pytest.fixture
+def rest(served: Served) -> Iterator[HttpApi]:
+    """The served station's REST API, logged in per role."""
+    with httpx.Client(base_url=served.base_url, timeout=30.0) as http:
+        api = HttpApi(http)
+        api.log_in(USERS)
+        yield api
+
+
+@pytest.fixture
+def served_page(browser: Browser, served: Served) -> Iterator[Page]:
+    page = login_page(browser, served.ui_port)
+    yield page
+    page.close()
+
+
+def _register_with_limits(page: Page, code: str) -> None:
+    """Register ``code`` in the subject panel and save its first set-up with the limits the
+    simulated subject's calibration needs (with the form's first proposal, 10 mA, 200 µs and
+    2000 nC, its calibration fails); a first set-up is a raise, confirmed in the modal."""
+    subject = folder(page, "Subject")
+    labelled_input(subject, "New subject code").fill(code)
+    button(subject, "Register subject").click()
+    expect(page.get_by_role("alert").filter(has_text=f"{code} is registered.")).to_be_visible()
+    for channel, muscle in DEFAULT_CHANNELS.items():
+        values = limits(channel, muscle)
+        for key, label in LIMIT_LABELS.items():
+            number = subject.get_by_label(f"Channel {channel} ({muscle}): {label}", exact=True)
+            number.fill(str(values[key]))
+    button(subject, "Save set-up").click()
+    confirmation = page.get_by_role("dialog")
+    expect(confirmation).to_contain_text("Raise the limits?")
+    button(confirmation, "Confirm and save").click()
+    saved = page.get_by_role("alert").filter(has_text=f"Set-up v1 of {code} is now active.")
+    expect(saved).to_be_visible()
+
+
+def _run_step(page: Page, step: Locator, start: str) -> int:
+    """Press ``start`` in the folder of a guided ``step``, then arm and start the session it
+    created in the session control; returns the session's id."""
+    button(step, start).click()
+    created = step.get_by_text(re.compile(r"^Session \d+ is created\.$"))
+    expect(created).to_be_visible()
+    session_id = int(created.inner_text().split()[1])
+    arm_and_start(page, session_id)
+    return session_id
+
+
+def _finished(step: Locator, session_id: int, *, then: str) -> None:
+    expect(step).to_contain_text(
+        f"Session {session_id} finished: the protocol completed. {then}",
+        timeout=SESSION_TIMEOUT_MS,
+    )
+
+
+def test_a_clinician_runs_a_guided_session_to_angle_control_steers_it_and_stops_it(
+    served_page: Page, rest: HttpApi
+) -> None:
+    """A therapist's session from login to the EMERGENCY STOP, on ``fes-station serve``.
+
+    The station ticks on the wall clock, as a therapist sees it: each step's session takes the
+    time it takes with a person, so the page is watched live, never stepped. That fits the time
+    a browser test may take: on the simulated subject a calibration lasts 166 ticks (6 s) per
+    muscle, the tuning designs the gains in one tick, and angle control is stopped once θ has
+    followed the target, so the station ticks for about 20 s. The rest is the browser, which
+    on an idle machine brings the whole test to about a minute. The subject's model is stored
+    over REST: an identification is a researcher's work (``fes-station identify``), no step of
+    the therapist's.
+    """
+    page = served_page
+    logged_in(page, Role.CLINICIAN)
+    code = "E2E-1"
+    _register_with_limits(page, code)
+    identify(rest, code)
+    guided = folder(page, "Guided session")
+    button(guided, "Reload subjects").click()
+    choose(page, guided, "Subject", code)
+    expect(folder(page, "1. Set-up and limits")).to_contain_text(
+        "Set-up v1 with limits for both muscles, and a model: ready."
+    )
+    for muscle, title in ((1, "2. Calibrate muscle 1"), (2, "3. Calibrate muscle 2")):
+        step = folder(page, title)
+        session_id = _run_step(page, step, f"Calibrate muscle {muscle}")
+        _finished(step, session_id, then="Accept it or redo it.")
+        button(step, f"Accept the calibration of muscle {muscle}").click()
+        _finished(step, session_id, then="Accepted.")
+    tuning = folder(page, "4. Gain tuning")
+    session_id = _run_step(page, tuning, "Tune the λ-gains")
+    _finished(tuning, session_id, then="Accept it or redo it.")
+    expect(tuning).to_contain_text("Designed on the calibrated curves: muscle 1: λ-gain")
+    button(tuning, "Accept the gain tuning").click()
+    _finished(tuning, session_id, then="Accepted.")
+
+    control = folder(page, "5. Angle control")
+    choose(page, control, "Reference", "Steps")
+    labelled_input(control, "Levels (rad, comma-separated)").fill("0")
+    control.get_by_label("Duration (s)", exact=True).fill("120")  # stopped long before
+    session_id = _run_step(page, control, "Create angle-control session")
+    live = folder(page, "Live control")
+    expect(live).to_contain_text("Steering the running session.", timeout=SESSION_TIMEOUT_MS)
+    theta = page.get_by_label("θ (rad)", exact=True)
+    assert abs(float(theta.input_value()) - TARGET_RAD) > 0.1  # θ has the way to go
+    labelled_input(live, "Target angle (rad)").fill(str(TARGET_RAD))
+    expect(live).to_contain_text(f"Setpoints: manual, θ_ref {TARGET_RAD:.3f} rad")
+
+    def settled() -> bool:
+        return abs(float(theta.input_value()) - TARGET_RAD) < SETTLED_RAD
+
+    wait_until(settled, SESSION_TIMEOUT_MS / 1000, what="θ on screen to reach the target")
+    screenshot(page, "guided-angle-control")
+    button(page, "EMERGENCY STOP").click()
+    ended = rest.wait_for_end(session_id)
+    assert (ended["state"], ended["end_reason"]) == ("aborted", "emergency stop by clin")
+    expect(control).to_contain_text(f"Session {session_id} aborted: emergency stop by clin.")

@@ -4,6 +4,7 @@ calibration of both muscles, gain tuning, angle control, summary — on the simu
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import zipfile
 from collections.abc import Iterator
@@ -18,7 +19,7 @@ from control_core.signals import SAMPLE_PERIOD_S
 from server.db import repository
 from server.security import Role
 from server.services.actor import Actor
-from tests.server.station_api import USERS, StationApi, station_api
+from tests.server.station_api import USERS, StationApi, limits, station_api
 from tests.web.app_context import RecordingContext, context_for
 from tests.web.socket_tab import SocketTab
 from web.panel_context import LiveFrame
@@ -162,6 +163,15 @@ def test_a_ramp_reference_is_previewed_from_its_start_to_its_end(tab: Tab) -> No
 def run_created_session(api: StationApi, session_id: int, panel: GuidedSessionPanel) -> None:
     """Arm and start ``session_id`` as the session control does, show the running session
     to the panel, run it to its end on the virtual clock and show the end."""
+    start_created_session(api, session_id, panel)
+    api.station.run_virtual()
+    api.wait_for_end(session_id)
+    panel.refresh(LiveFrame(api.station.status(), {}))
+
+
+def start_created_session(api: StationApi, session_id: int, panel: GuidedSessionPanel) -> None:
+    """Arm and start ``session_id`` as the session control does, run 10 ticks and show the
+    running session to the panel: its step's live progress."""
     sessions = api.app.state.sessions
     with api.app.state.session_factory() as db:
         clinician = repository.get_user(db, USERS[Role.CLINICIAN])
@@ -183,9 +193,57 @@ def run_created_session(api: StationApi, session_id: int, panel: GuidedSessionPa
         assert ticks > 0
         assert step.progress.visible
         assert step.progress.value == pytest.approx(100.0 * ticks * SAMPLE_PERIOD_S / 60.0)
+
+
+def test_a_step_shows_its_result_once_its_end_is_stored_after_the_station_stopped(
+    api: StationApi, tab: Tab
+) -> None:
+    """The station stops a session's run before its end is in the database: a frame that shows
+    the run stopped while the row still says running does not freeze the step."""
+    panel, _ = tab
+    panel.subject.reload(select=api.subject("G-6"))
+    step = panel.steps[CALIBRATE[1]]
+    click(step.start)
+    assert step.session_id is not None
+    start_created_session(api, step.session_id, panel)
+    stopped = dataclasses.replace(api.station.status(), running=False)
+    panel.refresh(LiveFrame(stopped, {}))  # the row still says running
+    assert step.status.content == f"Session {step.session_id} is running."
     api.station.run_virtual()
-    api.wait_for_end(session_id)
+    api.wait_for_end(step.session_id)
     panel.refresh(LiveFrame(api.station.status(), {}))
+    assert step.status.content == (
+        f"Session {step.session_id} finished: the protocol completed. Accept it or redo it."
+    )
+    assert step.accept is not None
+    assert not step.accept.disabled
+
+
+def test_a_failed_calibration_can_only_be_redone(api: StationApi, tab: Tab) -> None:
+    panel, _ = tab
+    code = api.subject("G-7")
+    too_little_charge = [  # the ramp cannot reach the recruitment's saturation
+        {**limits(channel, muscle), "max_charge_nC": 2000.0}
+        for channel, muscle in ((1, "anterior_deltoid"), (2, "posterior_deltoid"))
+    ]
+    setup = {"channel_limits": too_little_charge}
+    api.ok(api.post(f"/subjects/{code}/setups", Role.CLINICIAN, setup), 201)
+    panel.subject.reload(select=code)
+    step = panel.steps[CALIBRATE[1]]
+    click(step.start)
+    assert step.session_id is not None
+    run_created_session(api, step.session_id, panel)
+    assert step.status.content == (
+        f"Session {step.session_id} aborted: the protocol failed: phase 1: "
+        "lambda_range_calibration failed (see the calibration results). Redo it."
+    )
+    assert step.accept is not None
+    assert step.redo is not None
+    assert (step.accept.disabled, step.redo.disabled) == (True, False)
+    assert needs(panel)[CALIBRATE[2]] == [
+        "needs the calibration of muscle 1 accepted (or redone, then accepted)",
+        "needs a λ-range calibration of muscle 1",  # none was stored
+    ]
 
 
 def click(handle: viser.GuiButtonHandle | None) -> None:

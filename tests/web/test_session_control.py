@@ -134,3 +134,22 @@ def test_the_emergency_stop_latches_the_station_and_confirms_at_once(
     assert api.app.state.station.status().faulted is True
     ended = api.wait_for_end(session_id)
     assert ended["state"] == "aborted"
+
+
+def test_a_session_created_elsewhere_is_shown_at_the_next_frame(
+    api: StationApi, ui: ClinicianUi, sockets: list[SocketTab]
+) -> None:
+    """Creating a session changes nothing in the station's status (it runs nothing yet), so
+    the panel reads the session again because the service counted one more created."""
+    tab = _tab(ui, sockets, Role.CLINICIAN)
+    panel = _panel(tab)
+    idle = LiveFrame(api.app.state.station.status(), {})
+    tab.refresh(idle)
+    assert panel.summary.content == "**Session:** none open on this station"
+    code = api.subject()
+    session_id = api.session(code)  # over REST, as another tab or a script would
+    try:
+        tab.refresh(idle)  # the same status as before
+        assert panel.summary.content == (f"**Session {session_id}** of subject **{code}**: created")
+    finally:
+        api.end(session_id)

@@ -292,41 +292,49 @@ class GuidedSessionPanel:
 
     # -- results -------------------------------------------------------------------------
 
-    def _show_result(self, step: Step) -> None:
+    def _show_result(self, step: Step) -> bool:
+        """Show the state of the step's session, its result once it has ended; whether it has
+        ended (in the database)."""
         session_id = step.session_id
         assert session_id is not None
         facts = self.facts
         result = self.context.act(f"The {step.title}", lambda db: _ended(db, session_id))
         if result is None:
-            return
+            return False
         view, recording = result
         if view.ended_at is None:
             step.status.content = f"Session {session_id} is {view.state.value}."
-            return
+            return False
         ended = f"Session {session_id} {view.state.value}: {view.end_reason}."
         if step.accept is not None:
             step.accept.disabled = step.accepted or view.state is not SessionState.FINISHED
         if step.key == CONTROL:
             step.status.content = ended
             self._show_summary(session_id, view, recording)
-            return
-        step.status.content = ended + (" Accepted." if step.accepted else " Accept it or redo it.")
+            return True
+        if step.accepted:
+            step.status.content = ended + " Accepted."
+        elif view.state is SessionState.FINISHED:
+            step.status.content = ended + " Accept it or redo it."
+        else:  # only a finished step may be accepted
+            step.status.content = ended + " Redo it."
         if facts is None:
-            return
+            return True
         if step.key == TUNE:
             gains = [f"muscle {m}: λ-gain {_gain(facts.calibrations.get(m)):.3f}" for m in MUSCLES]
             step.status.content += (
                 " Designed on the calibrated curves: " + ", ".join(gains) + ". How each loop "
                 "answers with its gain shows in the summary, once angle control ran."
             )
-            return
+            return True
         if recording is None or step.plot is None:
-            return
+            return True
         muscle = next(m for m, key in CALIBRATE.items() if key == step.key)
         values = facts.calibrations.get(muscle)
         if values is not None:
             v, measured, fitted = recruitment(recording, muscle, values)
             step.plot.data = (v, measured, fitted)
+        return True
 
     def _show_summary(
         self, session_id: int, view: SessionView, recording: Recording | None
@@ -394,9 +402,15 @@ class GuidedSessionPanel:
             if step.progress is not None:
                 step.progress.visible = True
                 assign(step.progress, min(100.0, 100.0 * elapsed / DEFAULT_PROCEDURE_TIMEOUT_S))
-        elif self._live is not None:
+        elif self._live is not None and self._ended(self._live):
             self._live = None
             self.update()
+
+    def _ended(self, session_id: int) -> bool:
+        """Whether the session seen running has ended in the database. The station stops a
+        session's run before its end is stored, so a frame may show it stopped while the
+        database still has it running: the panel looks again at the next frame."""
+        return all(self._show_result(s) for s in self.steps.values() if s.session_id == session_id)
 
 
 def _latest_stimulation(frame: LiveFrame) -> str:

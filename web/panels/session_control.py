@@ -73,6 +73,7 @@ class SessionControlPanel:
     buttons: dict[str, viser.GuiButtonHandle]
     session: SessionView | None = None
     _status: StationStatus | None = field(default=None, repr=False)
+    _created: int = field(default=-1, repr=False)  # the service's count at the last look-up
 
     def look_up(self) -> SessionView | None:
         """The station's session now (from the database), shown in the summary."""
@@ -136,12 +137,17 @@ class SessionControlPanel:
         return modal
 
     def refresh(self, frame: LiveFrame) -> None:
+        """The supervisor and θ of the frame; the session looked up again when the station's
+        state changed or a session was created (here, in another tab or over REST)."""
         status = frame.status
-        if self._status is None or (status.session_id, status.supervisor, status.running) != (
-            self._status.session_id,
-            self._status.supervisor,
-            self._status.running,
+        created = self.context.services.sessions.created
+        if (
+            self._status is None
+            or created != self._created
+            or (status.session_id, status.supervisor, status.running)
+            != (self._status.session_id, self._status.supervisor, self._status.running)
         ):
+            self._created = created
             self.look_up()
         self._status = status
         self.supervisor.content = (
