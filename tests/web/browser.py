@@ -34,8 +34,8 @@ EXPECT_TIMEOUT_MS = 30_000
 FIRST_FRAME_TIMEOUT_MS = 120_000
 """Bound on a logged-in tab's first drawn frame. The arm's 3D view compiles its shaders in
 software (swiftshader, in chromium's GPU process), and the page draws no frame and takes no
-click meanwhile: 2 s on an idle machine, 20-40 s on the 2-CPU machine shared with other jobs
-(load 9-11)."""
+click meanwhile: 20-40 s on the 2-CPU development machine while other jobs loaded it (load
+9-11)."""
 DRAWN = """() => {
     if (window.fesDrawn === undefined) {
         window.fesDrawn = false;

@@ -238,10 +238,10 @@ def test_a_clinician_runs_a_guided_session_to_angle_control_steers_it_and_stops_
     time it takes with a person, so the page is watched live, never stepped. That fits the time
     a browser test may take: on the simulated subject a calibration lasts 166 ticks (6 s) per
     muscle, the tuning designs the gains in one tick, and angle control is stopped once θ has
-    followed the target, so the station ticks for about 20 s. The rest is the browser, which
-    on an idle machine brings the whole test to about a minute. The subject's model is stored
-    over REST: an identification is a researcher's work (``fes-station identify``), no step of
-    the therapist's.
+    followed the target, so the station ticks for about 20 s; the rest of the test's time is
+    the browser's (each wait is bounded, none sleeps). The subject's model is stored over
+    REST: an identification is a researcher's work (``fes-station identify``), no step of the
+    therapist's.
     """
     page = served_page
     logged_in(page, Role.CLINICIAN)

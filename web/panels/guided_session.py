@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import viser
 from sqlalchemy.orm import Session
 from viser._gui_handles import GuiProgressBarHandle  # not exported by viser 1.1.1
@@ -42,6 +41,7 @@ from server.services.session_queries import SessionView
 from server.services.session_snapshot import MUSCLES
 from web.panel_context import LiveFrame, PanelContext
 from web.panels.assign import assign
+from web.panels.no_data import no_data
 from web.panels.reference_controls import ReferenceControls
 from web.panels.session_results import loop_response, recruitment, summary
 from web.panels.subject_choice import SubjectChoice
@@ -131,7 +131,7 @@ class GuidedSessionPanel:
                         f"Calibrate muscle {muscle}",
                     )  # fmt: skip
                     step.plot = gui.add_uplot(
-                        (np.zeros(0),) * 3, _CURVE_SERIES, scales=_SCALES, aspect=1.5,
+                        no_data(3), _CURVE_SERIES, scales=_SCALES, aspect=1.5,
                         title=f"Recruitment of muscle {muscle}",
                     )  # fmt: skip
             with gui.add_folder("4. Gain tuning"):
@@ -144,7 +144,7 @@ class GuidedSessionPanel:
             with gui.add_folder("6. Summary"):
                 self.summary = gui.add_markdown("")
                 self.loop_plot = gui.add_uplot(
-                    (np.zeros(0),) * 5, _LOOP_SERIES, scales=_SCALES, aspect=1.5,
+                    no_data(5), _LOOP_SERIES, scales=_SCALES, aspect=1.5,
                     title="λ-loops with the tuned gains",
                 )  # fmt: skip
                 self.download = gui.add_button("Download recording (CSV)", disabled=True)

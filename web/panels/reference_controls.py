@@ -19,6 +19,7 @@ from control_core.errors import ParameterError
 from server.db import repository
 from server.services.session_snapshot import resolved_protocol
 from web.panel_context import PanelContext
+from web.panels.no_data import no_data
 from web.panels.reference_preview import angle_phase, preview, ramp, sine, steps
 
 DRAWN = ("Steps", "Ramp", "Sine")
@@ -47,9 +48,8 @@ class ReferenceControls:
         self.centre = gui.add_number("Centre angle (rad)", 0.0, step=0.01)
         self.duration = gui.add_number("Duration (s)", 30.0, min=0.036, step=1.0)
         self.cocontraction = gui.add_number("Co-contraction (rad/s²)", 0.05, min=0.0, step=0.01)
-        empty = np.zeros(0)
         self.plot = gui.add_uplot(
-            (empty, empty),
+            no_data(2),
             ({"label": "Time (s)"}, {"label": "Target angle θ_ref (rad)", "stroke": "green"}),
             scales={"x": {"time": False}},
             title="Preview",
