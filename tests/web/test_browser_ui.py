@@ -198,14 +198,20 @@ def _register_with_limits(page: Page, code: str) -> None:
     labelled_input(subject, "New subject code").fill(code)
     button(subject, "Register subject").click()
     expect(page.get_by_role("alert").filter(has_text=f"{code} is registered.")).to_be_visible()
+    expect(button(subject, "Save set-up")).to_be_visible()  # the limits form is built
+    raises = []
     for channel, muscle in DEFAULT_CHANNELS.items():
         values = limits(channel, muscle)
         for key, label in LIMIT_LABELS.items():
             number = subject.get_by_label(f"Channel {channel} ({muscle}): {label}", exact=True)
-            number.fill(str(values[key]))
+            number.fill(f"{values[key]:g}")
+            expect(number).to_have_value(f"{values[key]:g}")
+            raises.append(f"Channel {channel}: {label}: none -> {values[key]:g}")
     button(subject, "Save set-up").click()
     confirmation = page.get_by_role("dialog")
     expect(confirmation).to_contain_text("Raise the limits?")
+    for line in raises:  # what the station received, not only what was typed
+        expect(confirmation).to_contain_text(line)
     button(confirmation, "Confirm and save").click()
     saved = page.get_by_role("alert").filter(has_text=f"Set-up v1 of {code} is now active.")
     expect(saved).to_be_visible()
@@ -283,6 +289,7 @@ def test_a_clinician_runs_a_guided_session_to_angle_control_steers_it_and_stops_
         return abs(float(theta.input_value()) - TARGET_RAD) < SETTLED_RAD
 
     wait_until(settled, SESSION_TIMEOUT_MS / 1000, what="θ on screen to reach the target")
+    live.evaluate("folder => folder.scrollIntoView()")  # the slider, and the live plots below
     screenshot(page, "guided-angle-control")
     button(page, "EMERGENCY STOP").click()
     ended = rest.wait_for_end(session_id)

@@ -54,12 +54,9 @@ def test_uplot_data_keeps_the_last_ten_seconds_relative_to_the_newest_tick() -> 
     assert set(theta_ref) == {-1.0}
 
 
-def test_uplot_data_of_an_empty_window_is_one_point_that_draws_nothing() -> None:
-    """Not zero-length arrays: viser's client never draws a chart that started with those."""
-    x, *values = uplot_data({}, ("theta", "theta_ref", "theta_nom"))
-    assert x.tolist() == [0.0]
-    assert len(values) == 3
-    assert all(len(column) == 1 and math.isnan(column[0]) for column in values)
+def test_uplot_data_of_an_empty_window_is_empty_arrays_of_every_series() -> None:
+    data = uplot_data({}, ("theta", "theta_ref", "theta_nom"))
+    assert [len(array) for array in data] == [0, 0, 0, 0]
 
 
 def test_newest_skips_lost_measurements() -> None:

@@ -308,9 +308,7 @@ def test_before_any_session_the_panels_show_nothing_and_cannot_act(
     for panel in (plots, arm, control, log):
         panel.refresh(idle)
     chart, fields = plots._charts[0]
-    x, *values = chart.data  # one point at x = 0 that draws nothing
-    assert (x.tolist(), len(values)) == ([0.0], len(fields))
-    assert all(np.isnan(column).all() and len(column) == 1 for column in values)
+    assert [len(series) for series in chart.data] == [0] * (len(fields) + 1)
     assert arm._range == ()  # no safe range to draw yet
     assert control.target.disabled
     assert control.state.content == "*no session on this station yet*"

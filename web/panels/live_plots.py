@@ -19,7 +19,6 @@ from viser import uplot
 from web.panel_context import LiveFrame, PanelContext
 from web.panels.assign import assign
 from web.panels.live_values import newest
-from web.panels.no_data import no_data
 
 WINDOW_S = 10.0
 """The span the charts show, up to the newest tick."""
@@ -106,10 +105,10 @@ def uplot_data(
     window: Mapping[str, np.ndarray], fields: Sequence[str], span_s: float = WINDOW_S
 ) -> tuple[np.ndarray, ...]:
     """uPlot's data tuple for ``fields``: seconds relative to the newest tick (<= 0), then each
-    field's values over the last ``span_s``, all of one length (before any tick: no data)."""
+    field's values over the last ``span_s``, all of one length (empty before any tick)."""
     t = window.get("t")
     if t is None or len(t) == 0:
-        return no_data(len(fields) + 1)
+        return tuple(np.zeros(0) for _ in range(len(fields) + 1))
     start = window_start(t, span_s)
     x = t[start:] - t[-1]
     return (x, *(np.asarray(window[name][start:], dtype=np.float64) for name in fields))
