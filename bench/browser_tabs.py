@@ -66,17 +66,19 @@ RECORD_CHANGES_JS = """
 (``painted``: the value on screen) and every :data:`SAMPLE_MS` (``in the page``)."""
 
 
-def labelled_input(page: Page, label: str) -> Locator:
-    """The input of the row labelled exactly ``label``.
+def labelled_input(scope: Page | Locator, label: str) -> Locator:
+    """The input of the row labelled exactly ``label`` (in ``scope``: the page or a folder).
 
     viser 1.1.1 points each ``<label for=…>`` at the handle's id, not at the input's (Mantine
     gives the input an id of its own), so Playwright's ``get_by_label`` finds nothing; the row
-    holds the label and its input together.
+    holds the label and its input together. A slider's row holds the slider's hidden value and
+    the number input beside it: the number input is the one a person types in.
     """
-    row = page.locator(".mantine-Flex-root").filter(
+    page = scope if isinstance(scope, Page) else scope.page  # ``has`` is relative to each row
+    row = scope.locator(".mantine-Flex-root").filter(
         has=page.locator("label").get_by_text(label, exact=True)
     )
-    return row.locator("input")
+    return row.locator("input:not([type='hidden'])")
 
 
 def logged_in_page(browser: Browser, port: int, username: str, password: str) -> Page:

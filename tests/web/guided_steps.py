@@ -20,6 +20,15 @@ from web.panels.guided_session import GuidedSessionPanel
 def run_created_session(api: StationApi, session_id: int, panel: GuidedSessionPanel) -> None:
     """Arm and start ``session_id`` as the session control does, show the running session
     to the panel, run it to its end on the virtual clock and show the end."""
+    start_created_session(api, session_id, panel)
+    api.station.run_virtual()
+    api.wait_for_end(session_id)
+    panel.refresh(LiveFrame(api.station.status(), {}))
+
+
+def start_created_session(api: StationApi, session_id: int, panel: GuidedSessionPanel) -> None:
+    """Arm and start ``session_id`` as the session control does, run 10 ticks and show the
+    running session to the panel: its step's live progress."""
     sessions = api.app.state.sessions
     with api.app.state.session_factory() as db:
         clinician = repository.get_user(db, USERS[Role.CLINICIAN])
@@ -43,9 +52,6 @@ def run_created_session(api: StationApi, session_id: int, panel: GuidedSessionPa
         assert step.progress.value == pytest.approx(
             100.0 * ticks * SAMPLE_PERIOD_S / step.planned_s
         )
-    api.station.run_virtual()
-    api.wait_for_end(session_id)
-    panel.refresh(LiveFrame(api.station.status(), {}))
 
 
 def click(handle: viser.GuiButtonHandle | None) -> None:

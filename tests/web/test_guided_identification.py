@@ -130,7 +130,7 @@ def test_the_fit_shown_is_the_services_and_accepting_it_activates_it(
     assert step.accept is not None
     assert step.accept.disabled
     assert panel.fit_view.numbers.content == ""
-    assert len(panel.fit_view.plot.data[0]) == 0
+    assert np.isnan(panel.fit_view.plot.data[1]).all()  # no data: one point of NaN
     run_created_session(api, step.session_id, panel)
     second = step.session_id
     assert api.ok(api.get(f"/sessions/{second}"))["protocol"] == identification_protocol()

@@ -23,7 +23,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import viser
 from sqlalchemy.orm import Session
 
@@ -49,6 +48,7 @@ from server.services.session_identification import (
 )
 from server.services.session_queries import get_session
 from web.panel_context import PanelContext, UiUser
+from web.panels.no_data import no_data
 
 EXCITATION: dict[str, Any] = {
     "kind": "angle_control",
@@ -228,7 +228,7 @@ class FitView:
     def __init__(self, context: PanelContext) -> None:
         gui = context.gui
         self.plot = gui.add_uplot(
-            (np.zeros(0),) * 3, _SERIES, scales={"x": {"time": False}}, aspect=2.0,
+            no_data(3), _SERIES, scales={"x": {"time": False}}, aspect=2.0,
             title="Held-out θ: measured and simulated with the identified model",
         )  # fmt: skip
         self.numbers = gui.add_markdown("")
@@ -236,7 +236,7 @@ class FitView:
     def show(self, shown: ShownFit | None) -> None:
         """Show ``shown`` (None: clear)."""
         if shown is None:
-            self.plot.data = (np.zeros(0),) * 3
+            self.plot.data = no_data(3)
             self.numbers.content = ""
             return
         self.plot.data = held_out_traces(shown.fit.result, shown.fit.rows.selected)
