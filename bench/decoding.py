@@ -33,7 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from devices.framed.codec import EMG_INT24_2CH_4KHZ, FrameDecoder
+from devices.framed.codec import FrameDecoder
+from devices.framed.spec import EMG_INT24_2CH_4KHZ
 from devices.razor.codec import RazorOutput, RazorParser
 from devices.rehastim2.codec import PacketDecoder
 

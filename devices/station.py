@@ -65,7 +65,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any, NamedTuple, Self, overload
 
 from devices.emulator_registry import ROLES, RunningEmulator, start_emulators, stop_emulators
-from devices.framed.codec import (
+from devices.framed.spec import (
     BUILTIN_SPECS,
     FrameSpec,
     FrameSpecFileError,

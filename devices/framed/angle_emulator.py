@@ -20,7 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from devices.framed.codec import ANGLE_ENCODER_INT16_200HZ, FrameSpec, SampleFormat, encode_frame
+from devices.framed.codec import encode_frame
+from devices.framed.spec import ANGLE_ENCODER_INT16_200HZ, FrameSpec, SampleFormat
 from devices.pty_emulator import PtyEmulator
 
 #: ``t_s`` (emulator clock, host monotonic seconds) → (θ in rad, θ̇ in rad/s).

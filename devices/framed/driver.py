@@ -26,13 +26,11 @@ import numpy as np
 
 from control_core.signals import EMG_FRAME_SAMPLES
 from devices.errors import ArgumentRangeError
-from devices.framed.codec import (
+from devices.framed.codec import Frame, FrameDecodeError, FrameDecoder
+from devices.framed.spec import (
     ANGLE_ENCODER_INT16_200HZ,
     EMG_INT24_2CH_4KHZ,
     TRIGGER_STIMULUS_BIT,
-    Frame,
-    FrameDecodeError,
-    FrameDecoder,
     FrameSpec,
 )
 from devices.interfaces import AngleSample, DeviceFault, DeviceState, DeviceTimeout, EmgFrames

@@ -39,13 +39,8 @@ import numpy as np
 
 from control_core.signals import EMG_FRAME_SAMPLES
 from devices.framed.angle_emulator import SampleClock
-from devices.framed.codec import (
-    EMG_INT24_2CH_4KHZ,
-    TRIGGER_STIMULUS_BIT,
-    FrameSpec,
-    SampleFormat,
-    encode_frame,
-)
+from devices.framed.codec import encode_frame
+from devices.framed.spec import EMG_INT24_2CH_4KHZ, TRIGGER_STIMULUS_BIT, FrameSpec, SampleFormat
 from devices.pty_emulator import PtyEmulator
 from devices.simulated.eemg import m_wave_template
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from control_core.signals import PulseCommand
-from devices.framed.codec import EMG_INT24_2CH_4KHZ, load_frame_spec
 from devices.framed.driver import FramedAngleEncoder, FramedEmgAmplifier
+from devices.framed.spec import EMG_INT24_2CH_4KHZ, load_frame_spec
 from devices.fusion.driver import FusedAngleSource
 from devices.interfaces import DeviceState
 from devices.razor.driver import RazorImu, RazorMode

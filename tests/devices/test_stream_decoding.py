@@ -13,7 +13,8 @@ from typing import Any, SupportsIndex
 import numpy as np
 import pytest
 
-from devices.framed.codec import EMG_INT24_2CH_4KHZ, FrameDecoder
+from devices.framed.codec import FrameDecoder
+from devices.framed.spec import EMG_INT24_2CH_4KHZ
 from devices.razor.codec import RazorOutput, RazorParser
 from devices.rehastim2.codec import PacketDecoder
 from devices.stream_decoding import MAX_DISCARD_RECORD_BYTES, DiscardedBytes

@@ -17,8 +17,8 @@ import pytest
 from sqlalchemy.engine import URL
 
 from control_core.pipeline import PipelineConfig
-from devices.framed.codec import EMG_INT24_2CH_4KHZ
 from devices.framed.emg_emulator import EmgEmulator
+from devices.framed.spec import EMG_INT24_2CH_4KHZ
 from devices.interfaces import DeviceAbsent, DeviceEvent, DeviceState, EmgAmplifier, EmgFrames
 from devices.simulated import load_subject_config
 from devices.station import station_config_from_mapping

@@ -107,7 +107,7 @@ def test_the_record_lists_the_set_up_identification_and_sessions(
     record = panel.record.content
     assert "**Set-up v1** (active; by clin" in record
     assert "| 1 | anterior_deltoid | 25.000 | 500.000 | 10000.000 | 5.000 | 50.000 |" in record
-    assert "| v1 (active) | simulation | res |" in record
+    assert "| v1 (active) | simulation | clin |" in record
     assert f"| {session_id} | created |" in record
     assert record.rstrip().endswith("| res |")
     assert panel.inputs[channel_key(2, "max_current_mA")].value == 25.0

@@ -18,16 +18,8 @@ from hypothesis import strategies as st
 
 from devices.framed.candidates import checksums_match, sync_positions
 from devices.framed.checksums import Checksum
-from devices.framed.codec import (
-    EMG_INT24_2CH_4KHZ,
-    ByteOrder,
-    Frame,
-    FrameDecodeError,
-    FrameDecoder,
-    FrameSpec,
-    SampleFormat,
-    encode_frame,
-)
+from devices.framed.codec import Frame, FrameDecodeError, FrameDecoder, encode_frame
+from devices.framed.spec import EMG_INT24_2CH_4KHZ, ByteOrder, FrameSpec, SampleFormat
 from devices.stream_decoding import MAX_DISCARD_RECORD_BYTES
 
 OUTSIDE = "bytes outside a frame (no sync header)"

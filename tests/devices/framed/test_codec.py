@@ -14,21 +14,18 @@ from hypothesis import strategies as st
 
 from devices.errors import ArgumentRangeError
 from devices.framed import checksums
-from devices.framed import codec as framing
-from devices.framed.codec import (
+from devices.framed import spec as framing
+from devices.framed.checksums import Checksum
+from devices.framed.codec import Frame, FrameDecodeError, FrameDecoder, encode_frame
+from devices.framed.driver import FramedEmgAmplifier
+from devices.framed.emg_emulator import DEFAULT_M_WAVE_PEAK_V, EmgEmulator, MWaveSource
+from devices.framed.spec import (
     ANGLE_ENCODER_INT16_200HZ,
     EMG_INT24_2CH_4KHZ,
     ByteOrder,
-    Checksum,
-    Frame,
-    FrameDecodeError,
-    FrameDecoder,
     FrameSpec,
     SampleFormat,
-    encode_frame,
 )
-from devices.framed.driver import FramedEmgAmplifier
-from devices.framed.emg_emulator import DEFAULT_M_WAVE_PEAK_V, EmgEmulator, MWaveSource
 
 
 def _decode_all(spec: FrameSpec, stream: bytes) -> list[Frame | FrameDecodeError]:
