@@ -81,13 +81,15 @@ def start_emulators(
     seed: int = 0,
     options: Mapping[str, Mapping[str, Any]] | None = None,
     drive: SubjectDrive | None = None,
+    fifo_priority: int | None = None,
 ) -> list[RunningEmulator]:
     """Start the named emulators (default: every available one), each seeded with ``seed``.
 
     ``options`` adds constructor keywords per name (e.g. ``{"razor": {"gyro_axis": "-y"}}``);
     with ``drive`` every emulator is attached to that simulated subject before it starts
-    (:mod:`devices.subject_drive`). All or nothing: if one fails to start, those already
-    started are stopped again.
+    (:mod:`devices.subject_drive`); with ``fifo_priority`` their serving threads ask for
+    SCHED_FIFO (:attr:`PtyEmulator.fifo_priority`). All or nothing: if one fails to start,
+    those already started are stopped again.
     """
     chosen = list(EMULATORS) if names is None else list(names)
     options = options or {}
@@ -97,6 +99,7 @@ def start_emulators(
             emulator = create_emulator(name, seed=seed, **options.get(name, {}))
             if drive is not None:
                 drive.attach(emulator)
+            emulator.fifo_priority = fifo_priority
             port = emulator.start()
             running.append(RunningEmulator(name, ROLES[name], port, emulator))
     except BaseException:

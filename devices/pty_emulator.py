@@ -15,6 +15,8 @@ API (everything else is private)::
     emu.send(data)              # write one device message to the host (any thread)
     emu.now()                   # seconds on the emulator's clock
     emu.stop()                  # join the thread, close the pty; idempotent
+    emu.fifo_priority = 40      # before start: the serving thread under SCHED_FIFO where
+                                # permitted (devices.realtime); emu.realtime says if granted
     with MyEmulator() as emu: ...   # start() on entry, stop() on exit
 
 Fault injection (any thread, takes effect for the next message)::
@@ -58,6 +60,8 @@ from types import TracebackType
 from typing import Self
 
 import numpy as np
+
+from devices.realtime import request_fifo
 
 #: Longest wait of the serving thread in ``select``: bounds the latency of ``stop()``.
 DEFAULT_POLL_S = 0.005
@@ -115,6 +119,11 @@ class PtyEmulator:
         self.counters = EmulatorCounters()
         self.disconnected = threading.Event()
         """Set once the master end is closed by :meth:`disconnect` (the host sees EOF/EIO)."""
+        self.fifo_priority: int | None = None
+        """SCHED_FIFO priority of the serving thread (set before :meth:`start`), so that it
+        answers in device time on a loaded host; None: the default policy."""
+        self.realtime: bool | None = None
+        """Whether SCHED_FIFO was granted to the serving thread (None: not asked)."""
         self._pty_poll_s = poll_s
         self._pty_write_timeout_s = write_timeout_s
         self._pty_clock = clock
@@ -300,6 +309,8 @@ class PtyEmulator:
             self._pty_master = None
 
     def _pty_serve(self) -> None:
+        if self.fifo_priority is not None:
+            self.realtime = request_fifo(self.fifo_priority)
         period = self.tick_period_s
         next_tick = None if period is None else time.monotonic() + period
         try:

@@ -41,6 +41,7 @@ from devices.interfaces import (
     DeviceTimeout,
     WrongDevice,
 )
+from devices.realtime import DEVICE_IO_FIFO_PRIORITY, request_fifo
 from devices.reconnect import retry_open
 from devices.serial_port import open_port
 
@@ -279,6 +280,9 @@ class SerialSensor:
         except DeviceAbsent:
             self._set_state(DeviceState.ABSENT)
             raise
+        # What the device sent while nobody listened is stale (an emulator's pty buffers it):
+        # its samples would arrive stamped as new.
+        port.reset_input_buffer()
         self._serial = port
         return port
 
@@ -301,6 +305,7 @@ class SerialSensor:
             )
 
     def _read_loop(self, port: serial.SerialBase, stop: threading.Event) -> None:
+        request_fifo(DEVICE_IO_FIFO_PRIORITY)  # a tick may wait for what this thread decodes
         while not stop.is_set():
             try:
                 data = self._read_some(port)

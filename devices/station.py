@@ -75,6 +75,7 @@ from devices.framed.driver import (
 from devices.fusion.driver import FusedAngleSource, parse_gyro_axis
 from devices.interfaces import AngleSource, EmgAmplifier, Stimulator
 from devices.razor.driver import SENSOR_OUTPUT, RazorImu, RazorMode
+from devices.realtime import EMULATOR_FIFO_PRIORITY
 from devices.simulated.config import load_subject_config
 from devices.simulated.rig import SimulatedRig, make_simulated_rig
 from devices.subject_drive import SubjectDrive, make_subject_drive
@@ -498,7 +499,11 @@ def _build(config: StationConfig, devices: StationDevices) -> None:
             name = str(role.emulator) if role.role == STIMULATOR else _EMULATOR_OF_ROLE[role.role]
             try:
                 devices.emulators += start_emulators(
-                    [name], seed=config.emulated_seed, options=options, drive=devices.drive
+                    [name],
+                    seed=config.emulated_seed,
+                    options=options,
+                    drive=devices.drive,
+                    fifo_priority=EMULATOR_FIFO_PRIORITY,
                 )
             except KeyError as error:  # a stimulator emulator that is not installed
                 devices.unavailable[role.role] = str(error.args[0])

@@ -45,6 +45,7 @@ from devices.interfaces import (
     DeviceTimeout,
     WrongDevice,
 )
+from devices.realtime import DEVICE_IO_FIFO_PRIORITY, request_fifo
 from devices.reconnect import retry_open
 from devices.serial_port import PORT_ERRORS, open_port
 from devices.stimulator_limits import StimulatorLimits
@@ -610,6 +611,7 @@ class SerialStimulatorSession:
         port = self._port
         if port is None:
             return
+        request_fifo(DEVICE_IO_FIFO_PRIORITY)  # every update waits for this thread's ack
         try:
             while not self._closing.is_set():
                 self._send_next()

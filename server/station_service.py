@@ -20,6 +20,7 @@ is a tick that :meth:`Station.apply` runs itself.
 from __future__ import annotations
 
 import contextlib
+import gc
 import threading
 from collections import deque
 from collections.abc import Callable
@@ -128,6 +129,13 @@ class Station:
         ``wrap_devices`` may wrap them (tests inject faults this way); the guard's device
         limits are the configured stimulator's, whatever wraps it.
         """
+        if not virtual and (options is None or options.freeze_gc):
+            # The start-up heap collected and frozen now, while no device is connected: a full
+            # collection holds the GIL throughout (about 1 s of wall time on a loaded 2-CPU
+            # host), which would starve a connected stimulator's keep-alive past its device's
+            # watchdog; the runtime only freezes (ControlRuntime.start).
+            gc.collect()
+            gc.freeze()
         built = build_station(config)
         try:
             devices = StationDevices(*built.runtime())

@@ -147,8 +147,14 @@ class RehaStim2Session(SerialStimulatorSession):
         }
 
     def _handshake(self, port: serial.SerialBase, timeout_s: float) -> None:
-        """Wait for the device's Init and answer it (SM2-PDF §3.5); real-time bounded."""
+        """Wait for the device's Init and answer it (SM2-PDF §3.5); real-time bounded.
+
+        Bytes that arrived before the port was opened are discarded first: a device left
+        unanswered repeats Init every INIT_REPETITION_S, and answering a stale one would leave
+        the newer ones behind it to be read as the device restarting.
+        """
         deadline = time.monotonic() + timeout_s
+        port.reset_input_buffer()  # type: ignore[attr-defined]  # every port serial_for_url opens has it; SerialBase's stub not
         decoder = sm2.PacketDecoder()
         received = 0
         while time.monotonic() < deadline:

@@ -5,7 +5,12 @@
 pointed at them; it runs until SIGINT/SIGTERM or ``--duration``. With ``--subject`` one virtual
 subject drives them all (:mod:`devices.subject_drive`): the stimulator's pulses move it,
 the EMG, encoder and Razor show it; ``--all`` then starts one emulator per role (the RehaStim 2
-for the stimulator; name ``rehastim1`` instead to drive it with a RehaStim 1).
+for the stimulator; name ``rehastim1`` instead to drive it with a RehaStim 1). With
+``--link-dir DIR`` each port is also published under a stable name, a link ``DIR/<role>``
+(:mod:`devices.emulator_links`), and the line reads ``role name link pty``: a station file
+naming the links survives a restart of the emulators. The emulators' threads run under
+SCHED_FIFO where the host permits it (:data:`devices.realtime.EMULATOR_FIFO_PRIORITY`), as a
+device answers in its own time whatever else the host runs.
 
 ``devices check CONFIG`` connects to each configured device with a timeout, prints its state,
 and exits 1 with one line per failing device on stderr.
@@ -50,7 +55,14 @@ def register(commands: argparse._SubParsersAction) -> None:
         help="run device emulators on pseudo-terminals and print their ports",
         description="Starts the named emulators (or --all) on pty pairs, prints one line "
         "'role name port' per emulator and runs until SIGINT/SIGTERM or --duration. "
-        f"Emulators: {', '.join(sorted(EMULATORS))}.",
+        f"Emulators: {', '.join(sorted(EMULATORS))}. With --link-dir DIR each port also gets "
+        "a stable name, a symbolic link DIR/ROLE (stimulator, emg, imu, angle_encoder; the "
+        "emulator's name when two share a role) to its pty, and the line reads "
+        "'role name link pty': name the links in a station file (port = \"DIR/emg\") and it "
+        "still works after the emulators restart, whose new ptys the links then point at. "
+        "The links are removed on exit. Where the host permits (root, CAP_SYS_NICE) the "
+        "emulators' threads run under SCHED_FIFO, so that they answer in device time on a "
+        "loaded machine.",
     )
     emulate.add_argument("names", nargs="*", metavar="NAME", help="emulators to start")
     emulate.add_argument("--all", action="store_true", help="start every available emulator")
@@ -68,6 +80,13 @@ def register(commands: argparse._SubParsersAction) -> None:
         metavar="PRESET",
         help="drive every emulator from one virtual subject: a preset name (e.g. nominal) or "
         "a subject TOML/JSON file (default: built-in signals)",
+    )
+    emulate.add_argument(
+        "--link-dir",
+        type=Path,
+        metavar="DIR",
+        help="publish each port as a symbolic link DIR/ROLE to its pty (created if missing), "
+        "a name that survives a restart",
     )
     emulate.set_defaults(run=run_emulate_command)
 
@@ -113,7 +132,9 @@ def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
 
 def run_emulate_command(args: argparse.Namespace) -> int:
     from control_core.errors import ParameterError
+    from devices.emulator_links import LinkDirError, publish_links, remove_links
     from devices.emulator_registry import ROLES, start_emulators, stop_emulators
+    from devices.realtime import EMULATOR_FIFO_PRIORITY
     from devices.simulated import load_subject_config
     from devices.station import DEFAULT_STIMULATOR_EMULATOR, STIMULATOR
     from devices.subject_drive import SubjectDrive, make_subject_drive
@@ -151,12 +172,22 @@ def run_emulate_command(args: argparse.Namespace) -> int:
                     )
     stop = threading.Event()
     with _stop_on_signals(stop):
-        running = start_emulators(names, seed=args.seed, drive=drive)
+        running = start_emulators(
+            names, seed=args.seed, drive=drive, fifo_priority=EMULATOR_FIFO_PRIORITY
+        )
+        links: dict[str, Path] = {}
         try:
+            if args.link_dir is not None:
+                try:
+                    links = publish_links(running, args.link_dir)
+                except LinkDirError as error:
+                    return _error(f"--link-dir: {error}")
             for item in running:
-                print(f"{item.role} {item.name} {item.port}", flush=True)
+                where = f"{links[item.name]} {item.port}" if links else item.port
+                print(f"{item.role} {item.name} {where}", flush=True)
             stop.wait(args.duration)
         finally:
+            remove_links(links.values())
             stop_emulators(running)
     return EXIT_OK
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from control_core.fitting import FitRequest
+from devices.realtime import drop_realtime
 
 VIRTUAL_FIT_DELAY_TICKS = 1
 """Virtual clock: tick boundaries between a request and its value: the next one, the earliest
@@ -48,7 +49,11 @@ class FitWorker:
             self._pending.append(_Pending(request, future, tick + VIRTUAL_FIT_DELAY_TICKS))
             return
         if self._executor is None:
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fes-fit")
+            # Started from the control thread, the worker would inherit its SCHED_FIFO: a
+            # fit of hundreds of milliseconds would then starve the device threads.
+            self._executor = ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix="fes-fit", initializer=drop_realtime
+            )
         self._pending.append(_Pending(request, self._executor.submit(request.run), tick + 1))
 
     def ready(self, tick: int) -> list[tuple[FitRequest, Future[Any]]]:

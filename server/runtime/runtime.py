@@ -7,8 +7,10 @@ at its absolute deadline (``t_next += period``, never ``sleep(period)``):
 2. apply the queued commands (:mod:`server.runtime.commands`), in order, and the values of
    finished fits (:mod:`server.runtime.fits`): only here; then, while armed, pause and disarm
    if the recording stalled (:meth:`ControlRuntime.watch_recording`);
-3. measure (a failed read is a fault and the pipeline gets an invalid measurement); the
-   sensor reads and the stimulator update of step 6 share one device budget from the
+3. measure: the EMG amplifier (waiting for a stimulus frame only when the last tick sent
+   pulses), then the angle source; each failed read is reported to the supervisor as that
+   source's own and leaves only its part of the measurement invalid (the pipeline holds);
+   the sensor reads and the stimulator update of step 6 share one device budget from the
    tick's deadline (:data:`~server.runtime.tick.DEVICE_BUDGET_NS`);
 4. ``ControlPipeline.step`` with the setpoints of the protocol (or the manual ones, or a live
    hold reached along the nominal response: ``control_core.reference_shaping``); a fit
@@ -27,7 +29,7 @@ at its absolute deadline (``t_next += period``, never ``sleep(period)``):
 
 Executors: :meth:`ControlRuntime.start` runs the ticks on a dedicated thread with the wall
 clock, with the mitigations of docs/decisions.md for a thread in a busy process:
-``sys.setswitchinterval`` (0.5 ms) while running, ``gc.collect(); gc.freeze()`` at start,
+``sys.setswitchinterval`` (0.5 ms) while running, ``gc.freeze()`` at start,
 SCHED_FIFO on the control thread where permitted (whether it was granted is reported). With
 a :class:`~server.runtime.clock.VirtualClock`, :meth:`run_ticks` / :meth:`run_until_done` run
 the same ticks synchronously, as fast as possible and deterministically.
@@ -40,8 +42,6 @@ globals: everything lives in the instance, so the runtime can move into its own 
 from __future__ import annotations
 
 import gc
-import math
-import os
 import queue
 import sys
 import threading
@@ -55,8 +55,9 @@ from control_core.joint_angle import design_angle_controller
 from control_core.pipeline import PipelineConfig, PipelinePhase, PipelineResults, Setpoints
 from control_core.protocol import Protocol, ProtocolPlayer
 from control_core.reference_shaping import SetpointOverride
-from control_core.signals import SAMPLE_PERIOD_S, Measurement
-from devices.interfaces import DeviceError
+from control_core.signals import SAMPLE_PERIOD_S
+from devices.interfaces import DeviceError, DeviceState
+from devices.realtime import request_fifo
 from server.runtime.clock import Clock, MonotonicClock
 from server.runtime.commands import (
     Arm,
@@ -136,7 +137,7 @@ class RuntimeOptions:
         emg_ring_capacity: rows (ticks) of the raw eEMG ring.
         fifo_priority: SCHED_FIFO priority of the control thread; None = do not ask.
         switch_interval_s: ``sys.setswitchinterval`` while running; None = leave it.
-        freeze_gc: ``gc.collect(); gc.freeze()`` at :meth:`ControlRuntime.start`.
+        freeze_gc: ``gc.freeze()`` at :meth:`ControlRuntime.start`.
     """
 
     period_s: float = SAMPLE_PERIOD_S
@@ -240,8 +241,8 @@ class ControlRuntime:
                 "state": devices.stimulator.state.value,
                 "last_error": errors.get("stimulator"),
             },
-            "emg": {"state": devices.emg.state.value, "last_error": errors.get("sensors")},
-            "angle": {"state": devices.angle.state.value, "last_error": errors.get("sensors")},
+            "emg": {"state": devices.emg.state.value, "last_error": errors.get("emg")},
+            "angle": {"state": devices.angle.state.value, "last_error": errors.get("angle")},
             "supervisor": {
                 "state": supervisor.state.value,
                 "faults": [fault.kind.value for fault in supervisor.faults],
@@ -348,9 +349,11 @@ class ControlRuntime:
             self._old_switch_interval = sys.getswitchinterval()
             sys.setswitchinterval(options.switch_interval_s)
         if options.freeze_gc:
-            # Start-up garbage into the permanent generation: later collections skip it
-            # (a full collection of the server's heap stalls every thread ~25 ms).
-            gc.collect()
+            # What exists now into the permanent generation: later collections skip it. No
+            # full collection here: it holds the GIL for all of it (~25 ms of CPU time on the
+            # server's heap, ~1 s of wall time on a loaded 2-CPU host) while the station's
+            # devices are connected, and their threads would miss the devices' watchdogs.
+            # The station collects once before it connects them (Station.from_config).
             gc.freeze()
         started = threading.Event()
         self._thread = threading.Thread(
@@ -415,14 +418,7 @@ class ControlRuntime:
 
     def _run_thread(self, started: threading.Event) -> None:
         priority = self.options.fifo_priority
-        self.sched_fifo = False
-        if priority is not None and hasattr(os, "sched_setscheduler"):
-            try:
-                # pid 0 = the calling thread on Linux.
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-                self.sched_fifo = True
-            except (PermissionError, OSError):
-                self.sched_fifo = False  # needs CAP_SYS_NICE or RLIMIT_RTPRIO
+        self.sched_fifo = priority is not None and request_fifo(priority)
         started.set()
         try:
             while not self._stopping.is_set():
@@ -486,13 +482,16 @@ class ControlRuntime:
         within one budget from the tick's deadline."""
         tick, supervisor = self.tick, self.supervisor
         budget_end = tick.budget_end_ns(deadline_ns)
-        measured = True
-        try:
-            measurement = tick.measure(budget_end)
-        except DeviceError as error:
-            measured = False
-            supervisor.sensor_error(error)
-            measurement = self._invalid_measurement()
+        last = self._last_record
+        readings = tick.read_sensors(
+            budget_end, wait_for_frame=last is not None and last["armed"] == 1.0
+        )
+        supervisor.emg_read(
+            readings.emg_error, streaming=tick.devices.emg.state is DeviceState.READY
+        )
+        if readings.angle_error is not None:
+            supervisor.angle_error(readings.angle_error)
+        measurement = readings.measurement
         self.emg_ring.append_frames(self._ticks, measurement.emg_frames)  # one copy, no alloc
         pipeline = tick.pipeline
         result = pipeline.step(measurement, setpoints)
@@ -509,7 +508,7 @@ class ControlRuntime:
                 f"The {procedure.replace('_', ' ')} result of muscle {muscle} is applied.",
                 {"muscle": muscle, "procedure": procedure, "index": index},
             )
-        supervisor.check_record(result.record, measured=measured)
+        supervisor.check_record(result.record, measured=readings.angle_error is None)
         permit = supervisor.send_permit()
         result.record["armed"] = 0.0 if permit is None else 1.0
         try:
@@ -520,17 +519,6 @@ class ControlRuntime:
         if permit is not None:
             supervisor.confirm_sent(permit)
         return record
-
-    def _invalid_measurement(self) -> Measurement:
-        """What the pipeline gets when the sensors failed: nothing valid (it holds)."""
-        last = self._last_record
-        return Measurement(
-            t_s=last["t"] if last is not None else 0.0,
-            theta_rad=math.nan,
-            theta_dot_rad_s=math.nan,
-            emg_frames=(None, None),
-            angle_valid=False,
-        )
 
     def _next_setpoints(self) -> Setpoints | None:
         """This tick's setpoints; None when the protocol just ended (then disarmed)."""

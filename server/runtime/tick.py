@@ -9,13 +9,17 @@ stimulation guard; the record it returns is a flat mapping of floats with the fi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from control_core.pipeline import RECORD_FIELDS, ControlPipeline, Setpoints, StepResult
 from control_core.signals import Measurement, PulseCommand
 from devices.interfaces import (
+    AngleSample,
     AngleSource,
+    DeviceError,
     EmgAmplifier,
+    EmgFrames,
     Stimulator,
 )
 from server.runtime.clock import Clock, MonotonicClock
@@ -38,6 +42,20 @@ DEVICE_BUDGET_NS = 30_000_000
 its stimulator update share this one budget (each gets what the earlier ones left), so a
 silent device faults the tick inside the 36 ms period instead of stretching it."""
 
+UPDATE_RESERVE_NS = 8_000_000
+"""The part of the device budget the sensor reads leave to the stimulator's update: they end
+this long before the budget does, so a sensor that waits for its data (the EMG amplifier for a
+stimulus frame) cannot take the acknowledgement's time. An update's acknowledgement over a
+pty took p50 0.8 ms, p99 5 ms (1000 updates on the RehaStim 2 emulator process, both under
+SCHED_FIFO, a 2-CPU host at load 7); a RehaStim 2 on USB answers within about a millisecond."""
+
+UPDATE_ACK_MIN_S = 0.1
+"""The least time an update waits for its acknowledgement, whatever is left of the budget:
+the longest a RehaStim 2 may take to answer (ScienceMode 2's MaxResponseTime). A late
+acknowledgement then overruns the tick, and the overrun rule (K in a row) judges a link that
+stays slow, instead of one late answer faulting the session: on the host above, 6 of 1000
+acknowledgements took 9-103 ms. A link that breaks fails the update at once, as before."""
+
 
 @dataclass(frozen=True, slots=True)
 class StationDevices:
@@ -48,6 +66,19 @@ class StationDevices:
     angle: AngleSource
     channels: tuple[int, int] = (1, 2)
     """Stimulator channel of muscle 1 (anterior) and of muscle 2 (posterior deltoid)."""
+
+
+@dataclass(frozen=True, slots=True)
+class SensorReadings:
+    """One tick's measurement and, per source, the read that failed (None: it succeeded).
+
+    A failed source leaves only its own part of the measurement invalid: no eEMG frames for
+    the EMG amplifier, an invalid angle (the pipeline holds the last one) for the angle source.
+    """
+
+    measurement: Measurement
+    emg_error: DeviceError | None = None
+    angle_error: DeviceError | None = None
 
 
 class StationTick:
@@ -65,6 +96,8 @@ class StationTick:
         self.guard = guard
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         """The clock of the device budget (the runtime's)."""
+        self._last_angle_t_s = 0.0
+        """The time of the last angle read (a failed read's measurement keeps it)."""
 
     def budget_end_ns(self, deadline_ns: int | None = None) -> int:
         """When this tick's device budget ends: :data:`DEVICE_BUDGET_NS` after its deadline
@@ -77,13 +110,29 @@ class StationTick:
         is already there)."""
         return max(budget_end_ns - self.clock.now_ns(), 0) / 1e9
 
-    def measure(self, budget_end_ns: int) -> Measurement:
-        """Read the sensors of this tick into the pipeline's Measurement, within the budget."""
-        frames = self.devices.emg.read_frames(self.remaining_s(budget_end_ns))
-        angle = self.devices.angle.read(self.remaining_s(budget_end_ns))
+    def read_sensors(self, budget_end_ns: int, *, wait_for_frame: bool = True) -> SensorReadings:
+        """Read the EMG amplifier, then the angle source, within the budget less
+        :data:`UPDATE_RESERVE_NS`; each failure is that source's own (:class:`SensorReadings`).
+
+        ``wait_for_frame`` False takes only a stimulus frame already there: without a pulse in
+        the last period none is coming, and waiting for it would spend the budget.
+        """
+        reads_end_ns = budget_end_ns - UPDATE_RESERVE_NS
+        emg_error = angle_error = None
+        try:
+            wait_s = self.remaining_s(reads_end_ns) if wait_for_frame else 0.0
+            frames = self.devices.emg.read_frames(wait_s)
+        except DeviceError as error:
+            emg_error, frames = error, EmgFrames(math.nan, (None, None))
+        try:
+            angle = self.devices.angle.read(self.remaining_s(reads_end_ns))
+        except DeviceError as error:
+            angle_error = error
+            angle = AngleSample(self._last_angle_t_s, math.nan, math.nan, valid=False)
+        self._last_angle_t_s = angle.t_s
         first, second = (*frames.frames, None, None)[:2]
         features = frames.lambda_features
-        return Measurement(
+        measurement = Measurement(
             t_s=angle.t_s,
             theta_rad=angle.theta_rad,
             theta_dot_rad_s=angle.theta_dot_rad_s,
@@ -91,6 +140,16 @@ class StationTick:
             angle_valid=angle.valid,
             lambda_features=None if features is None else (features[0], features[1]),
         )
+        return SensorReadings(measurement, emg_error, angle_error)
+
+    def measure(self, budget_end_ns: int) -> Measurement:
+        """The sensors of this tick as the pipeline's Measurement; the first failed read
+        raises (:meth:`read_sensors` reports each instead)."""
+        readings = self.read_sensors(budget_end_ns)
+        error = readings.emg_error or readings.angle_error
+        if error is not None:
+            raise error
+        return readings.measurement
 
     def step(self, setpoints: Setpoints) -> dict[str, float]:
         """One tick starting now; returns its record (keys :data:`TICK_FIELDS`)."""
@@ -101,7 +160,7 @@ class StationTick:
         self, result: StepResult, *, budget_end_ns: int, send: bool = True
     ) -> dict[str, float]:
         """Guard the pipeline's commands, complete its record, then send them (if ``send``)
-        with what is left of the tick's device budget.
+        with what is left of the tick's device budget, at least :data:`UPDATE_ACK_MIN_S`.
 
         The record (``result.record``, completed in place to :data:`TICK_FIELDS`) is filled
         before the stimulator is called, so a tick whose update raises still has its record.
@@ -129,5 +188,6 @@ class StationTick:
         record["guard_limited1"] = 1.0 if channel1 in limited else 0.0
         record["guard_limited2"] = 1.0 if channel2 in limited else 0.0
         if send:
-            self.devices.stimulator.update(guarded.pulses, self.remaining_s(budget_end_ns))
+            timeout_s = max(self.remaining_s(budget_end_ns), UPDATE_ACK_MIN_S)
+            self.devices.stimulator.update(guarded.pulses, timeout_s)
         return record

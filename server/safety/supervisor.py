@@ -83,6 +83,15 @@ _LAMBDA_INVALID_COUNT_FIELDS = ((1, "lambda_invalid_count1"), (2, "lambda_invali
 INIT_TIMEOUT_S = 1.0
 """Wait for the stimulator's channel-list initialisation when arming (not on the tick path)."""
 
+EEMG_GRACE_TICKS = 2
+"""Ticks from the arming one on during which a missing stimulus-locked eEMG frame is no fault
+(docs/safety.md): the arming tick sends the first pulse, so no frame can precede it, and that
+pulse's frame is complete one frame (Ta) plus the amplifier's output delay after it, which the
+next tick may just miss. From then on every armed tick needs the frame of a pulse: N of
+:attr:`SupervisorConfig.lambda_invalid_pulses` ticks in a row without one are a
+``sensor_timeout`` fault (the same tolerance as an invalid λ̂). Before arming no frame is due
+(nothing stimulates), so arming needs only an amplifier that streams."""
+
 
 class FaultKind(StrEnum):
     """Every fault of docs/safety.md (and the stops that latch like one)."""
@@ -291,8 +300,11 @@ class SafetySupervisor:
         self._stale_ticks = 0
         self._last_theta = math.nan
         self._frozen_ticks = 0
+        self._armed_tick = -1
+        self._missing_frames = 0
+        """Armed ticks in a row, past the grace, without a stimulus frame."""
         self.last_errors: dict[str, str] = {}
-        """The last device error per device group ("stimulator", "sensors"), for health."""
+        """The last error each device reported ("stimulator", "emg", "angle"), for health."""
         guard.disarm()
 
     # -- state ------------------------------------------------------------------------------
@@ -397,23 +409,47 @@ class SafetySupervisor:
                 FaultKind.DEVICE_EVENT, f"Stimulator reported {event.kind}: {event.message}"
             )
 
-    def sensor_error(self, error: DeviceError) -> None:
-        """A sensor read failed this tick (a condition until a read succeeds again)."""
-        kind = (
-            FaultKind.SENSOR_TIMEOUT if isinstance(error, DeviceTimeout) else FaultKind.SENSOR_ERROR
-        )
-        self.last_errors["sensors"] = str(error)
-        self._pending[kind] = f"Sensor read failed: {error}"
+    def angle_error(self, error: DeviceError) -> None:
+        """The angle source's read failed this tick (a condition until a read succeeds)."""
+        self._sensor_failed("angle", f"Angle read failed: {error}", error)
+
+    def emg_read(self, error: DeviceError | None, *, streaming: bool) -> None:
+        """How this tick's EMG read went: None (a stimulus frame arrived), ``DeviceTimeout``
+        (no frame) or another error (the link failed: a condition, like any sensor error).
+
+        A missing frame counts only while armed, after :data:`EEMG_GRACE_TICKS`; N in a row
+        are a fault. Disarmed no frame is due, and only an amplifier that is not ``streaming``
+        (its state is not READY) is a condition: arming needs a connected amplifier.
+        """
+        if error is None:
+            self._missing_frames = 0
+            return
+        if not isinstance(error, DeviceTimeout):
+            self._sensor_failed("emg", f"EMG read failed: {error}", error)
+            return
+        if not self.armed:
+            if not streaming:
+                self._sensor_failed("emg", f"The EMG amplifier is not streaming: {error}", error)
+            return
+        if self._tick - self._armed_tick < EEMG_GRACE_TICKS:
+            return
+        self._missing_frames += 1
+        n = self.config.lambda_invalid_pulses
+        if self._missing_frames >= n:
+            message = f"No eEMG for {self._missing_frames} pulses in a row (limit {n}): {error}"
+            self._sensor_failed("emg", message, error)
 
     def check_record(self, record: Mapping[str, float], *, measured: bool) -> None:
         """Check the pipeline's record of this tick before its pulses are sent (§6.3).
 
-        ``measured`` is False when the sensor read failed (the record then holds the last
-        valid angle, and the staleness and freeze counters do not advance).
+        ``measured`` is False when the angle read failed (the record then holds the last
+        valid angle, the staleness and freeze counters do not advance, and the read's error
+        stands for the invalid angle).
         """
         config, pending = self.config, self._pending
         if record["angle_valid"] == 0.0:
-            pending[FaultKind.ANGLE_INVALID] = "The angle sensor reports an invalid angle."
+            if measured:  # a failed read is the angle source's own error (angle_error)
+                pending[FaultKind.ANGLE_INVALID] = "The angle sensor reports an invalid angle."
         else:
             theta = record["theta"]
             low, high = config.angle_range_rad
@@ -486,6 +522,8 @@ class SafetySupervisor:
             self._faults = []
             self.guard.arm()
             self._state = SupervisorState.ARMED
+            self._armed_tick = self._tick
+            self._missing_frames = 0
         self._last_heartbeat_s = self._now_s()
         self._emit(
             EventKind.ARMED,
@@ -556,6 +594,16 @@ class SafetySupervisor:
                 f"The angle has not changed for {self._frozen_ticks} ticks although its "
                 f"sensor reports {theta_dot:.2f} rad/s: the sensor is frozen."
             )
+
+    def _sensor_failed(self, device: str, message: str, error: DeviceError) -> None:
+        """``device``'s read failed this tick: its own last error, and a pending condition
+        (both sensors' messages when both failed alike)."""
+        self.last_errors[device] = str(error)
+        kind = (
+            FaultKind.SENSOR_TIMEOUT if isinstance(error, DeviceTimeout) else FaultKind.SENSOR_ERROR
+        )
+        pending = self._pending
+        pending[kind] = f"{pending[kind]}; {message}" if kind in pending else message
 
     def _fault(self, kind: FaultKind, message: str) -> None:
         """Latch ``kind`` and stop the stimulator (control thread)."""

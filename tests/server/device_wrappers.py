@@ -120,10 +120,12 @@ class FaultyEmg:
     def __init__(self, inner: EmgAmplifier) -> None:
         self.inner = inner
         self.fault: Callable[[EmgFrames], EmgFrames] | None = None
+        self.state_override: DeviceState | None = None
+        """The state to report instead of the real one (e.g. STALLED: not streaming)."""
 
     @property
     def state(self) -> DeviceState:
-        return self.inner.state
+        return self.inner.state if self.state_override is None else self.state_override
 
     @property
     def sample_rate_hz(self) -> float:

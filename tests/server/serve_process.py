@@ -48,15 +48,18 @@ class Served:
 
 
 @contextmanager
-def serving(tmp_path: Path, station_id: str) -> Iterator[Served]:
-    """``fes-station serve`` on free ports with its data in ``tmp_path / "var"``, answering its
-    health check; killed if left running."""
+def serving(tmp_path: Path, station_id: str, devices: Path | None = None) -> Iterator[Served]:
+    """``fes-station serve`` on free ports with its data in ``tmp_path / "var"`` (and the
+    station file ``devices``, default: simulated), answering its health check; killed if left
+    running."""
     api_port, ui_port = free_port(), free_port()
     data_dir = tmp_path / "var"
     command = [
         *FES_STATION,
         "serve", "--port", str(api_port), "--ui-port", str(ui_port), "--data-dir", str(data_dir),
     ]  # fmt: skip
+    if devices is not None:
+        command += ["--devices", str(devices)]
     env = {**os.environ, "FES_STATION_ID": station_id}
     process = subprocess.Popen(
         command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env

@@ -19,7 +19,9 @@ from devices.interfaces import (
     DeviceError,
     DeviceEvent,
     DeviceFault,
+    DeviceState,
     DeviceTimeout,
+    EmgFrames,
 )
 from devices.simulated import load_subject_config
 from server.runtime.clock import VirtualClock
@@ -27,6 +29,7 @@ from server.runtime.headless import simulated_station
 from server.runtime.tick import StationDevices
 from server.safety.events import EventKind
 from server.safety.supervisor import (
+    EEMG_GRACE_TICKS,
     ArmRefused,
     FaultKind,
     LimitsRefused,
@@ -39,6 +42,8 @@ from tests.server.device_wrappers import FaultyAngle, FaultyEmg, SpyStimulator
 SEED = 11
 CALIBRATION = {"phases": [{"kind": "lambda_range_calibration", "muscle": 1, "timeout_s": 30}]}
 """Open-loop ramp of muscle 1: stimulation rises steadily, so a stop is visible at once."""
+REST = {"phases": [{"kind": "rest", "duration_s": 10}]}
+"""Armed at zero pulses: no λ̂ is checked, the eEMG still is."""
 STIMULATING_TICKS = 120
 """Ticks into the calibration after which muscle 1 gets pulses (transition ramp + baseline)."""
 SLEW_MA = SIMULATION_CHANNEL_LIMITS.max_current_slew_mA_per_pulse
@@ -47,7 +52,13 @@ SLEW_MA = SIMULATION_CHANNEL_LIMITS.max_current_slew_mA_per_pulse
 class Rig:
     """A simulated station whose devices are wrapped for fault injection, armed and stimulating."""
 
-    def __init__(self, *, clock: VirtualClock | None = None, **config: Any) -> None:
+    def __init__(
+        self,
+        *,
+        clock: VirtualClock | None = None,
+        protocol: dict[str, Any] = CALIBRATION,
+        **config: Any,
+    ) -> None:
         subject = load_subject_config("nominal")
         plant = identified_parameters(subject).plant
         self.clock = clock or VirtualClock()
@@ -62,7 +73,7 @@ class Rig:
             subject,
             seed=SEED,
             eemg_mode="feature",
-            protocol=session_protocol(subject, CALIBRATION, 30.0),
+            protocol=session_protocol(subject, protocol, 30.0),
             clock=self.clock,
             supervisor_config=SupervisorConfig.for_plant(plant, **config),
             wrap_devices=wrap,
@@ -138,7 +149,83 @@ def test_sensor_device_error_and_timeout_latch_in_the_same_tick() -> None:
         rig.angle.fault = None
         rig.runtime.run_ticks(1)
         rig.assert_rearm_starts_at_zero()
-        assert rig.supervisor.last_errors["sensors"] == str(error)
+        # The angle source's error is its own; the EMG amplifier, which worked, has none.
+        assert rig.supervisor.last_errors == {"angle": str(error)}
+        status = rig.runtime.device_status()
+        assert (status["angle"]["last_error"], status["emg"]["last_error"]) == (str(error), None)
+
+
+def no_stimulus_frame(_frames: EmgFrames) -> EmgFrames:
+    """An amplifier that streams but has no stimulus-locked frame (none was stimulated)."""
+    raise DeviceTimeout("no stimulus frame from the EMG amplifier within 0.030 s")
+
+
+def test_arming_needs_no_eemg_which_is_required_from_the_first_pulses_on() -> None:
+    # Before stimulation a real amplifier has no stimulus frame: no error, no condition.
+    idle = Rig()
+    idle.emg.fault = no_stimulus_frame
+    idle.runtime.run_ticks(5)
+    assert FaultKind.SENSOR_TIMEOUT not in idle.supervisor.conditions
+    assert idle.supervisor.last_errors == {}
+    # Arming works without a frame; the arming tick's update sends the first pulse.
+    rig = Rig()
+    rig.emg.fault = no_stimulus_frame
+    rig.arm()
+    rig.runtime.run_ticks(EEMG_GRACE_TICKS - 1)
+    assert rig.supervisor.state is SupervisorState.ARMED  # still in the grace
+    # The first frames arrive within the grace: armed on, no fault; a frame missing now and
+    # then (fewer than N in a row) is no fault either.
+    rig.emg.fault = None
+    rig.runtime.run_ticks(STIMULATING_TICKS)
+    for _ in range(3):
+        rig.emg.fault = no_stimulus_frame
+        rig.runtime.run_ticks(rig.supervisor.config.lambda_invalid_pulses - 1)
+        rig.emg.fault = None
+        rig.runtime.run_ticks(1)
+    assert rig.supervisor.state is SupervisorState.ARMED
+    assert rig.latest("stim_current_mA1") > 0.0
+    assert rig.fault_kinds() == []
+
+    # Missing after the grace: N ticks in a row are a sensor_timeout, the EMG's own, even
+    # while the pulses are zero (a rest, where no λ̂ is checked).
+    late = Rig(protocol=REST)
+    n = late.supervisor.config.lambda_invalid_pulses
+    late.emg.fault = no_stimulus_frame
+    late.arm()
+    armed_tick = late.runtime.ticks - 1
+    late.runtime.run_ticks(EEMG_GRACE_TICKS + n - 2)
+    assert late.supervisor.state is SupervisorState.ARMED
+    late.runtime.run_ticks(1)
+    assert late.supervisor.state is SupervisorState.FAULTED
+    (fault,) = late.supervisor.faults
+    assert fault.kind is FaultKind.SENSOR_TIMEOUT
+    assert fault.tick == armed_tick + EEMG_GRACE_TICKS + n - 1
+    assert fault.message.startswith(f"No eEMG for {n} pulses in a row (limit {n}): no stimulus")
+    assert late.latest("armed") == 0.0
+    assert late.latest("stim_current_mA1") == 0.0
+    assert late.supervisor.last_errors.keys() == {"emg"}
+    status = late.runtime.device_status()
+    assert status["angle"]["last_error"] is None
+    assert "no stimulus frame" in status["emg"]["last_error"]
+    # Disarmed, no frame is due: the EMG's condition clears.
+    late.runtime.run_ticks(1)
+    assert FaultKind.SENSOR_TIMEOUT not in late.supervisor.conditions
+
+
+def test_arming_needs_a_streaming_emg_amplifier() -> None:
+    rig = Rig()
+    rig.emg.fault = no_stimulus_frame
+    rig.emg.state_override = DeviceState.STALLED  # no bytes at all: a cable out
+    rig.runtime.run_ticks(1)
+    assert rig.supervisor.conditions == {FaultKind.SENSOR_TIMEOUT}
+    with pytest.raises(ArmRefused, match="sensor_timeout"):
+        rig.arm()
+    assert rig.supervisor.last_errors.keys() == {"emg"}
+    rig.emg.state_override = None  # streaming again
+    rig.emg.fault = None
+    rig.runtime.run_ticks(1)
+    rig.arm()
+    assert rig.supervisor.state is SupervisorState.ARMED
 
 
 @pytest.mark.parametrize(
