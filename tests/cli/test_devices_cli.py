@@ -57,6 +57,37 @@ def test_emulate_all_with_a_subject_starts_one_emulator_per_role(capsys) -> None
     assert "note: rehastim1 skipped: the subject follows rehastim2" in captured.err
 
 
+def test_emulate_publishes_stable_links_to_its_ports_and_removes_them_on_exit(
+    tmp_path: Path, capsys
+) -> None:
+    ports = tmp_path / "ports"
+    argv = ["devices", "emulate", "razor", "emg", "--duration", "0.5", "--link-dir", str(ports)]
+    assert main(argv) == 0
+    lines = [line.split(" ") for line in capsys.readouterr().out.splitlines()]
+    assert [line[:3] for line in lines] == [
+        ["imu", "razor", str(ports / "imu")],
+        ["emg", "emg", str(ports / "emg")],
+    ]
+    assert all(pty.startswith("/dev/") for *_, pty in lines)
+    assert list(ports.iterdir()) == []  # the links went with the emulators
+
+
+def test_a_link_dir_that_is_a_file_is_one_line_and_exit_2(tmp_path: Path, capsys) -> None:
+    in_the_way = tmp_path / "ports"
+    in_the_way.write_text("")
+    assert main(["devices", "emulate", "razor", "--link-dir", str(in_the_way)]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"fes-station: error: --link-dir: {in_the_way}: cannot create it")
+
+
+def test_emulate_help_says_how_a_station_file_survives_a_restart(capsys) -> None:
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["devices", "emulate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--link-dir DIR" in text
+    assert "still works after the emulators restart" in text
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [

@@ -23,12 +23,13 @@ import math
 import signal
 import subprocess
 import threading
+import time
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import httpx
 import pytest
@@ -41,6 +42,8 @@ from tests.server.station_api import USERS, new_subject
 from tests.waiting import wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+
+T = TypeVar("T")
 
 ROLES = ("stimulator", "emg", "imu", "angle_encoder")
 DRIVERS = {
@@ -168,6 +171,25 @@ def create_users(data_dir: Path) -> None:
         )  # fmt: skip
 
 
+ASK_EVERY_S = 0.25
+"""How often a waiting test asks the server (wait_until polls every few milliseconds; a
+request that often would load the station it observes)."""
+
+
+def asked_every(question: Callable[[], T]) -> Callable[[], T]:
+    """``question``, asked of the server at most every :data:`ASK_EVERY_S` (the last answer
+    in between)."""
+    asked: list[tuple[float, T]] = []
+
+    def answer() -> T:
+        now = time.monotonic()
+        if not asked or now - asked[-1][0] >= ASK_EVERY_S:
+            asked[:] = [(now, question())]
+        return asked[-1][1]
+
+    return answer
+
+
 def session_state(api: HttpApi, session_id: int) -> str:
     state: str = api.ok(api.get(f"/sessions/{session_id}"))["state"]
     return state
@@ -190,10 +212,9 @@ def events_of(api: HttpApi, session_id: int) -> list[str]:
 
 
 def wait_for_end(api: HttpApi, session_id: int, deadline_s: float) -> dict[str, Any]:
+    state = asked_every(lambda: session_state(api, session_id))
     wait_until(
-        lambda: session_state(api, session_id) in ("finished", "aborted"),
-        deadline_s,
-        what=f"session {session_id} to end",
+        lambda: state() in ("finished", "aborted"), deadline_s, what=f"session {session_id} to end"
     )
     ended: dict[str, Any] = api.ok(api.get(f"/sessions/{session_id}"))
     return ended
@@ -283,7 +304,8 @@ def killed_session(api: HttpApi, subject: str, emulators: Emulators, served: Ser
         count: int = statistics["ticks"]
         return count
 
-    wait_until(lambda: ticks() >= KILLED_AFTER_TICKS, START_S, what="the session to run")
+    ticked = asked_every(ticks)
+    wait_until(lambda: ticked() >= KILLED_AFTER_TICKS, START_S, what="the session to run")
     emulators.process.send_signal(signal.SIGKILL)
     emulators.process.wait()
     ended = wait_for_end(api, session_id, START_S)
