@@ -201,8 +201,17 @@ def run_session(api: HttpApi, subject: str, protocol: dict[str, Any]) -> int:
     session_id: int = api.ok(api.post("/sessions", Role.RESEARCHER, body), 201)["id"]
     for action, role in (("arm", Role.CLINICIAN), ("start", Role.RESEARCHER)):
         response = api.post(f"/sessions/{session_id}/{action}", role)
-        assert response.status_code == 200, (response.text, events_of(api, session_id))
+        if response.status_code != 200:
+            events = "\n".join(events_of(api, session_id))
+            pytest.fail(f"{action}: {response.status_code} {response.text}\n{events}")
     return session_id
+
+
+def assert_completed(api: HttpApi, ended: dict[str, Any]) -> None:
+    """The session ran its protocol to the end; else the failure shows all its events."""
+    if (ended["state"], ended["end_reason"]) != ("finished", "the protocol completed"):
+        events = "\n".join(events_of(api, ended["id"]))
+        pytest.fail(f"session {ended['id']} {ended['state']}: {ended['end_reason']}\n{events}")
 
 
 def events_of(api: HttpApi, session_id: int) -> list[str]:
@@ -266,19 +275,14 @@ def run_the_station(tmp_path: Path, stimulator: str) -> None:
                 api.log_in(USERS)
                 again = run_session(api, subject, holding(3.0))
                 ended = wait_for_end(api, again, SESSION_S)
-                assert (ended["state"], ended["end_reason"]) == (
-                    "finished",
-                    "the protocol completed",
-                ), events_of(api, again)
+                assert_completed(api, ended)
 
 
 def tracked_session(api: HttpApi, subject: str) -> None:
     """Calibration, tuning and 30 s of angle control that tracks θ_nom within 0.05 rad RMS."""
     session_id = run_session(api, subject, PROTOCOL)
     ended = wait_for_end(api, session_id, SESSION_S)
-    assert (ended["state"], ended["end_reason"]) == ("finished", "the protocol completed"), (
-        events_of(api, session_id)
-    )
+    assert_completed(api, ended)
     recording = export(api, session_id)
     assert [row["tick"] for row in recording.rows] == [float(n) for n in range(len(recording.rows))]
     control = [row for row in recording.rows if recording.phase(row) == "angle_control"]
@@ -299,13 +303,18 @@ def killed_session(api: HttpApi, subject: str, emulators: Emulators, served: Ser
     the server still up."""
     session_id = run_session(api, subject, holding(120.0))
 
-    def ticks() -> int:
+    def progress() -> tuple[str, int]:
         statistics = api.ok(api.get(f"/sessions/{session_id}/live-statistics"))
-        count: int = statistics["ticks"]
-        return count
+        return statistics["state"], statistics["ticks"]
 
-    ticked = asked_every(ticks)
-    wait_until(lambda: ticked() >= KILLED_AFTER_TICKS, START_S, what="the session to run")
+    asked = asked_every(progress)
+    wait_until(
+        lambda: asked()[0] != "running" or asked()[1] >= KILLED_AFTER_TICKS,
+        START_S,
+        what="the session to run",
+    )
+    if asked()[0] != "running":
+        pytest.fail(f"session {session_id} ended early:\n" + "\n".join(events_of(api, session_id)))
     emulators.process.send_signal(signal.SIGKILL)
     emulators.process.wait()
     ended = wait_for_end(api, session_id, START_S)
