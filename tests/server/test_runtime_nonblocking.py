@@ -29,7 +29,12 @@ from server.runtime.clock import MonotonicClock, VirtualClock
 from server.runtime.fits import VIRTUAL_FIT_DELAY_TICKS, FitWorker
 from server.runtime.headless import simulated_station
 from server.runtime.runtime import RuntimeOptions
-from server.runtime.tick import DEVICE_BUDGET_NS, StationDevices
+from server.runtime.tick import (
+    DEVICE_BUDGET_NS,
+    UPDATE_ACK_MIN_S,
+    UPDATE_RESERVE_NS,
+    StationDevices,
+)
 from server.safety.events import EventKind
 from server.safety.supervisor import ArmRefused, FaultKind, SupervisorState
 from server.simulation import run_session
@@ -220,11 +225,14 @@ def test_reads_and_update_share_one_budget_from_the_deadline() -> None:
     runtime = station.runtime
     runtime.arm("Dr. Test")
     runtime.run_ticks(3)
-    budget = DEVICE_BUDGET_NS / 1e9
-    # Each tick: the EMG read gets the whole budget, the angle read what is left, the update
-    # the rest (30 - 12 - 12 = 6 ms), never three full timeouts in series.
-    assert read_timeouts == [budget, budget - 0.012] * 3
-    assert stimulator.update_timeouts[-3:] == [pytest.approx(budget - 0.024, abs=1e-12)] * 3
+    reads = (DEVICE_BUDGET_NS - UPDATE_RESERVE_NS) / 1e9
+    # Each tick: the reads share the budget less the update's reserve (30 - 8 = 22 ms): the
+    # EMG read first, the angle read what is left (22 - 12 = 10 ms), never two full timeouts
+    # in series. The arming tick follows no pulse, so its EMG read takes only what is there.
+    # The update gets what is left (6 ms), but at least the device's response time.
+    expected = [0.0, reads - 0.012] + [reads, reads - 0.012] * 2
+    assert read_timeouts == [pytest.approx(timeout, abs=1e-12) for timeout in expected]
+    assert stimulator.update_timeouts[-3:] == [UPDATE_ACK_MIN_S] * 3
 
 
 def test_a_late_tick_has_less_budget_and_a_spent_one_gives_zero() -> None:
