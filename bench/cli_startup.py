@@ -2,10 +2,10 @@
 
 Prints the median wall time of a few runs of ``fes-station --help``, of every sub-command's
 ``--help``, and of ``fes-station serve`` (simulated devices, a temporary data directory, free
-loopback ports) until ``GET /api/v1/health`` first answers (503 ``starting`` while the devices
-are being built) and until it answers 200 (``ok``: the station is ready); each also as a ratio
-to the median of ``python -c pass``. Goals: every ``--help`` <= 0.3 s, ``serve`` answering
-<= 2 s (not met yet; tests/budgets.py guards the figure reached).
+loopback ports) until ``GET /api/v1/health`` first answers (503 ``starting`` while the API and
+then the devices start) and until it answers 200 (``ok``: the station is ready); each also as a
+ratio to the median of ``python -c pass``. Goals (tests/budgets.py): every ``--help`` <= 0.3 s,
+``serve`` answering <= 2 s.
 
     .venv/bin/python bench/cli_startup.py [--repeats 5] [--serve-repeats 3]
 """
@@ -48,13 +48,14 @@ def _free_port() -> int:
 
 
 def _health_status(url: str) -> int | None:
-    """The health check's HTTP status, None while nothing listens."""
+    """The health check's HTTP status, None while nothing listens (or nothing answered within
+    the timeout: on a loaded machine a start-up thread may hold the interpreter that long)."""
     try:
         with urllib.request.urlopen(url, timeout=1.0) as response:
             return response.status
     except urllib.error.HTTPError as error:
         return error.code
-    except (urllib.error.URLError, ConnectionError):
+    except (urllib.error.URLError, ConnectionError, TimeoutError):
         return None
 
 

@@ -2,12 +2,14 @@
 
 Each decoder gets one ``feed`` of ``--mb`` megabytes of the noise that makes it work hardest
 (ScienceMode 2: random bytes, a start byte every 256 on average, and zeros, one run of garbage;
-framed EMG: random bytes, zeros, and a false sync header every half frame, each candidate
-costing a CRC; Razor text: random bytes
-without a newline; Razor binary: random bytes before any synch reply). The same measurement
-runs on the decoders of ``--baseline``, a git revision whose ``devices/`` package is extracted
-to a temporary folder that a subprocess imports first; the table prints both in MB/s and their
-ratio.
+framed EMG: random bytes, zeros, and a false sync header every half frame, each one a candidate
+frame that fails its CRC and an error record; Razor text: random bytes without a newline; Razor
+binary: random bytes before any synch reply). The same measurement runs on the decoders of
+``--baseline``, a git revision whose ``devices/`` package is extracted to a temporary folder
+that a subprocess imports first. The table prints both in MB/s of this process's CPU time, the
+best of three calls (other processes on a shared machine do not count, and a garbage
+collection owed by earlier work is done first), their ratio, and each goal beside them: one
+call decodes ScienceMode 2 and the framed sensors at ≥ 20 MB/s, Razor text at ≥ 10 MB/s.
 
     .venv/bin/python bench/decoding.py [--mb 4] [--baseline REV | --baseline none]
 
@@ -17,7 +19,9 @@ The default baseline is the revision before the decoders scanned by offset.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
+import math
 import os
 import subprocess
 import sys
@@ -68,15 +72,35 @@ WORKLOADS: dict[str, tuple[Callable[[], Any], Callable[[int], bytes]]] = {
 }
 
 
+GOALS_MB_S = {
+    "ScienceMode 2, noise": 20.0,
+    "ScienceMode 2, no start byte": 20.0,
+    "framed EMG, noise": 20.0,
+    "framed EMG, no sync": 20.0,
+    "framed EMG, false syncs": 20.0,
+    "Razor text, no newline": 10.0,
+}
+"""The throughput each workload should reach in one call (MB/s)."""
+
+
+REPEATS = 3
+"""Calls per workload, each on a new decoder; the fastest counts."""
+
+
 def measure(size: int) -> dict[str, float]:
-    """MB/s of one feed call of ``size`` bytes, per workload."""
+    """MB/s of one feed call of ``size`` bytes, per workload: this process's CPU time, the best
+    of :data:`REPEATS` calls, so that other processes on a shared machine do not count."""
     rates = {}
     for name, (make, workload) in WORKLOADS.items():
         stream = workload(size)
-        decoder = make()
-        start = time.perf_counter()
-        decoder.feed(stream)
-        rates[name] = size / MB / (time.perf_counter() - start)
+        fastest = math.inf
+        for _ in range(REPEATS):
+            decoder = make()
+            gc.collect()  # a collection the previous call left due is not this call's
+            start = time.process_time()
+            decoder.feed(stream)
+            fastest = min(fastest, time.process_time() - start)
+        rates[name] = size / MB / fastest
     return rates
 
 
@@ -113,13 +137,15 @@ def main() -> None:
         return
     after = measure(size)
     before = None if args.baseline == "none" else measure_revision(args.baseline, size)
-    print(f"one feed call of {args.mb:g} MB of garbage, MB/s")
-    header = f"{'decoder':<28} {'now':>9}"
+    print(f"one feed call of {args.mb:g} MB of garbage, MB/s of CPU time (best of {REPEATS})")
+    header = f"{'decoder':<28} {'now':>9} {'goal':>11}"
     if before is not None:
         header += f" {args.baseline:>9} {'ratio':>7}"
     print(header)
     for name, rate in after.items():
-        line = f"{name:<28} {rate:9.1f}"
+        goal = GOALS_MB_S.get(name)
+        verdict = "" if goal is None else f"≥ {goal:g} {'met' if rate >= goal else 'NOT'}"
+        line = f"{name:<28} {rate:9.1f} {verdict:>11}"
         if before is not None:
             line += f" {before[name]:9.2f} {rate / before[name]:6.1f}×"
         print(line)

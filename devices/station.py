@@ -62,23 +62,28 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any, NamedTuple, Self, overload
+from typing import TYPE_CHECKING, Any, NamedTuple, Self, overload
 
 from devices.emulator_registry import ROLES, RunningEmulator, start_emulators, stop_emulators
-from devices.framed.codec import FrameSpec, FrameSpecFileError, load_frame_spec
-from devices.framed.driver import (
+from devices.framed.codec import (
     BUILTIN_SPECS,
-    FramedAngleEncoder,
-    FramedEmgAmplifier,
+    FrameSpec,
+    FrameSpecFileError,
     builtin_spec,
+    load_frame_spec,
 )
-from devices.fusion.driver import FusedAngleSource, parse_gyro_axis
 from devices.interfaces import AngleSource, EmgAmplifier, Stimulator
-from devices.razor.driver import SENSOR_OUTPUT, RazorImu, RazorMode
+from devices.razor.driver import RazorMode
 from devices.realtime import EMULATOR_FIFO_PRIORITY
-from devices.simulated.config import load_subject_config
-from devices.simulated.rig import SimulatedRig, make_simulated_rig
-from devices.subject_drive import SubjectDrive, make_subject_drive
+
+# The drivers and the simulated subject (numpy, scipy) are imported when a station is built
+# (:func:`_build`): reading a configuration, as ``fes-station serve`` does before it listens,
+# needs none of them.
+if TYPE_CHECKING:
+    from devices.framed.driver import FramedAngleEncoder
+    from devices.razor.driver import RazorImu
+    from devices.simulated.rig import SimulatedRig
+    from devices.subject_drive import SubjectDrive
 
 STIMULATOR, EMG, IMU, ANGLE_ENCODER = "stimulator", "emg", "imu", "angle_encoder"
 DEVICE_ROLES = (STIMULATOR, EMG, IMU, ANGLE_ENCODER)
@@ -96,7 +101,8 @@ _STIMULATOR_EMULATORS = {"rehastim1": "sciencemode1", "rehastim2": "sciencemode2
 DEFAULT_STIMULATOR_EMULATOR = "rehastim2"
 #: ``stimulator.trigger`` values (devices.rehastim1.session.TRIGGERS) and the one driver
 #: that takes them.
-STIMULATOR_TRIGGERS = ("device", "host")
+HOST_TRIGGER = "host"
+STIMULATOR_TRIGGERS = ("device", HOST_TRIGGER)
 _TRIGGER_DRIVER = "sciencemode1"
 #: Emulator of each sensor role (registry names).
 _EMULATOR_OF_ROLE = {role: name for name, role in ROLES.items() if role != STIMULATOR}
@@ -294,6 +300,9 @@ def _role(role: str, value: object, base_dir: Path) -> RoleConfig:
                 f"{role}.mode", f"must be one of {modes}, got {table['mode']!r}"
             ) from None
     if "gyro_axis" in table:
+        # The fusion driver imports numpy (see the imports at the top).
+        from devices.fusion.driver import parse_gyro_axis  # noqa: PLC0415
+
         axis = table["gyro_axis"]
         try:
             parse_gyro_axis(axis if isinstance(axis, str) else "")
@@ -399,6 +408,10 @@ class RuntimeDevices(NamedTuple):
     angle: AngleSource
     channels: tuple[int, int]
     """Stimulator channel of muscle 1 (anterior) and of muscle 2 (posterior deltoid)."""
+    stimulus_locked_emg: bool = False
+    """The amplifier streams each pulse's frame on the stimulator's clock, so ticks can follow
+    its frames: a framed amplifier (real or emulated) behind a stimulator that times its own
+    pulses (not ScienceMode 1's host trigger, whose pulses the host's ticks time)."""
 
 
 @dataclass
@@ -437,7 +450,9 @@ class StationDevices:
             raise DriverUnavailable(
                 f"the station {self.config.source} cannot run: {reasons} — check those roles"
             )
-        return RuntimeDevices(stimulator, emg, angle, self.channels)
+        config = self.config
+        stimulus_locked = config.emg.kind != SIMULATED and config.stimulator.trigger != HOST_TRIGGER
+        return RuntimeDevices(stimulator, emg, angle, self.channels, stimulus_locked)
 
     def port_of(self, role: str) -> str | None:
         """The port a role's driver uses (an emulator's pty for ``emulated``)."""
@@ -486,6 +501,14 @@ def build_station(config: StationConfig = DEFAULT_CONFIG) -> StationDevices:
 
 
 def _build(config: StationConfig, devices: StationDevices) -> None:
+    # Imported here, not with the configuration (see the imports at the top).
+    from devices.framed.driver import FramedAngleEncoder, FramedEmgAmplifier  # noqa: PLC0415
+    from devices.fusion.driver import FusedAngleSource  # noqa: PLC0415
+    from devices.razor.driver import SENSOR_OUTPUT, RazorImu  # noqa: PLC0415
+    from devices.simulated.config import load_subject_config  # noqa: PLC0415
+    from devices.simulated.rig import make_simulated_rig  # noqa: PLC0415
+    from devices.subject_drive import make_subject_drive  # noqa: PLC0415
+
     if any(role.kind == SIMULATED for role in config.roles):
         devices.rig = make_simulated_rig(load_subject_config(config.subject), config.seed)
         devices.channels = _channels_of(devices.rig.channels)

@@ -80,6 +80,7 @@ _PHASE_MEANINGS = {
     PipelinePhase.LAMBDA_GAIN_TUNING: "step tests to tune a muscle's λ-controller gain",
     PipelinePhase.ANGLE_CONTROL: "closed-loop control of the joint angle to its reference",
     PipelinePhase.TORQUE_CONTROL: "closed-loop control of the muscles' torques",
+    PipelinePhase.IDENTIFICATION: "angle control of an identification excitation",
 }
 _LINEARIZER_MEANINGS = {
     LinearizerCase.UNCONSTRAINED: "both muscles' desired torques are reachable as they are",
@@ -119,6 +120,7 @@ _FAULT_MEANINGS = {
     FaultKind.EMERGENCY_STOP: "an emergency stop (UI or API)",
     FaultKind.SHUTDOWN: "the runtime stopped (signal, server shutdown, end of a run)",
     FaultKind.RUNTIME_ERROR: "the tick itself raised an error",
+    FaultKind.FRAMES_MISSING: "no stimulus-locked eEMG frame for 3 pulses in a row",
 }
 _SUPERVISOR_MEANINGS = {
     SupervisorState.DISARMED: "stimulation off; a clinician may arm",

@@ -3,8 +3,9 @@ result written as ``identification.json`` and a figure of measured against simul
 
 The recording is the session export's CSV (server.export.csv_export: one row per tick, the
 pipeline record's columns). The rows identified are the longest unbroken run of closed-loop
-rows (``closed_loop`` = 1; every row when the column is absent) within the optional time window:
-the model's λ-loops (eq. 7) hold only while the λ-controllers run.
+rows (``closed_loop`` = 1; every row when the column is absent) within the optional time window,
+among the rows of an identification phase when the recording has some: the model's λ-loops
+(eq. 7) hold only while the λ-controllers run, and the phase's excitation is what the fit needs.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from control_core.identification import IdentificationRecord, IdentificationResult
+from control_core.pipeline import PHASE_CODES, PipelinePhase
 from control_core.signals import SAMPLE_PERIOD_S
 from server.input_error import InputError
 
@@ -35,15 +37,31 @@ def identification_columns(source: Path | str, names: Sequence[str]) -> list[str
     return [name for name in (*REQUIRED_COLUMNS, *OPTIONAL_COLUMNS) if name in names]
 
 
+PHASE_COLUMN = "phase"
+"""The pipeline phase of each row: its code (a session export) or its name (a simulated
+session's ``result.csv``); read as the code."""
+_PHASE_NAMES = {phase.value: code for phase, code in PHASE_CODES.items()}
+
+
+def _value(name: str, text: str) -> float:
+    if name == PHASE_COLUMN and text.strip() in _PHASE_NAMES:
+        return _PHASE_NAMES[text.strip()]
+    return float(text)
+
+
 def read_recording_csv(path: Path) -> dict[str, np.ndarray]:
-    """The identification's columns of a session CSV (``nan`` = a lost tick), by name."""
+    """The identification's columns of a session CSV (``nan`` = a lost tick), by name, and
+    :data:`PHASE_COLUMN` if it has one."""
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as error:
         raise InputError(path, f"cannot read the file: {error}") from None
     reader = csv.reader(text.splitlines())
     header = [name.strip() for name in next(reader, [])]
-    wanted = {name: header.index(name) for name in identification_columns(path, header)}
+    names = identification_columns(path, header)
+    if PHASE_COLUMN in header:
+        names.append(PHASE_COLUMN)
+    wanted = {name: header.index(name) for name in names}
     values: dict[str, list[float]] = {name: [] for name in wanted}
     for line, row in enumerate(reader, start=2):
         if not row:
@@ -52,7 +70,7 @@ def read_recording_csv(path: Path) -> dict[str, np.ndarray]:
             raise InputError(path, f"expected {len(header)} values, got {len(row)}", line=line)
         for name, index in wanted.items():
             try:
-                values[name].append(float(row[index]))
+                values[name].append(_value(name, row[index]))
             except ValueError:
                 raise InputError(
                     path, f"not a number: {row[index].strip()!r}", line=line, field=name
@@ -85,11 +103,19 @@ def select_rows(
     *,
     start_s: float | None = None,
     end_s: float | None = None,
+    phases: np.ndarray | None = None,
 ) -> SelectedRows:
     """The identification record of the recording's rows (module docstring); ``path`` names
-    the recording in an InputError, whose line is that of the session's CSV export."""
+    the recording in an InputError, whose line is that of the session's CSV export.
+
+    ``phases``: the pipeline's phase code of each row; when some rows are of an
+    identification phase, only those are taken (its excitation is what the fit needs)."""
     n = columns["theta"].size
     mask = np.ones(n, dtype=bool)
+    if phases is not None:
+        identifying = phases == PHASE_CODES[PipelinePhase.IDENTIFICATION]
+        if identifying.any():
+            mask &= identifying
     if "closed_loop" in columns:
         mask &= columns["closed_loop"] == 1.0
     if start_s is not None or end_s is not None:
@@ -152,23 +178,33 @@ def write_identification(
     if result.validation_theta.size == 0:
         return json_path, None
     figure_path = out / "identification.png"
-    _held_out_figure(result, record.Ta, selected.first_row, figure_path)
+    _held_out_figure(result, selected, figure_path)
     return json_path, figure_path
 
 
-def _held_out_figure(result: IdentificationResult, Ta: float, first_row: int, path: Path) -> None:
+def held_out_traces(
+    result: IdentificationResult, selected: SelectedRows
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, measured θ, simulated θ) of the held-out rows, t in s of the recording (row 0 at
+    0): what the figure draws."""
+    first = selected.first_row + result.validation_start
+    t = (first + np.arange(result.validation_theta.size)) * selected.record.Ta
+    return t, result.validation_theta, result.validation_simulated
+
+
+def _held_out_figure(result: IdentificationResult, selected: SelectedRows, path: Path) -> None:
     import matplotlib as mpl  # noqa: PLC0415 - only a run that draws loads matplotlib
 
     mpl.use("Agg")  # files only: no display on a station server or in CI
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
-    t = (first_row + result.validation_start + np.arange(result.validation_theta.size)) * Ta
+    t, measured, simulated = held_out_traces(result, selected)
     quality = result.quality
     fig, axes = plt.subplots(figsize=(9.0, 3.6), layout="constrained")
-    axes.plot(t, result.validation_theta, label="measured θ", linewidth=1.0)
+    axes.plot(t, measured, label="measured θ", linewidth=1.0)
     axes.plot(
         t,
-        result.validation_simulated,
+        simulated,
         label="simulated θ (identified model)",
         linewidth=1.0,
         linestyle="--",

@@ -1,15 +1,19 @@
 """The control runtime: ticks of the station on a dedicated thread, or on a virtual clock.
 
 A small scheduler over :class:`~server.runtime.tick.StationTick` (docs/architecture.md). Each tick,
-at its absolute deadline (``t_next += period``, never ``sleep(period)``):
+at its absolute deadline (``t_next += period``, never ``sleep(period)``), or, while stimulating
+on a station with stimulus-locked eEMG, when the frame of the last pulse arrives
+(:mod:`server.runtime.tick_source`):
 
-1. ``supervisor.begin_tick``: heartbeat and the stimulator's asynchronous events;
+1. ``supervisor.begin_tick``: heartbeat and the stimulator's asynchronous events; the frame
+   watchdog's count of missing frames (N in a row is a fault);
 2. apply the queued commands (:mod:`server.runtime.commands`), in order, and the values of
    finished fits (:mod:`server.runtime.fits`): only here; then, while armed, pause and disarm
    if the recording stalled (:meth:`ControlRuntime.watch_recording`);
-3. measure: the EMG amplifier (waiting for a stimulus frame only when the last tick sent
-   pulses), then the angle source; each failed read is reported to the supervisor as that
-   source's own and leaves only its part of the measurement invalid (the pipeline holds);
+3. measure: the stimulus-locked frames the tick began with (none while not stimulating), or
+   on a station without them the EMG amplifier's read, then the angle source; each failed
+   read is reported to the supervisor as that source's own and leaves only its part of the
+   measurement invalid (the pipeline holds);
    the sensor reads and the stimulator update of step 6 share one device budget from the
    tick's deadline (:data:`~server.runtime.tick.DEVICE_BUDGET_NS`);
 4. ``ControlPipeline.step`` with the setpoints of the protocol (or the manual ones, or a live
@@ -42,6 +46,7 @@ globals: everything lives in the instance, so the runtime can move into its own 
 from __future__ import annotations
 
 import gc
+import math
 import queue
 import sys
 import threading
@@ -76,6 +81,7 @@ from server.runtime.emg_ring import DEFAULT_EMG_RING_CAPACITY, EmgRing
 from server.runtime.fits import FitWorker
 from server.runtime.ring_buffer import RingBuffer
 from server.runtime.tick import TICK_FIELDS, StationTick
+from server.runtime.tick_source import TickClock, TickStart
 from server.runtime.timing import TimingStatistics
 from server.safety.events import EventKind, EventLog
 from server.safety.limits import ChannelLimits
@@ -85,15 +91,18 @@ RUNTIME_FIELDS = (
     "wake_s",
     "lateness_s",
     "compute_s",
+    "command_latency_s",
     "overrun",
     "armed",
     "fault",
     "paused",
 )
 """Per tick: the wake-up time on the runtime's clock, how late it was for its deadline, the
-work's duration, the periods skipped after it (0 = none), whether stimulation was armed when it
-sent, the supervisor's fault code (:data:`~server.safety.supervisor.FAULT_CODES`, 0 = none) and
-whether the protocol was paused."""
+work's duration, the command latency (from the tick's deadline to the return of its stimulator
+update, or of the guard when nothing is sent; NaN when the update failed), the periods skipped
+after it (0 = none), whether stimulation was armed when it sent, the supervisor's fault code
+(:data:`~server.safety.supervisor.FAULT_CODES`, 0 = none) and whether the protocol was
+paused."""
 
 RUNTIME_RECORD_FIELDS = TICK_FIELDS + RUNTIME_FIELDS
 """The ring buffer's schema: one schema for recorder, live view and UI."""
@@ -176,6 +185,11 @@ class ControlRuntime:
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.options = options or RuntimeOptions()
         self.period_ns = round(self.options.period_s * 1e9)
+        devices = tick.devices
+        self.tick_clock = TickClock(
+            self.clock, self.period_ns, devices.emg if devices.stimulus_locked_emg else None
+        )
+        """When each tick starts: the timer, or the stimulus-locked frames while stimulating."""
         self.ring = RingBuffer(RUNTIME_RECORD_FIELDS, self.options.ring_capacity)
         self.emg_ring = EmgRing(self.options.emg_ring_capacity)
         """The raw eEMG frames of every tick once the amplifier delivered one (row i = tick
@@ -201,7 +215,6 @@ class ControlRuntime:
         self._paused = False
         self._last_record: dict[str, float] | None = None
         self._ticks = 0
-        self._t_next_ns: int | None = None
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
         self._old_switch_interval: float | None = None
@@ -435,32 +448,30 @@ class ControlRuntime:
             raise
 
     def _cycle(self, *, stop_at_protocol_end: bool) -> bool:
-        """Sleep until the deadline, run one tick; False if the protocol ended instead."""
-        clock, period = self.clock, self.period_ns
-        if self._t_next_ns is None:
-            self._t_next_ns = clock.now_ns() + period
-        deadline = self._t_next_ns
-        clock.sleep_until(deadline)
+        """Wait for the tick's start, run one tick; False if the protocol ended instead."""
+        clock, supervisor, tick_clock = self.clock, self.supervisor, self.tick_clock
+        stimulating = supervisor.armed and (
+            self.tick.devices.stimulator.state is DeviceState.STIMULATING
+        )
+        start = tick_clock.next_tick(stimulating)
+        deadline = start.deadline_ns
         wake = clock.now_ns()
-        supervisor = self.supervisor
         supervisor.begin_tick(self._ticks)
+        supervisor.check_missing_frames(start.missing_frames)
         self._apply_commands()
         self._check_recording(wake)
         if self.fits.busy:
             self._apply_fits()
         setpoints = self._next_setpoints()
         if stop_at_protocol_end and self._player is None:
-            self._t_next_ns = deadline + period  # the slot passes without a tick
+            tick_clock.end_tick(start, deadline)  # the slot passes without a tick
             return False
         if setpoints is None:
             setpoints = REST
-        record = self._tick_body(setpoints, deadline)
+        record = self._tick_body(setpoints, start)
         end = clock.now_ns()
-        next_deadline = deadline + period
-        missed = 0
-        if end > next_deadline:
-            # Overrun: skip to the next free slot, keeping the phase (docs/architecture.md).
-            missed = (end - next_deadline) // period + 1
+        # An overrun skips the timer to the next free slot, keeping the phase.
+        missed = tick_clock.end_tick(start, end)
         lateness_s = (wake - deadline) / 1e9
         compute_s = (end - wake) / 1e9
         self.statistics.add(lateness_s, compute_s, missed)
@@ -474,20 +485,17 @@ class ControlRuntime:
         self.ring.append(record)
         self._last_record = record
         self._ticks += 1
-        self._t_next_ns = next_deadline + missed * period
         return True
 
-    def _tick_body(self, setpoints: Setpoints, deadline_ns: int) -> dict[str, float]:
+    def _tick_body(self, setpoints: Setpoints, start: TickStart) -> dict[str, float]:
         """Measure, compute, check, actuate (module docstring, steps 3-6), the device calls
         within one budget from the tick's deadline."""
         tick, supervisor = self.tick, self.supervisor
-        budget_end = tick.budget_end_ns(deadline_ns)
-        last = self._last_record
-        readings = tick.read_sensors(
-            budget_end, wait_for_frame=last is not None and last["armed"] == 1.0
-        )
+        budget_end = tick.budget_end_ns(start.deadline_ns)
+        readings = tick.read_sensors(budget_end, start.frames)
         supervisor.emg_read(
-            readings.emg_error, streaming=tick.devices.emg.state is DeviceState.READY
+            start.error or readings.emg_error,
+            streaming=tick.devices.emg.state is DeviceState.READY,
         )
         if readings.angle_error is not None:
             supervisor.angle_error(readings.angle_error)
@@ -514,8 +522,10 @@ class ControlRuntime:
         try:
             record = tick.actuate(result, budget_end_ns=budget_end, send=permit is not None)
         except DeviceError as error:
+            result.record["command_latency_s"] = math.nan
             supervisor.stimulator_error(error)
             return result.record
+        record["command_latency_s"] = (self.clock.now_ns() - start.deadline_ns) / 1e9
         if permit is not None:
             supervisor.confirm_sent(permit)
         return record

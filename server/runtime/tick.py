@@ -4,7 +4,8 @@ One tick is one path: the same :class:`StationTick` serves every executor: the
 real-time runtime (wall clock), the headless runtime and the offline simulation (virtual
 clock, as fast as possible). It touches only the device interfaces, the pure pipeline and the
 stimulation guard; the record it returns is a flat mapping of floats with the fixed schema
-:data:`TICK_FIELDS` (the pipeline's signals, then what the guard let through).
+:data:`TICK_FIELDS` (the pipeline's signals, then what the guard let through). Its time ``t``
+is session time on every kind of device (:meth:`StationTick.measure`).
 """
 
 from __future__ import annotations
@@ -15,7 +16,6 @@ from dataclasses import dataclass
 from control_core.pipeline import RECORD_FIELDS, ControlPipeline, Setpoints, StepResult
 from control_core.signals import Measurement, PulseCommand
 from devices.interfaces import (
-    AngleSample,
     AngleSource,
     DeviceError,
     EmgAmplifier,
@@ -66,6 +66,11 @@ class StationDevices:
     angle: AngleSource
     channels: tuple[int, int] = (1, 2)
     """Stimulator channel of muscle 1 (anterior) and of muscle 2 (posterior deltoid)."""
+    stimulus_locked_emg: bool = False
+    """The amplifier streams each pulse's frame on the stimulator's clock (a real or emulated
+    amplifier on the stimulator's trigger): while stimulating, ticks start on its frames
+    (:mod:`server.runtime.tick_source`). False: it answers each read at once (the simulated
+    subject)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,8 +101,12 @@ class StationTick:
         self.guard = guard
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         """The clock of the device budget (the runtime's)."""
+        self.origin_ns = self.clock.now_ns()
+        """Session time 0 on that clock: when this tick (its session's runtime) was built."""
+        self._angle_offset_s: float | None = None
+        """Session time minus the angle source's own time stamp (fixed at the first read)."""
         self._last_angle_t_s = 0.0
-        """The time of the last angle read (a failed read's measurement keeps it)."""
+        """The session time of the last angle read (a failed read's measurement keeps it)."""
 
     def budget_end_ns(self, deadline_ns: int | None = None) -> int:
         """When this tick's device budget ends: :data:`DEVICE_BUDGET_NS` after its deadline
@@ -110,42 +119,53 @@ class StationTick:
         is already there)."""
         return max(budget_end_ns - self.clock.now_ns(), 0) / 1e9
 
-    def read_sensors(self, budget_end_ns: int, *, wait_for_frame: bool = True) -> SensorReadings:
-        """Read the EMG amplifier, then the angle source, within the budget less
-        :data:`UPDATE_RESERVE_NS`; each failure is that source's own (:class:`SensorReadings`).
+    def read_sensors(self, budget_end_ns: int, frames: EmgFrames | None = None) -> SensorReadings:
+        """Read the sensors of this tick within the budget less :data:`UPDATE_RESERVE_NS`;
+        each failure is that source's own (:class:`SensorReadings`).
 
-        ``wait_for_frame`` False takes only a stimulus frame already there: without a pulse in
-        the last period none is coming, and waiting for it would spend the budget.
+        ``frames``: the stimulus-locked frames the tick began with
+        (:class:`~server.runtime.tick_source.TickStart`); None: read the amplifier now, then
+        the angle source. The measurement's time is session time: the angle source's own time
+        stamps (host monotonic seconds of a driver, the simulated subject's time) shifted so
+        that the first read is at its tick's deadline since :attr:`origin_ns`; the sample
+        clock's steps, and so the staleness of a sample, are kept.
         """
         reads_end_ns = budget_end_ns - UPDATE_RESERVE_NS
         emg_error = angle_error = None
-        try:
-            wait_s = self.remaining_s(reads_end_ns) if wait_for_frame else 0.0
-            frames = self.devices.emg.read_frames(wait_s)
-        except DeviceError as error:
-            emg_error, frames = error, EmgFrames(math.nan, (None, None))
+        if frames is None:
+            try:
+                frames = self.devices.emg.read_frames(self.remaining_s(reads_end_ns))
+            except DeviceError as error:
+                emg_error, frames = error, EmgFrames(math.nan, (None, None))
         try:
             angle = self.devices.angle.read(self.remaining_s(reads_end_ns))
         except DeviceError as error:
             angle_error = error
-            angle = AngleSample(self._last_angle_t_s, math.nan, math.nan, valid=False)
-        self._last_angle_t_s = angle.t_s
+        if angle_error is None:
+            if self._angle_offset_s is None:
+                deadline_ns = budget_end_ns - DEVICE_BUDGET_NS
+                self._angle_offset_s = (deadline_ns - self.origin_ns) / 1e9 - angle.t_s
+            t_s = angle.t_s + self._angle_offset_s
+            theta, theta_dot, valid = angle.theta_rad, angle.theta_dot_rad_s, angle.valid
+        else:
+            t_s, theta, theta_dot, valid = self._last_angle_t_s, math.nan, math.nan, False
+        self._last_angle_t_s = t_s
         first, second = (*frames.frames, None, None)[:2]
         features = frames.lambda_features
         measurement = Measurement(
-            t_s=angle.t_s,
-            theta_rad=angle.theta_rad,
-            theta_dot_rad_s=angle.theta_dot_rad_s,
+            t_s=t_s,
+            theta_rad=theta,
+            theta_dot_rad_s=theta_dot,
             emg_frames=(first, second),
-            angle_valid=angle.valid,
+            angle_valid=valid,
             lambda_features=None if features is None else (features[0], features[1]),
         )
         return SensorReadings(measurement, emg_error, angle_error)
 
-    def measure(self, budget_end_ns: int) -> Measurement:
+    def measure(self, budget_end_ns: int, frames: EmgFrames | None = None) -> Measurement:
         """The sensors of this tick as the pipeline's Measurement; the first failed read
         raises (:meth:`read_sensors` reports each instead)."""
-        readings = self.read_sensors(budget_end_ns)
+        readings = self.read_sensors(budget_end_ns, frames)
         error = readings.emg_error or readings.angle_error
         if error is not None:
             raise error

@@ -55,6 +55,10 @@ watchdog of three missed cycles."""
 DEFAULT_MAX_CONSECUTIVE_OVERRUNS = 3
 """K of "repeated loop overruns": 3 missed cycles ≈ 110 ms (docs/safety.md)."""
 
+DEFAULT_MAX_MISSING_FRAMES = 3
+"""N of "stimulus-locked eEMG frames missing in a row" (the tick clock's watchdog,
+:mod:`server.runtime.tick_source`): 3 periods ≈ 110 ms, as the λ̂-invalid rule."""
+
 DEFAULT_ANGLE_STALE_TICKS = 2
 """Ticks in a row whose angle sample is not newer than the last one: 2 periods = 72 ms is the
 first tick boundary beyond the 60 ms IMU staleness limit of docs/safety.md."""
@@ -83,15 +87,6 @@ _LAMBDA_INVALID_COUNT_FIELDS = ((1, "lambda_invalid_count1"), (2, "lambda_invali
 INIT_TIMEOUT_S = 1.0
 """Wait for the stimulator's channel-list initialisation when arming (not on the tick path)."""
 
-EEMG_GRACE_TICKS = 2
-"""Ticks from the arming one on during which a missing stimulus-locked eEMG frame is no fault
-(docs/safety.md): the arming tick sends the first pulse, so no frame can precede it, and that
-pulse's frame is complete one frame (Ta) plus the amplifier's output delay after it, which the
-next tick may just miss. From then on every armed tick needs the frame of a pulse: N of
-:attr:`SupervisorConfig.lambda_invalid_pulses` ticks in a row without one are a
-``sensor_timeout`` fault (the same tolerance as an invalid λ̂). Before arming no frame is due
-(nothing stimulates), so arming needs only an amplifier that streams."""
-
 
 class FaultKind(StrEnum):
     """Every fault of docs/safety.md (and the stops that latch like one)."""
@@ -111,6 +106,7 @@ class FaultKind(StrEnum):
     EMERGENCY_STOP = "emergency_stop"
     SHUTDOWN = "shutdown"
     RUNTIME_ERROR = "runtime_error"
+    FRAMES_MISSING = "frames_missing"
 
 
 FAULT_CODES: dict[FaultKind, float] = {
@@ -129,6 +125,7 @@ FAULT_CODES: dict[FaultKind, float] = {
     FaultKind.EMERGENCY_STOP: 13.0,
     FaultKind.SHUTDOWN: 14.0,
     FaultKind.RUNTIME_ERROR: 15.0,
+    FaultKind.FRAMES_MISSING: 16.0,
 }
 """The tick record's ``fault`` codes (0 = no fault latched since arming). Saved recordings
 hold these numbers: they are frozen, never derived from the enum's order; a new kind gets the
@@ -168,6 +165,8 @@ class SupervisorConfig:
             check it lies inside the model's ]θmax2, θmax1[.
         lambda_invalid_pulses: N; fault when ``lambda_invalid_count_i`` ≥ N.
         max_consecutive_overruns: K; fault after K overrunning ticks in a row.
+        max_missing_frames: fault when this many stimulus-locked eEMG frames in a row
+            missed the tick clock's watchdog.
         heartbeat_timeout_s: H; while armed, :meth:`SafetySupervisor.heartbeat` must be called
             at least every H seconds (remote scripts), else stimulation stops.
         angle_stale_ticks: fault after this many ticks without a newer angle sample.
@@ -177,6 +176,7 @@ class SupervisorConfig:
     angle_range_rad: tuple[float, float]
     lambda_invalid_pulses: int = DEFAULT_LAMBDA_INVALID_PULSES
     max_consecutive_overruns: int = DEFAULT_MAX_CONSECUTIVE_OVERRUNS
+    max_missing_frames: int = DEFAULT_MAX_MISSING_FRAMES
     heartbeat_timeout_s: float | None = None
     angle_stale_ticks: int = DEFAULT_ANGLE_STALE_TICKS
     frozen_angle_ticks: int | None = DEFAULT_FROZEN_ANGLE_TICKS
@@ -186,7 +186,12 @@ class SupervisorConfig:
         if not (math.isfinite(low) and math.isfinite(high) and low < high):
             raise ParameterError("angle_range_rad", f"need finite low < high, got {low}, {high}")
         object.__setattr__(self, "angle_range_rad", (float(low), float(high)))
-        for name in ("lambda_invalid_pulses", "max_consecutive_overruns", "angle_stale_ticks"):
+        for name in (
+            "lambda_invalid_pulses",
+            "max_consecutive_overruns",
+            "max_missing_frames",
+            "angle_stale_ticks",
+        ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ParameterError(name, f"must be an integer >= 1, got {value!r}")
@@ -300,9 +305,6 @@ class SafetySupervisor:
         self._stale_ticks = 0
         self._last_theta = math.nan
         self._frozen_ticks = 0
-        self._armed_tick = -1
-        self._missing_frames = 0
-        """Armed ticks in a row, past the grace, without a stimulus frame."""
         self.last_errors: dict[str, str] = {}
         """The last error each device reported ("stimulator", "emg", "angle"), for health."""
         guard.disarm()
@@ -414,30 +416,21 @@ class SafetySupervisor:
         self._sensor_failed("angle", f"Angle read failed: {error}", error)
 
     def emg_read(self, error: DeviceError | None, *, streaming: bool) -> None:
-        """How this tick's EMG read went: None (a stimulus frame arrived), ``DeviceTimeout``
-        (no frame) or another error (the link failed: a condition, like any sensor error).
+        """How this tick's EMG amplifier did: None (its frames, or none due), ``DeviceTimeout``
+        (no data) or another error (the link failed: a condition, like any sensor error).
 
-        A missing frame counts only while armed, after :data:`EEMG_GRACE_TICKS`; N in a row
-        are a fault. Disarmed no frame is due, and only an amplifier that is not ``streaming``
-        (its state is not READY) is a condition: arming needs a connected amplifier.
+        Disarmed no stimulus frame is due, so a timeout is no error; only an amplifier that is
+        not ``streaming`` (its state is not READY) is a condition: arming needs a connected
+        amplifier. Armed, a station's stimulus-locked frames are the tick clock's to count
+        (:meth:`check_missing_frames`, from the second tick after the arming on); a timeout
+        reported here is the read of an amplifier that answers every tick (no stimulus-locked
+        frames), a sensor timeout like the angle's.
         """
-        if error is None:
-            self._missing_frames = 0
-            return
-        if not isinstance(error, DeviceTimeout):
+        if error is not None and (self.armed or not isinstance(error, DeviceTimeout)):
             self._sensor_failed("emg", f"EMG read failed: {error}", error)
-            return
-        if not self.armed:
-            if not streaming:
-                self._sensor_failed("emg", f"The EMG amplifier is not streaming: {error}", error)
-            return
-        if self._tick - self._armed_tick < EEMG_GRACE_TICKS:
-            return
-        self._missing_frames += 1
-        n = self.config.lambda_invalid_pulses
-        if self._missing_frames >= n:
-            message = f"No eEMG for {self._missing_frames} pulses in a row (limit {n}): {error}"
-            self._sensor_failed("emg", message, error)
+        elif not self.armed and not streaming:
+            reason = error or DeviceTimeout("no data from the EMG amplifier")
+            self._sensor_failed("emg", f"The EMG amplifier is not streaming: {reason}", reason)
 
     def check_record(self, record: Mapping[str, float], *, measured: bool) -> None:
         """Check the pipeline's record of this tick before its pulses are sent (§6.3).
@@ -498,6 +491,17 @@ class SafetySupervisor:
             self._fault(FaultKind.OVERRUNS, f"{consecutive} control ticks in a row overran.")
         self._overrunning = overrunning
 
+    def check_missing_frames(self, consecutive: int) -> None:
+        """Fault when the tick clock's watchdog counted N stimulus-locked frames missing in a
+        row (once per run of them: the fault stops stimulation, and with it the frames)."""
+        n = self.config.max_missing_frames
+        if consecutive == n:
+            self._fault(
+                FaultKind.FRAMES_MISSING,
+                f"No stimulus-locked eEMG frame for {consecutive} pulses in a row (limit {n}): "
+                "check the EMG amplifier and its trigger cable from the stimulator.",
+            )
+
     def runtime_error(self, error: BaseException) -> None:
         """The tick itself failed (a bug): latch and stop."""
         self._fault(FaultKind.RUNTIME_ERROR, f"The control tick failed: {error!r}")
@@ -522,8 +526,6 @@ class SafetySupervisor:
             self._faults = []
             self.guard.arm()
             self._state = SupervisorState.ARMED
-            self._armed_tick = self._tick
-            self._missing_frames = 0
         self._last_heartbeat_s = self._now_s()
         self._emit(
             EventKind.ARMED,

@@ -26,7 +26,7 @@ from server.runtime.tick import StationDevices
 from server.security import Role
 from server.services import users as user_service
 from server.services.live import FIELDS
-from server.simulation import identified_parameters
+from server.simulation import true_parameters
 from server.station_service import Station
 from tests.server.api_settings import PASSWORD, settings_for
 from tests.server.device_wrappers import SpyStimulator
@@ -36,8 +36,9 @@ USERS = {Role.CLINICIAN: "clin", Role.RESEARCHER: "res", Role.VIEWER: "view"}
 DEADLINE_S = 20.0
 """Bound on waiting for a condition (a session's end, the last live message)."""
 
-NOMINAL = parameter_set_to_mapping(identified_parameters(load_subject_config("nominal")))
-"""The model of the station's simulated subject, as an identification would find it."""
+NOMINAL = parameter_set_to_mapping(true_parameters(load_subject_config("nominal")))
+"""The true model of the station's simulated subject (the truth an identification is judged
+against)."""
 
 
 def limits(channel: int, muscle: str) -> dict[str, Any]:
@@ -102,7 +103,7 @@ def new_subject(api: PostsAs[Any], code: str | None = None) -> str:
     code = code or f"S-{uuid.uuid4().hex[:8]}"
     api.ok(api.post("/subjects", Role.CLINICIAN, {"code": code}), 201)
     identification = {"parameters": NOMINAL, "provenance": {"method": "simulation"}}
-    api.ok(api.post(f"/subjects/{code}/identifications", Role.RESEARCHER, identification), 201)
+    api.ok(api.post(f"/subjects/{code}/identifications", Role.CLINICIAN, identification), 201)
     api.ok(api.post(f"/subjects/{code}/setups", Role.CLINICIAN, SETUP), 201)
     return code
 

@@ -39,6 +39,7 @@ FROZEN_FAULT_CODES = {
     13.0: "emergency_stop",
     14.0: "shutdown",
     15.0: "runtime_error",
+    16.0: "frames_missing",
 }
 FROZEN_PHASE_CODES = {
     0.0: "rest",
@@ -46,6 +47,7 @@ FROZEN_PHASE_CODES = {
     2.0: "lambda_gain_tuning",
     3.0: "angle_control",
     4.0: "torque_control",
+    5.0: "identification",
 }
 FROZEN_LINEARIZER_CASE_CODES = {
     0.0: "unconstrained",

@@ -228,9 +228,10 @@ def test_reads_and_update_share_one_budget_from_the_deadline() -> None:
     reads = (DEVICE_BUDGET_NS - UPDATE_RESERVE_NS) / 1e9
     # Each tick: the reads share the budget less the update's reserve (30 - 8 = 22 ms): the
     # EMG read first, the angle read what is left (22 - 12 = 10 ms), never two full timeouts
-    # in series. The arming tick follows no pulse, so its EMG read takes only what is there.
-    # The update gets what is left (6 ms), but at least the device's response time.
-    expected = [0.0, reads - 0.012] + [reads, reads - 0.012] * 2
+    # in series (this station's amplifier answers every read; a stimulus-locked one is not read
+    # in the tick but waited for by the tick clock). The update gets what is left (6 ms), but
+    # at least the device's response time.
+    expected = [reads, reads - 0.012] * 3
     assert read_timeouts == [pytest.approx(timeout, abs=1e-12) for timeout in expected]
     assert stimulator.update_timeouts[-3:] == [UPDATE_ACK_MIN_S] * 3
 

@@ -29,14 +29,13 @@ from server.runtime.headless import simulated_station
 from server.runtime.tick import StationDevices
 from server.safety.events import EventKind
 from server.safety.supervisor import (
-    EEMG_GRACE_TICKS,
     ArmRefused,
     FaultKind,
     LimitsRefused,
     SupervisorConfig,
     SupervisorState,
 )
-from server.simulation import SIMULATION_CHANNEL_LIMITS, identified_parameters, session_protocol
+from server.simulation import SIMULATION_CHANNEL_LIMITS, session_protocol, true_parameters
 from tests.server.device_wrappers import FaultyAngle, FaultyEmg, SpyStimulator
 
 SEED = 11
@@ -57,17 +56,20 @@ class Rig:
         *,
         clock: VirtualClock | None = None,
         protocol: dict[str, Any] = CALIBRATION,
+        stimulus_locked: bool = False,
         **config: Any,
     ) -> None:
         subject = load_subject_config("nominal")
-        plant = identified_parameters(subject).plant
+        plant = true_parameters(subject).plant
         self.clock = clock or VirtualClock()
 
         def wrap(devices: StationDevices) -> StationDevices:
             self.stimulator = SpyStimulator(devices.stimulator)
             self.emg = FaultyEmg(devices.emg)
             self.angle = FaultyAngle(devices.angle)
-            return StationDevices(self.stimulator, self.emg, self.angle)
+            return StationDevices(
+                self.stimulator, self.emg, self.angle, stimulus_locked_emg=stimulus_locked
+            )
 
         station = simulated_station(
             subject,
@@ -93,6 +95,10 @@ class Rig:
         self.arm()
         self.runtime.run_ticks(STIMULATING_TICKS)
         assert self.latest("stim_current_mA1") > 0.0
+
+    def tick_clock_missing(self) -> int:
+        """Frames the tick clock's watchdog counted missing."""
+        return self.runtime.tick_clock.missing_frames
 
     def latest(self, field: str) -> float:
         record = self.runtime.ring.latest()
@@ -161,53 +167,38 @@ def no_stimulus_frame(_frames: EmgFrames) -> EmgFrames:
 
 
 def test_arming_needs_no_eemg_which_is_required_from_the_first_pulses_on() -> None:
-    # Before stimulation a real amplifier has no stimulus frame: no error, no condition.
-    idle = Rig()
-    idle.emg.fault = no_stimulus_frame
-    idle.runtime.run_ticks(5)
-    assert FaultKind.SENSOR_TIMEOUT not in idle.supervisor.conditions
-    assert idle.supervisor.last_errors == {}
-    # Arming works without a frame; the arming tick's update sends the first pulse.
-    rig = Rig()
-    rig.emg.fault = no_stimulus_frame
-    rig.arm()
-    rig.runtime.run_ticks(EEMG_GRACE_TICKS - 1)
-    assert rig.supervisor.state is SupervisorState.ARMED  # still in the grace
-    # The first frames arrive within the grace: armed on, no fault; a frame missing now and
-    # then (fewer than N in a row) is no fault either.
-    rig.emg.fault = None
-    rig.runtime.run_ticks(STIMULATING_TICKS)
-    for _ in range(3):
-        rig.emg.fault = no_stimulus_frame
-        rig.runtime.run_ticks(rig.supervisor.config.lambda_invalid_pulses - 1)
-        rig.emg.fault = None
-        rig.runtime.run_ticks(1)
-    assert rig.supervisor.state is SupervisorState.ARMED
-    assert rig.latest("stim_current_mA1") > 0.0
-    assert rig.fault_kinds() == []
+    # Before stimulation a real amplifier has no stimulus frame: no error, no condition, on a
+    # station that reads it every tick as on one whose ticks wait for its frames.
+    for stimulus_locked in (False, True):
+        idle = Rig(stimulus_locked=stimulus_locked)
+        idle.emg.fault = no_stimulus_frame
+        idle.runtime.run_ticks(5)
+        assert FaultKind.SENSOR_TIMEOUT not in idle.supervisor.conditions
+        assert idle.supervisor.last_errors == {}
 
-    # Missing after the grace: N ticks in a row are a sensor_timeout, the EMG's own, even
+    # Arming works without a frame; the arming tick's update sends the first pulse, the next
+    # tick still comes from the timer (the grace: no frame is due yet), and from then on the
+    # tick clock's watchdog counts each missing frame: N in a row are frames_missing, even
     # while the pulses are zero (a rest, where no λ̂ is checked).
-    late = Rig(protocol=REST)
-    n = late.supervisor.config.lambda_invalid_pulses
+    late = Rig(protocol=REST, stimulus_locked=True)
+    n = late.supervisor.config.max_missing_frames
     late.emg.fault = no_stimulus_frame
     late.arm()
     armed_tick = late.runtime.ticks - 1
-    late.runtime.run_ticks(EEMG_GRACE_TICKS + n - 2)
+    grace_ticks = 2  # the arming tick and the timer's tick after it
+    late.runtime.run_ticks(grace_ticks + n - 2)
     assert late.supervisor.state is SupervisorState.ARMED
+    assert late.tick_clock_missing() == n - 1
     late.runtime.run_ticks(1)
     assert late.supervisor.state is SupervisorState.FAULTED
     (fault,) = late.supervisor.faults
-    assert fault.kind is FaultKind.SENSOR_TIMEOUT
-    assert fault.tick == armed_tick + EEMG_GRACE_TICKS + n - 1
-    assert fault.message.startswith(f"No eEMG for {n} pulses in a row (limit {n}): no stimulus")
+    assert fault.kind is FaultKind.FRAMES_MISSING
+    assert fault.tick == armed_tick + grace_ticks + n - 1
+    assert fault.message.startswith(f"No stimulus-locked eEMG frame for {n} pulses in a row")
     assert late.latest("armed") == 0.0
     assert late.latest("stim_current_mA1") == 0.0
-    assert late.supervisor.last_errors.keys() == {"emg"}
-    status = late.runtime.device_status()
-    assert status["angle"]["last_error"] is None
-    assert "no stimulus frame" in status["emg"]["last_error"]
-    # Disarmed, no frame is due: the EMG's condition clears.
+    assert late.stimulator.updates_since_last_stop() == 0
+    # Disarmed, no frame is due: no sensor condition stays behind.
     late.runtime.run_ticks(1)
     assert FaultKind.SENSOR_TIMEOUT not in late.supervisor.conditions
 
@@ -331,7 +322,7 @@ def test_angle_out_of_the_safe_range() -> None:
 
 
 def test_safe_range_must_lie_inside_the_model_range() -> None:
-    plant = identified_parameters(load_subject_config("nominal")).plant
+    plant = true_parameters(load_subject_config("nominal")).plant
     with pytest.raises(ValueError, match="strictly within"):
         SupervisorConfig.for_plant(plant, angle_range_rad=(plant.theta_max2, 0.0))
 
