@@ -74,6 +74,7 @@ from devices.framed.spec import (
 )
 from devices.interfaces import AngleSource, EmgAmplifier, Stimulator
 from devices.razor.driver import RazorMode
+from devices.realtime import EMULATOR_FIFO_PRIORITY
 
 # The drivers and the simulated subject (numpy, scipy) are imported when a station is built
 # (:func:`_build`): reading a configuration, as ``fes-station serve`` does before it listens,
@@ -521,7 +522,11 @@ def _build(config: StationConfig, devices: StationDevices) -> None:
             name = str(role.emulator) if role.role == STIMULATOR else _EMULATOR_OF_ROLE[role.role]
             try:
                 devices.emulators += start_emulators(
-                    [name], seed=config.emulated_seed, options=options, drive=devices.drive
+                    [name],
+                    seed=config.emulated_seed,
+                    options=options,
+                    drive=devices.drive,
+                    fifo_priority=EMULATOR_FIFO_PRIORITY,
                 )
             except KeyError as error:  # a stimulator emulator that is not installed
                 devices.unavailable[role.role] = str(error.args[0])

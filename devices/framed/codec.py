@@ -3,9 +3,9 @@
 The EMG amplifier (TU Berlin "PhysioSense") and the exoskeleton angle sensors have no published
 protocol (docs/devices.md), so their streams are described by a
 :class:`~devices.framed.spec.FrameSpec` — a frozen, validated dataclass — and handled by one
-encoder (for emulators and tests) and one incremental decoder. A real device becomes a new spec; a device with a structure
-this layout cannot express (stuffing, footer, variable length) becomes one small subclass of
-:class:`FrameDecoder` overriding :meth:`FrameDecoder._valid_candidates` and/or
+encoder (for emulators and tests) and one incremental decoder. A real device becomes a new spec;
+a device with a structure this layout cannot express (stuffing, footer, variable length) becomes
+one small subclass of :class:`FrameDecoder` overriding :meth:`FrameDecoder._valid_candidates` and/or
 :meth:`FrameDecoder._parse`.
 
 Byte layout of one frame (all fields fixed-size, no stuffing)::
@@ -30,9 +30,9 @@ checksum       0, 1, 1 or 2       none / XOR-8 / CRC-8 (poly 0x07, init 0) / CRC
 Without a checksum the sync header is the only protection: a corrupted frame is accepted. Use a
 checksum for anything that feeds the control loop.
 
-A spec can also be a TOML file (:func:`~devices.framed.spec.load_frame_spec`): one key per :class:`FrameSpec` field,
-enums by name, ``sync`` as an array of byte values; unknown keys are errors that name the key
-(``tests/data/devices/emg_int16_2ch_4k.toml`` is an example)::
+A spec can also be a TOML file (:func:`~devices.framed.spec.load_frame_spec`): one key per
+FrameSpec field, enums by name, ``sync`` as an array of byte values; unknown keys are errors that
+name the key (``tests/data/devices/emg_int16_2ch_4k.toml`` is an example)::
 
     name = "lab-emg-int16-2ch-4k"
     sample_rate_hz = 4000.0

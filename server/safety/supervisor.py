@@ -306,7 +306,7 @@ class SafetySupervisor:
         self._last_theta = math.nan
         self._frozen_ticks = 0
         self.last_errors: dict[str, str] = {}
-        """The last device error per device group ("stimulator", "sensors"), for health."""
+        """The last error each device reported ("stimulator", "emg", "angle"), for health."""
         guard.disarm()
 
     # -- state ------------------------------------------------------------------------------
@@ -411,23 +411,38 @@ class SafetySupervisor:
                 FaultKind.DEVICE_EVENT, f"Stimulator reported {event.kind}: {event.message}"
             )
 
-    def sensor_error(self, error: DeviceError) -> None:
-        """A sensor read failed this tick (a condition until a read succeeds again)."""
-        kind = (
-            FaultKind.SENSOR_TIMEOUT if isinstance(error, DeviceTimeout) else FaultKind.SENSOR_ERROR
-        )
-        self.last_errors["sensors"] = str(error)
-        self._pending[kind] = f"Sensor read failed: {error}"
+    def angle_error(self, error: DeviceError) -> None:
+        """The angle source's read failed this tick (a condition until a read succeeds)."""
+        self._sensor_failed("angle", f"Angle read failed: {error}", error)
+
+    def emg_read(self, error: DeviceError | None, *, streaming: bool) -> None:
+        """How this tick's EMG amplifier did: None (its frames, or none due), ``DeviceTimeout``
+        (no data) or another error (the link failed: a condition, like any sensor error).
+
+        Disarmed no stimulus frame is due, so a timeout is no error; only an amplifier that is
+        not ``streaming`` (its state is not READY) is a condition: arming needs a connected
+        amplifier. Armed, a station's stimulus-locked frames are the tick clock's to count
+        (:meth:`check_missing_frames`, from the second tick after the arming on); a timeout
+        reported here is the read of an amplifier that answers every tick (no stimulus-locked
+        frames), a sensor timeout like the angle's.
+        """
+        if error is not None and (self.armed or not isinstance(error, DeviceTimeout)):
+            self._sensor_failed("emg", f"EMG read failed: {error}", error)
+        elif not self.armed and not streaming:
+            reason = error or DeviceTimeout("no data from the EMG amplifier")
+            self._sensor_failed("emg", f"The EMG amplifier is not streaming: {reason}", reason)
 
     def check_record(self, record: Mapping[str, float], *, measured: bool) -> None:
         """Check the pipeline's record of this tick before its pulses are sent (§6.3).
 
-        ``measured`` is False when the sensor read failed (the record then holds the last
-        valid angle, and the staleness and freeze counters do not advance).
+        ``measured`` is False when the angle read failed (the record then holds the last
+        valid angle, the staleness and freeze counters do not advance, and the read's error
+        stands for the invalid angle).
         """
         config, pending = self.config, self._pending
         if record["angle_valid"] == 0.0:
-            pending[FaultKind.ANGLE_INVALID] = "The angle sensor reports an invalid angle."
+            if measured:  # a failed read is the angle source's own error (angle_error)
+                pending[FaultKind.ANGLE_INVALID] = "The angle sensor reports an invalid angle."
         else:
             theta = record["theta"]
             low, high = config.angle_range_rad
@@ -581,6 +596,16 @@ class SafetySupervisor:
                 f"The angle has not changed for {self._frozen_ticks} ticks although its "
                 f"sensor reports {theta_dot:.2f} rad/s: the sensor is frozen."
             )
+
+    def _sensor_failed(self, device: str, message: str, error: DeviceError) -> None:
+        """``device``'s read failed this tick: its own last error, and a pending condition
+        (both sensors' messages when both failed alike)."""
+        self.last_errors[device] = str(error)
+        kind = (
+            FaultKind.SENSOR_TIMEOUT if isinstance(error, DeviceTimeout) else FaultKind.SENSOR_ERROR
+        )
+        pending = self._pending
+        pending[kind] = f"{pending[kind]}; {message}" if kind in pending else message
 
     def _fault(self, kind: FaultKind, message: str) -> None:
         """Latch ``kind`` and stop the stimulator (control thread)."""

@@ -19,7 +19,9 @@ from devices.interfaces import (
     DeviceError,
     DeviceEvent,
     DeviceFault,
+    DeviceState,
     DeviceTimeout,
+    EmgFrames,
 )
 from devices.simulated import load_subject_config
 from server.runtime.clock import VirtualClock
@@ -39,6 +41,8 @@ from tests.server.device_wrappers import FaultyAngle, FaultyEmg, SpyStimulator
 SEED = 11
 CALIBRATION = {"phases": [{"kind": "lambda_range_calibration", "muscle": 1, "timeout_s": 30}]}
 """Open-loop ramp of muscle 1: stimulation rises steadily, so a stop is visible at once."""
+REST = {"phases": [{"kind": "rest", "duration_s": 10}]}
+"""Armed at zero pulses: no λ̂ is checked, the eEMG still is."""
 STIMULATING_TICKS = 120
 """Ticks into the calibration after which muscle 1 gets pulses (transition ramp + baseline)."""
 SLEW_MA = SIMULATION_CHANNEL_LIMITS.max_current_slew_mA_per_pulse
@@ -47,7 +51,14 @@ SLEW_MA = SIMULATION_CHANNEL_LIMITS.max_current_slew_mA_per_pulse
 class Rig:
     """A simulated station whose devices are wrapped for fault injection, armed and stimulating."""
 
-    def __init__(self, *, clock: VirtualClock | None = None, **config: Any) -> None:
+    def __init__(
+        self,
+        *,
+        clock: VirtualClock | None = None,
+        protocol: dict[str, Any] = CALIBRATION,
+        stimulus_locked: bool = False,
+        **config: Any,
+    ) -> None:
         subject = load_subject_config("nominal")
         plant = true_parameters(subject).plant
         self.clock = clock or VirtualClock()
@@ -56,13 +67,15 @@ class Rig:
             self.stimulator = SpyStimulator(devices.stimulator)
             self.emg = FaultyEmg(devices.emg)
             self.angle = FaultyAngle(devices.angle)
-            return StationDevices(self.stimulator, self.emg, self.angle)
+            return StationDevices(
+                self.stimulator, self.emg, self.angle, stimulus_locked_emg=stimulus_locked
+            )
 
         station = simulated_station(
             subject,
             seed=SEED,
             eemg_mode="feature",
-            protocol=session_protocol(subject, CALIBRATION, 30.0),
+            protocol=session_protocol(subject, protocol, 30.0),
             clock=self.clock,
             supervisor_config=SupervisorConfig.for_plant(plant, **config),
             wrap_devices=wrap,
@@ -82,6 +95,10 @@ class Rig:
         self.arm()
         self.runtime.run_ticks(STIMULATING_TICKS)
         assert self.latest("stim_current_mA1") > 0.0
+
+    def tick_clock_missing(self) -> int:
+        """Frames the tick clock's watchdog counted missing."""
+        return self.runtime.tick_clock.missing_frames
 
     def latest(self, field: str) -> float:
         record = self.runtime.ring.latest()
@@ -138,7 +155,68 @@ def test_sensor_device_error_and_timeout_latch_in_the_same_tick() -> None:
         rig.angle.fault = None
         rig.runtime.run_ticks(1)
         rig.assert_rearm_starts_at_zero()
-        assert rig.supervisor.last_errors["sensors"] == str(error)
+        # The angle source's error is its own; the EMG amplifier, which worked, has none.
+        assert rig.supervisor.last_errors == {"angle": str(error)}
+        status = rig.runtime.device_status()
+        assert (status["angle"]["last_error"], status["emg"]["last_error"]) == (str(error), None)
+
+
+def no_stimulus_frame(_frames: EmgFrames) -> EmgFrames:
+    """An amplifier that streams but has no stimulus-locked frame (none was stimulated)."""
+    raise DeviceTimeout("no stimulus frame from the EMG amplifier within 0.030 s")
+
+
+def test_arming_needs_no_eemg_which_is_required_from_the_first_pulses_on() -> None:
+    # Before stimulation a real amplifier has no stimulus frame: no error, no condition, on a
+    # station that reads it every tick as on one whose ticks wait for its frames.
+    for stimulus_locked in (False, True):
+        idle = Rig(stimulus_locked=stimulus_locked)
+        idle.emg.fault = no_stimulus_frame
+        idle.runtime.run_ticks(5)
+        assert FaultKind.SENSOR_TIMEOUT not in idle.supervisor.conditions
+        assert idle.supervisor.last_errors == {}
+
+    # Arming works without a frame; the arming tick's update sends the first pulse, the next
+    # tick still comes from the timer (the grace: no frame is due yet), and from then on the
+    # tick clock's watchdog counts each missing frame: N in a row are frames_missing, even
+    # while the pulses are zero (a rest, where no λ̂ is checked).
+    late = Rig(protocol=REST, stimulus_locked=True)
+    n = late.supervisor.config.max_missing_frames
+    late.emg.fault = no_stimulus_frame
+    late.arm()
+    armed_tick = late.runtime.ticks - 1
+    grace_ticks = 2  # the arming tick and the timer's tick after it
+    late.runtime.run_ticks(grace_ticks + n - 2)
+    assert late.supervisor.state is SupervisorState.ARMED
+    assert late.tick_clock_missing() == n - 1
+    late.runtime.run_ticks(1)
+    assert late.supervisor.state is SupervisorState.FAULTED
+    (fault,) = late.supervisor.faults
+    assert fault.kind is FaultKind.FRAMES_MISSING
+    assert fault.tick == armed_tick + grace_ticks + n - 1
+    assert fault.message.startswith(f"No stimulus-locked eEMG frame for {n} pulses in a row")
+    assert late.latest("armed") == 0.0
+    assert late.latest("stim_current_mA1") == 0.0
+    assert late.stimulator.updates_since_last_stop() == 0
+    # Disarmed, no frame is due: no sensor condition stays behind.
+    late.runtime.run_ticks(1)
+    assert FaultKind.SENSOR_TIMEOUT not in late.supervisor.conditions
+
+
+def test_arming_needs_a_streaming_emg_amplifier() -> None:
+    rig = Rig()
+    rig.emg.fault = no_stimulus_frame
+    rig.emg.state_override = DeviceState.STALLED  # no bytes at all: a cable out
+    rig.runtime.run_ticks(1)
+    assert rig.supervisor.conditions == {FaultKind.SENSOR_TIMEOUT}
+    with pytest.raises(ArmRefused, match="sensor_timeout"):
+        rig.arm()
+    assert rig.supervisor.last_errors.keys() == {"emg"}
+    rig.emg.state_override = None  # streaming again
+    rig.emg.fault = None
+    rig.runtime.run_ticks(1)
+    rig.arm()
+    assert rig.supervisor.state is SupervisorState.ARMED
 
 
 @pytest.mark.parametrize(
