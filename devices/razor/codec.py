@@ -326,9 +326,13 @@ class RazorParser:
         if reply.endswith(_LINE_END):
             out.append(Synch(reply[len(SYNCH_PREFIX) : len(SYNCH_PREFIX) + 2]))
             self._synced = True
-        else:
-            out.append(ParseError("synch reply not ended by \\r\\n", reply))
-        return self._consume(at + _SYNCH_REPLY_BYTES)
+            return self._consume(at + _SYNCH_REPLY_BYTES)
+        # Not a reply, but a real one may start inside these bytes (junk that ends in "#SYNCH"
+        # before the reply): drop only the bytes before the next "#".
+        next_start = reply.find(b"#", 1)
+        end = at + (next_start if next_start > 0 else _SYNCH_REPLY_BYTES)
+        out.append(ParseError("synch reply not ended by \\r\\n", bytes(self._buffer[at:end])))
+        return self._consume(end)
 
     def _skip_to_synch(self, at: int, out: list[Sample | ParseError]) -> int | None:
         """Unsynchronised binary stream: drop bytes up to the next synch reply, if any."""

@@ -205,6 +205,17 @@ def test_binary_stream_round_trips_in_any_chunks(
     assert angles == [razor.Angles(*map(math.radians, f)) for f in frames]
 
 
+@pytest.mark.parametrize("junk", [b"#SYNCH", b"#SYNCH0", b"#SYNCH01#", b"x#SYNCH#SYNCH"])
+def test_a_synch_reply_right_after_a_false_one_is_found(junk: bytes) -> None:
+    frame = (10.0, -20.0, 30.0)
+    parser = RazorParser(RazorOutput.BINARY_ANGLES)
+    records = parser.feed(junk + b"#SYNCH01\r\n" + struct.pack("<3f", *frame))
+    assert [r for r in records if isinstance(r, razor.Synch)] == [razor.Synch(b"01")]
+    assert [r for r in records if isinstance(r, razor.Angles)] == [
+        razor.Angles(*map(math.radians, frame))
+    ]
+
+
 @given(st.lists(angles_deg, min_size=1, max_size=8), st.binary(max_size=60), st.data())
 def test_text_stream_survives_leading_garbage(
     frames: list[tuple[float, float, float]], garbage: bytes, data: st.DataObject
