@@ -81,13 +81,29 @@ def labelled_input(scope: Page | Locator, label: str) -> Locator:
     return row.locator("input:not([type='hidden'])")
 
 
+GUI_THROTTLE_MS = 50
+"""viser 1.1.1's client sends every GUI input's updates through one sender that keeps, within
+each 50 ms, only the latest update of any input."""
+
+
+def enter(field: Locator, text: str) -> None:
+    """Type ``text`` into ``field`` and wait until viser's client has sent it. A value typed into
+    another input within :data:`GUI_THROTTLE_MS` would replace this one's update (the values
+    on screen and in the station would differ). A timer of the page's own, set after the fill
+    and longer than the sender's, fires after it: timers run in the order they expire."""
+    field.fill(text)
+    field.page.evaluate(
+        "ms => new Promise(resolve => setTimeout(resolve, ms))", 2 * GUI_THROTTLE_MS
+    )
+
+
 def logged_in_page(browser: Browser, port: int, username: str, password: str) -> Page:
     """A new tab (a context of its own) of the UI on ``port``, logged in through the form."""
     page = browser.new_context(viewport={"width": 1280, "height": 800}).new_page()
     page.set_default_timeout(PAGE_TIMEOUT_MS)
     page.goto(f"http://127.0.0.1:{port}/")
-    labelled_input(page, "Username").fill(username)
-    labelled_input(page, "Password").fill(password)
+    enter(labelled_input(page, "Username"), username)
+    enter(labelled_input(page, "Password"), password)
     page.get_by_role("button", name="Log in", exact=True).click()
     page.get_by_role("button", name="EMERGENCY STOP", exact=True).wait_for()
     return page

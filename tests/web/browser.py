@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Browser, Locator, Page, expect, sync_playwright
 
-from bench.browser_tabs import CHROMIUM_FLAGS, labelled_input
+from bench.browser_tabs import CHROMIUM_FLAGS, enter, labelled_input
 from server.security import Role
 from tests.server.api_settings import PASSWORD
 from tests.server.station_api import USERS
@@ -87,8 +87,8 @@ def choose(page: Page, scope: Locator, label: str, option: str) -> None:
 
 def log_in(page: Page, username: str, password: str) -> None:
     """Fill the login form and press ``Log in``, as a person does."""
-    labelled_input(page, "Username").fill(username)
-    labelled_input(page, "Password").fill(password)
+    enter(labelled_input(page, "Username"), username)
+    enter(labelled_input(page, "Password"), password)
     page.get_by_role("button", name="Log in", exact=True).click()
 
 

@@ -20,6 +20,7 @@ import httpx
 import pytest
 from playwright.sync_api import Browser, Locator, Page, expect
 
+from bench.browser_tabs import enter
 from server.db import make_engine, make_session_factory
 from server.security import Role
 from tests.server.http_api import HttpApi, create_users
@@ -195,7 +196,7 @@ def _register_with_limits(page: Page, code: str) -> None:
     simulated subject's calibration needs (with the form's first proposal, 10 mA, 200 µs and
     2000 nC, its calibration fails); a first set-up is a raise, confirmed in the modal."""
     subject = folder(page, "Subject")
-    labelled_input(subject, "New subject code").fill(code)
+    enter(labelled_input(subject, "New subject code"), code)
     button(subject, "Register subject").click()
     expect(page.get_by_role("alert").filter(has_text=f"{code} is registered.")).to_be_visible()
     expect(button(subject, "Save set-up")).to_be_visible()  # the limits form is built
@@ -204,7 +205,7 @@ def _register_with_limits(page: Page, code: str) -> None:
         values = limits(channel, muscle)
         for key, label in LIMIT_LABELS.items():
             number = subject.get_by_label(f"Channel {channel} ({muscle}): {label}", exact=True)
-            number.fill(f"{values[key]:g}")
+            enter(number, f"{values[key]:g}")
             expect(number).to_have_value(f"{values[key]:g}")
             raises.append(f"Channel {channel}: {label}: none -> {values[key]:g}")
     button(subject, "Save set-up").click()
@@ -275,14 +276,14 @@ def test_a_clinician_runs_a_guided_session_to_angle_control_steers_it_and_stops_
 
     control = folder(page, "6. Angle control")
     choose(page, control, "Reference", "Steps")
-    labelled_input(control, "Levels (rad, comma-separated)").fill("0")
-    control.get_by_label("Duration (s)", exact=True).fill("120")  # stopped long before
+    enter(labelled_input(control, "Levels (rad, comma-separated)"), "0")
+    enter(control.get_by_label("Duration (s)", exact=True), "120")  # stopped long before
     session_id = _run_step(page, control, "Create angle-control session")
     live = folder(page, "Live control")
     expect(live).to_contain_text("Steering the running session.", timeout=SESSION_TIMEOUT_MS)
     theta = page.get_by_label("θ (rad)", exact=True)
     assert abs(float(theta.input_value()) - TARGET_RAD) > 0.1  # θ has the way to go
-    labelled_input(live, "Target angle (rad)").fill(str(TARGET_RAD))
+    enter(labelled_input(live, "Target angle (rad)"), str(TARGET_RAD))
     expect(live).to_contain_text(f"Setpoints: manual, θ_ref {TARGET_RAD:.3f} rad")
 
     def settled() -> bool:
