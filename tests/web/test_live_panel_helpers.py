@@ -54,9 +54,11 @@ def test_uplot_data_keeps_the_last_ten_seconds_relative_to_the_newest_tick() -> 
     assert set(theta_ref) == {-1.0}
 
 
-def test_uplot_data_of_an_empty_window_is_empty_arrays_of_every_series() -> None:
+def test_uplot_data_of_an_empty_window_is_one_point_that_draws_nothing() -> None:
     data = uplot_data({}, ("theta", "theta_ref", "theta_nom"))
-    assert [len(array) for array in data] == [0, 0, 0, 0]
+    assert [len(array) for array in data] == [1, 1, 1, 1]
+    assert data[0][0] == 0.0
+    assert all(math.isnan(array[0]) for array in data[1:])
 
 
 def test_newest_skips_lost_measurements() -> None:

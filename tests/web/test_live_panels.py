@@ -336,7 +336,8 @@ def test_before_any_session_the_panels_show_nothing_and_cannot_act(
     for panel in (plots, arm, control, log):
         panel.refresh(idle)
     chart, fields = plots._charts[0]
-    assert [len(series) for series in chart.data] == [0] * (len(fields) + 1)
+    assert [len(series) for series in chart.data] == [1] * (len(fields) + 1)
+    assert np.isnan(np.concatenate(chart.data[1:])).all()  # one point that draws nothing
     assert arm._range == ()  # no safe range to draw yet
     assert control.target.disabled
     assert control.state.content == "*no session on this station yet*"

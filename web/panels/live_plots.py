@@ -21,6 +21,7 @@ from viser._messages import GuiUplotProps
 from web.panel_context import LiveFrame, PanelContext
 from web.panels.assign import assign
 from web.panels.live_values import newest
+from web.panels.no_data import no_data
 
 WINDOW_S = 10.0
 """The span the charts show, up to the newest tick."""
@@ -107,11 +108,12 @@ def uplot_data(
     window: Mapping[str, np.ndarray], fields: Sequence[str], span_s: float = WINDOW_S
 ) -> tuple[np.ndarray, ...]:
     """uPlot's data tuple for ``fields``: seconds relative to the newest tick (<= 0), then each
-    field's values over the last ``span_s``, all of one length (empty before any tick); each a
-    contiguous float64 array of its own, as viser sends it."""
+    field's values over the last ``span_s``, all of one length (before any tick, one point that
+    draws nothing: :func:`~web.panels.no_data.no_data`); each a contiguous float64 array of its
+    own, as viser sends it."""
     t = window.get("t")
     if t is None or len(t) == 0:
-        return tuple(np.zeros(0) for _ in range(len(fields) + 1))
+        return no_data(len(fields) + 1)
     start = window_start(t, span_s)
     x = t[start:] - t[-1]
     return (x, *(np.ascontiguousarray(window[name][start:], dtype=np.float64) for name in fields))
