@@ -234,7 +234,8 @@ def test_a_full_disk_pauses_stimulation_after_the_grace_and_nothing_is_lost(
         recorded = api.recording(session_id)
         assert len(recorded) == api.station.view.runtime.ring.written
         assert not np.isnan(recorded).any()
-        assert health(api)[1]["status"] == "ok"
+        # The eEMG recorder retries on its own schedule: health is ok once it is back too.
+        wait_until(lambda: health(api)[1]["status"] == "ok", what="health ok with space again")
 
         # A clinician resumes; the disk fills again and the session is stopped: the answer
         # says the run finished although its end is not stored, and it is stored once it can.
