@@ -26,6 +26,7 @@ from server.services.actor import Actor
 from server.services.login import log_in
 from server.services.login_throttle import LoginThrottle, LoginThrottledError
 from server.services.user_directory import UserDirectory
+from web.masked_text import add_masked_text
 from web.panel_context import (
     LiveFrame,
     Panel,
@@ -97,7 +98,7 @@ class UiTab:
             gui = self.client.gui
             gui.add_markdown("**FES Station**: log in to continue.")
             username = gui.add_text(USERNAME_LABEL, "")
-            password = gui.add_text(PASSWORD_LABEL, "")
+            password = add_masked_text(gui, PASSWORD_LABEL)
             button = gui.add_button(LOG_IN_LABEL)
             button.on_click(lambda _: self._log_in_from(username, password))
 

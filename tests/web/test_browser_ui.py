@@ -96,7 +96,12 @@ def _state(api: StationApi, session_id: int) -> str:
 
 def test_before_login_the_page_shows_the_login_form_only(page: Page, session_id: int) -> None:
     expect(labelled_input(page, "Username")).to_be_visible()
-    expect(labelled_input(page, "Password")).to_be_visible()
+    password = labelled_input(page, "Password")
+    expect(password).to_be_visible()
+    # The password is drawn as dots, the username is not.
+    mask = "getComputedStyle(el).webkitTextSecurity"
+    assert password.evaluate(f"el => {mask}") == "disc"
+    assert labelled_input(page, "Username").evaluate(f"el => {mask}") == "none"
     for label in ("EMERGENCY STOP", "Arm", "Start", "Log out"):
         expect(page.get_by_role("button", name=label, exact=True)).to_have_count(0)
     expect(page.get_by_text("θ (rad)", exact=True)).to_have_count(0)
