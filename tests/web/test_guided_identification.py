@@ -1,8 +1,8 @@
 """The guided session's identification step on a live viser server and a real app with a
-simulated station on the virtual clock: what it needs, the fit it shows against the one the REST
-route stores from the same session, accept activating the version (read over REST) and showing
-it in the subject's record, a researcher's accepted fit saved inactive, redo as a second session,
-and a viewer who cannot act."""
+simulated station on the virtual clock: the plan shown before the phase starts (from the
+session's snapshot once created), the live segment, the version the phase stored shown with its
+figure and accepted by activating it (no second version), a researcher who cannot activate, a
+viewer who cannot act, a phase stopped early, and redo as a new phase."""
 
 from __future__ import annotations
 
@@ -14,21 +14,26 @@ import pytest
 import viser
 from sqlalchemy.engine import URL
 
+from control_core.signals import SAMPLE_PERIOD_S
 from server.security import Role
+from server.services.identification_phase import OUTCOME_EVENT
 from tests.server.station_api import NOMINAL, StationApi, station_api
+from tests.waiting import wait_until
 from tests.web.app_context import RecordingContext, context_for
-from tests.web.guided_steps import click, run_created_session
+from tests.web.guided_steps import click, run_created_session, start_created_session
 from tests.web.socket_tab import SocketTab
-from web.panels import guided_session, subject
+from web.panel_context import LiveFrame
+from web.panels import guided_session
+from web.panels.assign import assign
 from web.panels.guided_session import CONTROL, IDENTIFY, TUNE, GuidedSessionPanel
-from web.panels.identification_step import (
-    EXCITATION,
-    PARAMETER_LABELS,
-    identification_protocol,
-)
+from web.panels.identification_step import PARAMETER_LABELS, identification_protocol
 
 Tab = tuple[GuidedSessionPanel, RecordingContext]
 PENDING = "needs the identification accepted (or redone, then accepted)"
+SEGMENT_S = 6.0
+"""Six segments of 6 s: a 36 s phase, enough for a ``usable`` fit, quick on the virtual clock."""
+FIT_WAIT_S = 120.0
+"""The station's fit takes seconds; on a loaded 2-core machine, tens of them."""
 
 
 @pytest.fixture(scope="module")
@@ -59,44 +64,77 @@ def versions(api: StationApi, code: str) -> dict[str, Any]:
     return api.ok(api.get(f"/subjects/{code}/identifications"))
 
 
-def test_the_step_needs_tuned_gains_and_says_what_it_will_run(api: StationApi, tab: Tab) -> None:
+def stored_version(api: StationApi, code: str, count: int) -> dict[str, Any]:
+    """The newest version of ``code`` once there are ``count`` (the phase's, stored by the
+    station's thread after the end)."""
+    wait_until(
+        lambda: len(versions(api, code)["versions"]) == count, FIT_WAIT_S, what="the version"
+    )
+    return versions(api, code)["versions"][-1]
+
+
+def test_the_step_needs_tuned_gains(api: StationApi, tab: Tab) -> None:
     panel, _ = tab
-    uncalibrated = api.subject()
-    panel.subject.reload(select=uncalibrated)
+    panel.subject.reload(select=api.subject())
     step = panel.steps[IDENTIFY]
     assert step.needs == ["needs a tuned λ-gain of muscle 1", "needs a tuned λ-gain of muscle 2"]
     assert step.start.disabled
-    assert step.status.content == (
-        "Needs: needs a tuned λ-gain of muscle 1; needs a tuned λ-gain of muscle 2"
-    )
 
     panel.subject.reload(select=api.calibrated_subject())
     assert step.needs == []
     assert not step.start.disabled
     assert step.accept is not None
     assert step.accept.disabled
-    assert step.redo is not None
-    assert step.redo.disabled
-    assert step.planned_s == EXCITATION["duration_s"] == 40.0
     assert step.status.content == "Ready."
     # Skipping the step keeps the active model: angle control does not wait for it.
     assert panel.steps[CONTROL].needs == []
 
 
-def test_a_tuning_run_in_the_tab_is_accepted_before_the_identification(
-    api: StationApi, tab: Tab
-) -> None:
+def test_the_plan_is_shown_before_the_phase_starts(api: StationApi, tab: Tab) -> None:
     panel, _ = tab
     panel.subject.reload(select=api.calibrated_subject())
-    tuning = panel.steps[TUNE]
-    click(tuning.start)
-    assert tuning.session_id is not None
-    run_created_session(api, tuning.session_id, panel)
-    pending = "needs the gain tuning accepted (or redone, then accepted)"
-    assert panel.steps[IDENTIFY].needs == [pending]
-    assert panel.steps[IDENTIFY].start.disabled
-    click(tuning.accept)
-    assert panel.steps[IDENTIFY].needs == []
+    step = panel.steps[IDENTIFY]
+    plan = panel.plan.content
+    assert plan.startswith("**Plan** (a phase started now): the PRBS runs **60.0 s** in 6 ")
+    assert "segments of 10.0 s: muscle 1 (floor 0.00), muscle 2 (floor 0.00), both muscles " in plan
+    assert "The first 42.0 s are fitted, the last 18.0 s judge the fit." in plan
+    assert "**Expected verdict: good**" in plan
+    assert step.planned_s == 60.0
+
+    assign(panel.segment, SEGMENT_S)
+    plan = panel.plan.content
+    assert "the PRBS runs **36.0 s** in 6 segments of 6.0 s" in plan
+    assert (
+        "**Expected verdict: usable**, from the duration alone (expected usable: a fit part of "
+        "25.2 s < 40 s): it promises a record long enough, not a subject that matches the model."
+    ) in plan
+    assert step.planned_s == 36.0
+
+    assign(panel.segment, 0.5)  # below the phase's shortest segment: refused, nothing runs
+    assert step.start.disabled
+    (need,) = step.needs
+    assert need.startswith("needs a segment length the phase accepts (")
+    assert panel.plan.content.startswith(
+        "The phase refuses this segment length: phases[0].segment_s: "
+    )
+
+    assign(panel.segment, SEGMENT_S)
+    click(step.start)
+    session_id = step.session_id
+    assert session_id is not None
+    session = api.ok(api.get(f"/sessions/{session_id}"))
+    assert session["state"] == "created"  # not started: the plan is what the therapist sees
+    assert session["protocol"] == identification_protocol(SEGMENT_S, seed=1)
+    (snapshot,) = session["parameter_snapshot"]["identification_plan"]
+    assert snapshot["duration_s"] == 36.0
+    assert snapshot["expected_verdict"] == "usable"
+    plan = panel.plan.content
+    assert plan.startswith(f"**Plan** (session {session_id}'s snapshot): the PRBS runs **36.0 s**")
+    assert (
+        f"**Expected verdict: usable**, from the duration alone ({snapshot['expected_reason']})"
+        in plan
+    )
+    api.end(session_id)
 
 
 def cells(line: str) -> list[str]:
@@ -110,47 +148,47 @@ def shown_rows(markdown: str) -> dict[str, list[str]]:
     return {row[0]: row[1:] for row in rows[2:]}
 
 
-def test_the_fit_shown_is_the_services_and_accepting_it_activates_it(
-    api: StationApi, tab: Tab
-) -> None:
+def test_accept_activates_the_version_the_phase_stored(api: StationApi, tab: Tab) -> None:
     panel, context = tab
     code = api.calibrated_subject()
     panel.subject.reload(select=code)
     step = panel.steps[IDENTIFY]
+    assign(panel.segment, SEGMENT_S)
     click(step.start)
-    first = step.session_id
-    assert first is not None
-    assert api.ok(api.get(f"/sessions/{first}"))["protocol"] == identification_protocol()
-    run_created_session(api, first, panel)
+    session_id = step.session_id
+    assert session_id is not None
+
+    # Live: the progress against the plan's 36 s and the segment playing.
+    start_created_session(api, session_id, panel)
+    assert step.planned_s == 36.0
+    assert "Segment 1 of 6: muscle 1 driven, floor 0.00." in step.status.content
+    api.station.run_virtual()
+    api.wait_for_end(session_id)
+    panel.refresh(LiveFrame(api.station.status(), {}))
     assert panel.steps[CONTROL].needs == [PENDING]
 
-    # The redo is a second session with the same excitation; until it ends nothing is shown.
-    click(step.redo)
-    assert step.session_id == first + 1
-    assert step.accept is not None
-    assert step.accept.disabled
-    assert panel.fit_view.numbers.content == ""
-    assert np.isnan(panel.fit_view.plot.data[1]).all()  # no data: one point of NaN
-    run_created_session(api, step.session_id, panel)
-    second = step.session_id
-    assert api.ok(api.get(f"/sessions/{second}"))["protocol"] == identification_protocol()
-    assert step.status.content == (
-        f"Session {second} finished: the protocol completed. "
-        "Accept it (it becomes the active model) or redo it."
-    )
-    before = versions(api, code)
-    assert before["active_version"] == 1
-    assert [v["version"] for v in before["versions"]] == [1]  # the fit is not saved yet
+    stored = stored_version(api, code, 2)
+    assert versions(api, code)["active_version"] == 1  # stored inactive
 
-    # What the REST route stores from the same session is what the step shows.
-    body = {"store_redo": True}
-    stored = api.ok(api.post(f"/sessions/{second}/identification", Role.CLINICIAN, body), 201)
+    def shown() -> bool:  # the frames after the end, as the publisher keeps sending them
+        panel.refresh(LiveFrame(api.station.status(), {}))
+        return step.accept is not None and not step.accept.disabled
+
+    wait_until(shown, FIT_WAIT_S, what="the stored version in the step")
     quality = stored["provenance"]["quality"]
     assert quality["verdict"] == "usable"
+    assert step.status.content == (
+        f"Session {session_id} finished: the protocol completed. Version v2 is stored, "
+        "inactive. Accept it (v2 becomes the active model) or redo it."
+    )
+    events = api.ok(api.get(f"/sessions/{session_id}/events"))
+    (outcome,) = [event for event in events if event["kind"] == OUTCOME_EVENT]
+    assert outcome["data"] == {"version": 2, "verdict": "usable"}
+
     numbers = panel.fit_view.numbers.content
     assert numbers.startswith(
-        "**Verdict: usable**: use it with care: the controller will work, but a longer or "
-        f"richer excitation would help.\nReason: {quality['reason']}.\n"
+        "**Version v2, verdict: usable**: use it with care: the controller will work, but a "
+        f"longer or richer excitation would help.\nReason: {quality['reason']}.\n"
     )
     assert (
         f"Held-out NRMSE of θ {quality['nrmse']:.3f} on {quality['n_validation']} ticks, "
@@ -169,11 +207,11 @@ def test_the_fit_shown_is_the_services_and_accepting_it_activates_it(
         else:
             se = quality["standard_errors"][name]
             assert error == f"± {se:.3f} ({100 * abs(se / parameters[name]):.0f} %)"
-    assert parameters["Km_J"] == pytest.approx(NOMINAL["Km_J"], rel=0.1)  # a real fit
-    # The figure: the held-out θ measured and simulated, whose error is the NRMSE shown.
+    assert parameters["Km_J"] == pytest.approx(NOMINAL["Km_J"], rel=0.2)  # a real fit
+    # The figure: the held-out θ measured and simulated, whose error is the stored NRMSE.
     t, measured, simulated = panel.fit_view.plot.data
     assert len(t) == len(measured) == len(simulated) == quality["n_validation"]
-    assert np.allclose(np.diff(t), 0.036)
+    assert np.allclose(np.diff(t), SAMPLE_PERIOD_S)
     assert np.sqrt(np.mean((simulated - measured) ** 2)) / np.std(measured) == pytest.approx(
         quality["nrmse"], rel=1e-9
     )
@@ -181,142 +219,134 @@ def test_the_fit_shown_is_the_services_and_accepting_it_activates_it(
     click(step.accept)
     assert context.errors == []
     after = versions(api, code)
-    accepted = stored["version"] + 1
-    assert after["active_version"] == accepted
+    assert [v["version"] for v in after["versions"]] == [1, 2]  # activated, none added
+    assert after["active_version"] == 2
     active = api.ok(api.get(f"/subjects/{code}/identifications/active"))
-    assert active["parameters"] == parameters
-    assert active["provenance"]["source_session_ids"] == [second]
-    assert active["provenance"]["quality"] == quality
+    assert (active["version"], active["provenance"]) == (2, stored["provenance"])  # that row
     assert step.accepted
     assert step.accept.disabled
-    panel.accept(step)  # a second (forged) click saves nothing more
-    assert versions(api, code) == after
-    assert step.status.content.endswith(" Accepted: it is the active model.")
-    assert panel.steps[CONTROL].needs == []
+    assert step.status.content.endswith(" Accepted: version v2 is the active model.")
     assert context.notifications[-1][:2] == (
-        f"Identification v{accepted} active",
-        f"The model of {code} identified in session {second} is version {accepted}, now "
-        "active: sessions created from now on use it.",
+        "Identification v2 active",
+        f"The model of {code} identified in session {session_id} (version 2) is now active: "
+        "sessions created from now on use it.",
     )
+    panel.accept(step)  # a second (forged) click changes nothing
+    assert versions(api, code) == after
+    assert panel.steps[CONTROL].needs == []
 
-    # The subject's record shows it, active, above the versions before it.
-    record = subject.build(context)
-    record.subject.reload(select=code)
-    table = record.record.content.split("**Identification (model)**")[1].split("**Past")[0]
-    listed = [cells(line) for line in table.splitlines() if line.startswith("| v")]
-    assert [row[0] for row in listed] == [
-        f"v{accepted} (active)", f"v{stored['version']}", "v1",
-    ]  # fmt: skip
-    method, by = "station identification of a recorded session", "clin"
-    nrmse = f"{quality['nrmse']:.3f}"
-    assert [row[1:3] + row[4:] for row in listed] == [
-        [method, by, str(second), "usable", nrmse],
-        [method, by, str(second), "usable", nrmse],
-        ["simulation", "clin", "–", "–", "–"],
-    ]
+    # Redo: a new phase, a new PRBS, the result of the first gone from the step.
+    click(step.redo)
+    assert step.session_id == session_id + 1
+    redo = api.ok(api.get(f"/sessions/{step.session_id}"))
+    assert redo["protocol"] == identification_protocol(SEGMENT_S, seed=2)
+    assert panel.fit_view.numbers.content == ""
+    assert step.accept.disabled
+    assert panel.steps[CONTROL].needs == [PENDING]
+    api.end(step.session_id)
 
 
-def identification_run(api: StationApi) -> tuple[str, int]:
-    """A calibrated subject and its finished session of the step's protocol, run over REST."""
+def identification_run(api: StationApi) -> tuple[str, int, dict[str, Any]]:
+    """A calibrated subject, its finished session of the step's protocol run over REST and the
+    version the phase stored."""
     code = api.calibrated_subject()
-    session_id = api.armed_and_started(code, identification_protocol())
+    session_id = api.armed_and_started(code, identification_protocol(SEGMENT_S))
     api.station.run_virtual()
     assert api.wait_for_end(session_id)["state"] == "finished"
-    return code, session_id
+    return code, session_id, stored_version(api, code, 2)
 
 
-def test_a_viewer_sees_a_fit_but_can_neither_start_nor_accept(
+def test_a_researcher_sees_the_version_wait_for_a_clinician(
     api: StationApi, server: viser.ViserServer
 ) -> None:
-    code, session_id = identification_run(api)
-    for panel, context in tab_of(api, server, Role.VIEWER):
-        panel.subject.reload(select=code)
-        step = panel.steps[IDENTIFY]
-        assert step.needs == ["needs a role that runs protocols"]
-        assert step.start.disabled
-        step.session_id = session_id  # as if this tab had run it
-        panel.update()
-        assert panel.fit_view.numbers.content.startswith("**Verdict: usable**")
-        assert step.accept is not None
-        assert step.accept.disabled
-        panel.accept(step)  # a forged click
-        assert context.errors == [
-            "Accept the identification: refused: role 'viewer' may not identify_model; ask a "
-            "user with role clinician or researcher"
-        ]
-        assert not step.accepted
-    assert [v["version"] for v in versions(api, code)["versions"]] == [1]
-
-
-def test_a_researchers_accepted_fit_is_saved_inactive_for_a_clinician(
-    api: StationApi, server: viser.ViserServer
-) -> None:
-    code, session_id = identification_run(api)
+    code, session_id, stored = identification_run(api)
     for panel, context in tab_of(api, server, Role.RESEARCHER):
         panel.subject.reload(select=code)
         step = panel.steps[IDENTIFY]
         step.session_id = session_id  # as if this tab had run it
         panel.update()
-        assert step.accept is not None
-        assert not step.accept.disabled
-        panel.accept(step)
-        assert context.errors == []
-        assert step.accepted
-        [saved] = [v for v in versions(api, code)["versions"] if v["version"] != 1]
-        assert context.notifications[-1][:2] == (
-            f"Identification v{saved['version']} saved",
-            f"The model of {code} identified in session {session_id} is saved as version "
-            f"{saved['version']}, inactive until a clinician activates it "
-            f"(POST /subjects/{code}/identifications/{saved['version']}/activate).",
+        assert panel.fit_view.numbers.content.startswith("**Version v2, verdict: usable**")
+        assert step.status.content.endswith(
+            " Version v2 is stored, inactive: activating a model is a clinician's decision "
+            "(it waits for one); a clinician accepts it here or activates it in the Subject "
+            "panel."
         )
-    assert versions(api, code)["active_version"] == 1  # the model in use is unchanged
-    path = f"/subjects/{code}/identifications/{saved['version']}/activate"
-    assert api.post(path, Role.RESEARCHER).status_code == 403
-    assert api.ok(api.post(path, Role.CLINICIAN))["version"] == saved["version"]
-    assert versions(api, code)["active_version"] == saved["version"]
+        assert step.accept is not None
+        assert step.accept.disabled
+        panel.accept(step)  # a forged click: the service refuses it
+        assert context.errors == [
+            "Accept the identification: refused: role 'researcher' may not activate_model; "
+            "ask a user with role clinician"
+        ]
+        assert not step.accepted
+        assert panel.steps[CONTROL].needs == []  # angle control runs on the active model
+    listed = versions(api, code)
+    assert listed["active_version"] == 1
+    assert [v["version"] for v in listed["versions"]] == [1, stored["version"]]
 
 
-ONE_SIDED = {
-    "phases": [
-        {
-            **EXCITATION,
-            "reference": {
-                "shape": "steps",
-                "levels_rad": [0.0, 0.2, 0.05, 0.15, 0.0, 0.25, 0.1],
-                "step_duration_s": 6.0,
-            },
-            "Tcc_d": 0.0,
-        }
-    ]
-}
-"""Angles ≥ 0 only, without co-contraction: muscle 2 hardly works (a ``redo``)."""
+def test_a_viewer_sees_the_result_but_can_neither_start_nor_accept(
+    api: StationApi, server: viser.ViserServer
+) -> None:
+    code, session_id, _ = identification_run(api)
+    for panel, context in tab_of(api, server, Role.VIEWER):
+        panel.subject.reload(select=code)
+        step = panel.steps[IDENTIFY]
+        assert step.needs == ["needs a role that runs protocols"]
+        assert step.start.disabled
+        step.session_id = session_id
+        panel.update()
+        assert panel.fit_view.numbers.content.startswith("**Version v2, verdict: usable**")
+        assert step.accept is not None
+        assert step.accept.disabled
+        panel.accept(step)
+        assert context.errors == [
+            "Accept the identification: refused: role 'viewer' may not activate_model; ask a "
+            "user with role clinician"
+        ]
+    assert versions(api, code)["active_version"] == 1
 
 
-def test_a_redo_verdict_cannot_be_accepted(api: StationApi, tab: Tab) -> None:
-    panel, context = tab
+def test_a_phase_stopped_early_stores_nothing_and_says_why(api: StationApi, tab: Tab) -> None:
+    panel, _ = tab
     code = api.calibrated_subject()
-    session_id = api.armed_and_started(code, ONE_SIDED)
-    api.station.run_virtual()
-    assert api.wait_for_end(session_id)["state"] == "finished"
     panel.subject.reload(select=code)
     step = panel.steps[IDENTIFY]
-    step.session_id = session_id  # as if the step had run this excitation
-    panel.update()
-    numbers = panel.fit_view.numbers.content
-    assert numbers.startswith(
-        "**Verdict: redo**: do not use it: run the identification again.\n"
-        "Reason: ks2_J is poorly determined (standard error "
-    )
-    assert step.status.content.endswith(" Its verdict says to redo it.")
+    assign(panel.segment, SEGMENT_S)
+    click(step.start)
+    session_id = step.session_id
+    assert session_id is not None
+    start_created_session(api, session_id, panel)
+    ended = api.end(session_id)
+    planned = round(6 * SEGMENT_S / SAMPLE_PERIOD_S)
+
+    def said() -> bool:
+        panel.update()
+        return "no identification stored" in step.status.content.lower()
+
+    wait_until(said, FIT_WAIT_S, what="the phase's outcome")
+    assert step.status.content.startswith(f"Session {session_id} {ended['state']}: ")
+    assert "No identification stored: the identification phase ran " in step.status.content
+    assert step.status.content.endswith(f" of its {planned} ticks. Redo it.")
     assert step.accept is not None
     assert step.accept.disabled
     assert step.redo is not None
     assert not step.redo.disabled
-    panel.accept(step)  # a forged click: the service refuses it
-    (error,) = context.errors
-    assert error.startswith(
-        "Accept the identification: refused: store_redo: the identification's verdict is "
-        "'redo' (ks2_J is poorly determined"
-    )
     assert [v["version"] for v in versions(api, code)["versions"]] == [1]
     assert panel.steps[CONTROL].needs == [PENDING]
+
+
+def test_a_tuning_run_in_the_tab_is_accepted_before_the_identification(
+    api: StationApi, tab: Tab
+) -> None:
+    panel, _ = tab
+    panel.subject.reload(select=api.calibrated_subject())
+    tuning = panel.steps[TUNE]
+    click(tuning.start)
+    assert tuning.session_id is not None
+    run_created_session(api, tuning.session_id, panel)
+    pending = "needs the gain tuning accepted (or redone, then accepted)"
+    assert panel.steps[IDENTIFY].needs == [pending]
+    assert panel.steps[IDENTIFY].start.disabled
+    click(tuning.accept)
+    assert panel.steps[IDENTIFY].needs == []

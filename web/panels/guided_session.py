@@ -9,8 +9,8 @@ subject and the limits). A session stores what its calibration or tuning found a
 muscle's new active calibration version when the phase ends, so a step's result is saved
 before the therapist looks at it: *accept* moves on, *redo* runs the step again as a new
 session (whose result becomes the newer version; the older stays in the history). The
-identification is the exception: its fit is shown first and saved, as the active model, only
-when accepted (:mod:`web.panels.identification_step`). Why one session per step rather than one
+identification phase's result is stored too, but inactive: the step shows it and *accept*
+activates it (:mod:`web.panels.identification_step`). Why one session per step rather than one
 session of all phases: docs/clinician-ui.md.
 
 Each step lists what it needs (from the database: the set-up, the model, the calibrations,
@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,29 +32,34 @@ import viser
 from sqlalchemy.orm import Session
 from viser._gui_handles import GuiProgressBarHandle  # not exported by viser 1.1.1
 
+from control_core.errors import ParameterError
+from control_core.identification import Verdict
 from control_core.signals import SAMPLE_PERIOD_S
 from server.db import repository
 from server.db.errors import NotFoundError
-from server.db.models import SessionState, StimulationSetup, Subject
+from server.db.models import SessionState, StimulationSetup
 from server.db.recording import Recording, read_recording
 from server.export import ExportFormat
 from server.export.archive import export_directory, export_download
 from server.protocol_schemas import DEFAULT_PROCEDURE_TIMEOUT_S
 from server.security import Permission, has_permission, require_permission
 from server.services import session_queries
+from server.services.identification_phase import PhaseOutcome
 from server.services.session_queries import SessionView
 from server.services.session_snapshot import MUSCLES
 from web.panel_context import LiveFrame, PanelContext
 from web.panels.assign import assign
 from web.panels.identification_step import (
+    DEFAULT_SEGMENT_S,
     FitView,
-    ShownFit,
-    accept_fit,
-    fit_of,
+    PhaseResult,
     identification_protocol,
-    plan_words,
-    planned_s,
+    phase_result,
+    plan_markdown,
+    plan_of,
+    segment_words,
 )
+from web.panels.model_activation import WAITS_FOR_A_CLINICIAN, activate_version, may_activate
 from web.panels.no_data import no_data
 from web.panels.reference_controls import ReferenceControls
 from web.panels.session_results import loop_response, recruitment, summary
@@ -63,6 +69,10 @@ CALIBRATE = {muscle: f"calibrate{muscle}" for muscle in MUSCLES}
 TUNE = "tune"
 IDENTIFY = "identify"
 CONTROL = "control"
+OUTCOME_POLL_S = 0.5
+"""How often the identification step looks for the stored version once its session has ended
+(the fit takes seconds on the station's own thread)."""
+UNREADABLE = PhaseOutcome(None, "its result could not be read (see the notification)")
 _SCALES: dict[str, viser.uplot.Scale] = {"x": {"time": False}}
 _CURVE_SERIES: tuple[viser.uplot.Series, ...] = (
     {"label": "Intensity v"},
@@ -128,14 +138,19 @@ class GuidedSessionPanel:
     def __init__(self, context: PanelContext) -> None:
         self.context = context
         self.may_run = has_permission(context.user.role, Permission.RUN_PROTOCOL)
-        self.may_identify = has_permission(context.user.role, Permission.IDENTIFY_MODEL)
+        self.may_activate = may_activate(context.user.role)
         gui = context.gui
         station = context.services.station
         self.channels: tuple[int, int] = (1, 2) if station is None else station.devices.channels
         self.facts: SubjectFacts | None = None
         self._live: int | None = None  # the session seen running in the last frame
-        self._fits: dict[int, ShownFit | None] = {}  # per identification session (None: refused)
-        # One fit per session and one save per fit, whichever of viser's threads asks first.
+        self._results: dict[int, PhaseResult] = {}  # per ended identification session
+        self._awaiting: int | None = None  # the identification session whose result is due
+        self._next_poll = 0.0
+        self._attempts = 0  # identification sessions created in this tab: the next PRBS seed
+        self._session_plan: tuple[int, dict[str, Any]] | None = None
+        """The identification session not yet ended and the plan in its snapshot."""
+        # One read per result and one activation per version, whichever of viser's threads asks.
         self._identifying = threading.Lock()
         with gui.add_folder("Guided session"):
             self.subject = SubjectChoice(context, self.update)
@@ -157,9 +172,12 @@ class GuidedSessionPanel:
             with gui.add_folder("4. Gain tuning"):
                 self._procedure_step(TUNE, "gain tuning", "Tune the λ-gains")
             with gui.add_folder("5. Identification"):
-                gui.add_markdown(plan_words(identification_protocol()))
-                step = self._procedure_step(IDENTIFY, "identification", "Identify the model")
-                step.planned_s = planned_s(identification_protocol())
+                self.segment = gui.add_number(
+                    "Segment length (s)", DEFAULT_SEGMENT_S, step=0.5,
+                    hint="The phase runs six segments of this length",
+                )  # fmt: skip
+                self.plan = gui.add_markdown("")
+                self._procedure_step(IDENTIFY, "identification", "Run the identification phase")
                 self.fit_view = FitView(context)
             with gui.add_folder("6. Angle control"):
                 self.reference = ReferenceControls(context)
@@ -174,6 +192,7 @@ class GuidedSessionPanel:
                 )  # fmt: skip
                 self.download = gui.add_button("Download recording (CSV)", disabled=True)
         self.reload.on_click(lambda _: self.subject.reload())
+        self.segment.on_update(lambda _: self.update())
         self.download.on_click(lambda _: self.export())
         for step in self.steps.values():
             self._wire(step)
@@ -223,6 +242,7 @@ class GuidedSessionPanel:
             else self.context.act("Guided session", lambda db: self._facts(db, code))
         )
         self.facts = facts
+        self._show_plan()
         self._show_needs(facts)
         for step in self.steps.values():
             if step.session_id is not None:
@@ -242,8 +262,12 @@ class GuidedSessionPanel:
             CALIBRATE[1]: base,
             CALIBRATE[2]: base + self._pending(CALIBRATE[1]) + _needs_range(calibrated, [1]),
             TUNE: base + self._pending(CALIBRATE[2]) + _needs_range(calibrated, MUSCLES),
-            IDENTIFY: base + self._pending(TUNE) + _needs_gain(calibrated),
-            CONTROL: base + self._pending(TUNE) + self._pending(IDENTIFY) + _needs_gain(calibrated),
+            IDENTIFY: base + self._pending(TUNE) + _needs_gain(calibrated) + self._plan_needs(),
+            CONTROL: base
+            + self._pending(TUNE)
+            + _needs_gain(calibrated)
+            # A version only a clinician may activate does not hold up a researcher's session.
+            + (self._pending(IDENTIFY) if self.may_activate else []),
         }
         chosen = self.subject.code is not None
         for key, step in self.steps.items():
@@ -268,6 +292,34 @@ class GuidedSessionPanel:
             needs.append("needs an identification (model) of the subject")
         return needs
 
+    def _identification_protocol(self) -> dict[str, Any]:
+        """The protocol a start (or redo) of the identification step runs now."""
+        return identification_protocol(float(self.segment.value), seed=self._attempts + 1)
+
+    def _plan_needs(self) -> list[str]:
+        try:
+            plan_of(self._identification_protocol())
+        except ParameterError as error:
+            return [f"needs a segment length the phase accepts ({error.reason})"]
+        return []
+
+    def _show_plan(self) -> None:
+        """The plan of the identification step before anything runs: that of its session not
+        yet ended (the session's snapshot), else that of a phase started now."""
+        step = self.steps[IDENTIFY]
+        if self._session_plan is not None:
+            session_id, plan = self._session_plan
+            source = f"session {session_id}'s snapshot"
+        else:
+            try:
+                plan = plan_of(self._identification_protocol())
+            except ParameterError as error:
+                self.plan.content = f"The phase refuses this segment length: {error}."
+                return
+            source = "a phase started now"
+        self.plan.content = plan_markdown(plan, source)
+        step.planned_s = plan["duration_s"]
+
     def _pending(self, key: str) -> list[str]:
         step = self.steps[key]
         if step.session_id is not None and not step.accepted:
@@ -286,7 +338,7 @@ class GuidedSessionPanel:
             tuning = {"kind": "lambda_gain_tuning", "timeout_s": DEFAULT_PROCEDURE_TIMEOUT_S}
             return {"phases": [tuning]}
         if step.key == IDENTIFY:
-            return identification_protocol()
+            return self._identification_protocol()
         control = self.reference.phase()
         return None if control is None else {"phases": [control]}
 
@@ -308,6 +360,9 @@ class GuidedSessionPanel:
         if session_id is None:
             return
         step.session_id, step.accepted = session_id, False
+        if step.key == IDENTIFY:
+            self._attempts += 1
+            self._awaiting = None
         self.context.notify(
             f"Session {session_id} created",
             f"The {step.title} of {code}: arm and start session {session_id} in Session control.",
@@ -321,36 +376,26 @@ class GuidedSessionPanel:
         self.update()
 
     def _accept_identification(self, step: Step) -> bool:
-        """Save the shown fit, the active model if the user may activate one (False: nothing
-        shown, already accepted, or refused)."""
+        """Activate the version the step's phase stored (False: none stored, already accepted,
+        or refused: a non-clinician, an implausible version)."""
         user = self.context.user
-
-        def save(db: Session, shown: ShownFit) -> tuple[int, str, bool]:
-            row, active = accept_fit(db, shown, user)
-            return row.version, db.get_one(Subject, row.subject_id).code, active
-
         with self._identifying:
-            shown = None if step.session_id is None else self._fits.get(step.session_id)
-            if shown is None or step.accepted:
+            result = None if step.session_id is None else self._results.get(step.session_id)
+            stored = None if result is None else result.stored
+            if stored is None or step.accepted:
                 return False
-            saved = self.context.act("Accept the identification", lambda db: save(db, shown))
-            if saved is None:
+            activated = self.context.act(
+                "Accept the identification",
+                lambda db: activate_version(db, stored.subject_code, stored.version, user).version,
+            )
+            if activated is None:
                 return False
             step.accepted = True
-        version, code, active = saved
-        if active:
-            self.context.notify(
-                f"Identification v{version} active",
-                f"The model of {code} identified in session {step.session_id} is version "
-                f"{version}, now active: sessions created from now on use it.",
-            )
-        else:
-            self.context.notify(
-                f"Identification v{version} saved",
-                f"The model of {code} identified in session {step.session_id} is saved as "
-                f"version {version}, inactive until a clinician activates it "
-                f"(POST /subjects/{code}/identifications/{version}/activate).",
-            )
+        self.context.notify(
+            f"Identification v{activated} active",
+            f"The model of {stored.subject_code} identified in session {step.session_id} "
+            f"(version {activated}) is now active: sessions created from now on use it.",
+        )
         return True
 
     # -- results -------------------------------------------------------------------------
@@ -371,6 +416,9 @@ class GuidedSessionPanel:
                 step.accept.disabled = True
             if step.key == IDENTIFY:
                 self.fit_view.show(None)
+                (plan,) = view.parameter_snapshot["identification_plan"]
+                self._session_plan = session_id, plan
+                self._show_plan()
             return False
         ended = f"Session {session_id} {view.state.value}: {view.end_reason}."
         if step.accept is not None:
@@ -407,37 +455,59 @@ class GuidedSessionPanel:
         return True
 
     def _show_identification(self, step: Step, view: SessionView, ended: str) -> None:
-        """The fit of the identification session, made once it has finished."""
-        shown = None
-        if view.state is SessionState.FINISHED:
-            if view.id not in self._fits:
-                step.status.content = ended + " Identifying the model from its recording…"
-            shown = self._fit(view.id)
-        self.fit_view.show(shown)
+        """The version the identification phase stored, once the station has fitted it."""
+        result = self._result(view.id) if view.started_at is not None else None
+        self._awaiting = view.id if result is None and view.started_at is not None else None
+        stored = None if result is None else result.stored
+        self.fit_view.show(stored)
+        self._session_plan = None
+        self._show_plan()
         if step.accept is not None:
             step.accept.disabled = (
-                step.accepted or not self.may_identify or shown is None or not shown.acceptable
+                step.accepted
+                or not self.may_activate
+                or stored is None
+                or stored.verdict is Verdict.REDO
             )
-        if step.accepted:
-            then = " Accepted: it is the active model."
-        elif view.state is not SessionState.FINISHED:
-            then = " Redo it."
-        elif shown is None:
-            then = " It gives no model (see the notification): redo it."
-        elif not shown.acceptable:
-            then = " Its verdict says to redo it."
+        if result is None:
+            then = (
+                " It never ran: redo it."
+                if view.started_at is None
+                else " Identifying the model from the phase's rows (seconds)…"
+            )
+        elif stored is None:
+            then = f" {result.outcome.message[:1].upper()}{result.outcome.message[1:]}. Redo it."
+        elif step.accepted:
+            then = f" Accepted: version v{stored.version} is the active model."
+        elif stored.verdict is Verdict.REDO:
+            then = f" Version v{stored.version} is stored, inactive; its verdict says to redo it."
+        elif self.may_activate:
+            then = (
+                f" Version v{stored.version} is stored, inactive. Accept it (v{stored.version} "
+                "becomes the active model) or redo it."
+            )
         else:
-            then = " Accept it (it becomes the active model) or redo it."
+            then = (
+                f" Version v{stored.version} is stored, inactive: {WAITS_FOR_A_CLINICIAN}; a "
+                "clinician accepts it here or activates it in the Subject panel."
+            )
         step.status.content = ended + then
 
-    def _fit(self, session_id: int) -> ShownFit | None:
-        """The fit of an identification session, made on the first call (seconds of work)."""
+    def _result(self, session_id: int) -> PhaseResult | None:
+        """The result of an ended identification session, read once it is there (None: still
+        being fitted)."""
         with self._identifying:
-            if session_id not in self._fits:
-                self._fits[session_id] = self.context.act(
-                    "Identify the model", lambda db: fit_of(db, session_id)
+            if session_id not in self._results:
+                read = self.context.act(
+                    "Identification", lambda db: (phase_result(db, session_id),)
                 )
-            return self._fits[session_id]
+                if read is None:  # refused (the notification says why): no use asking again
+                    self._results[session_id] = PhaseResult(UNREADABLE, None)
+                elif read[0] is None:
+                    return None
+                else:
+                    self._results[session_id] = read[0]
+            return self._results[session_id]
 
     def _show_summary(
         self, session_id: int, view: SessionView, recording: Recording | None
@@ -500,6 +570,7 @@ class GuidedSessionPanel:
             elapsed = status.ticks * SAMPLE_PERIOD_S
             step.status.content = (
                 f"Session {step.session_id} running: {phase}, {elapsed:.3f} s."
+                + self._segment_now(step, status.phase, elapsed)
                 + _latest_stimulation(frame)
             )
             if step.progress is not None:
@@ -508,6 +579,17 @@ class GuidedSessionPanel:
         elif self._live is not None and self._ended(self._live):
             self._live = None
             self.update()
+        elif self._awaiting is not None and time.monotonic() >= self._next_poll:
+            self._next_poll = time.monotonic() + OUTCOME_POLL_S
+            self.update()
+
+    def _segment_now(self, step: Step, phase: str | None, elapsed_s: float) -> str:
+        """Which segment of the identification phase runs now, in words."""
+        if step.key != IDENTIFY or phase != "identification":
+            return ""
+        if self._session_plan is None or self._session_plan[0] != step.session_id:
+            return ""
+        return segment_words(self._session_plan[1], elapsed_s)
 
     def _ended(self, session_id: int) -> bool:
         """Whether the session seen running has ended in the database. The station stops a

@@ -1,19 +1,21 @@
-"""The guided session's identification step: its excitation, the fit shown, and accept.
+"""The guided session's identification step: its plan, the version it stored, and accept.
 
-The step runs one session with :func:`identification_protocol`. Today that is one angle-control
-phase whose reference steps between −0.25 and 0.25 rad every 2 s while the co-contraction steps
-too, so each muscle works on its own and both together: the excitation on which the station's
-identification of a recorded session was tested. A dedicated identification phase replaces it
-by changing that function's one line.
+The step runs one session whose protocol is one identification phase
+(:func:`identification_protocol`: the open-loop PRBS with the stop at the safe range's edge that
+protocols and ``fes-station simulate session`` run, docs/identification.md). The therapist
+chooses the segment length; the plan of that phase (its duration, segments, and the verdict
+expected with its reason) is shown before anything runs, from the function that writes the
+session's ``identification_plan`` snapshot, and once the session is created from that snapshot.
 
-When the session has ended, the step fits the subject's model on its recording with the service
-behind ``POST /sessions/{id}/identification`` (:func:`~server.services.session_identification.
-fit_session`: the same rows, the same fit, the same refusals) and shows the held-out θ measured
-and simulated (the traces of ``fes-station identify``'s figure), every parameter with its
-standard error next to the model in use, and the verdict with its reason. Nothing is saved until
-*accept*: :func:`accept_fit` saves the fit as a new identification version and, for a clinician,
-activates it in the same transaction, with the permissions of the two REST routes that do the
-same (a researcher's stays inactive for a clinician).
+When the session has ended, the station identifies the phase's rows on a thread of its own and
+stores the result as a new, inactive identification version (server.services.
+identification_phase); the step waits for that outcome in the session's event log
+(:func:`~server.services.identification_phase.phase_outcome`), then shows the stored version:
+its verdict in words with the reason, every parameter with its standard error next to the model
+in use, and the figure of the held-out θ measured and simulated (the traces of
+``fes-station identify``'s figure, from the same fit on the same rows). *Accept* activates that
+version (:func:`~web.panels.model_activation.activate_version`, a clinician's decision as over
+REST): no second version is saved. A researcher sees that it waits for a clinician.
 """
 
 from __future__ import annotations
@@ -23,59 +25,28 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import viser
 from sqlalchemy.orm import Session
 
 from control_core.identification import Verdict
 from control_core.identification.identify import PARAMETER_FIELDS
-from control_core.identification.quality import (
-    NRMSE_GOOD,
-    NRMSE_USABLE,
-    RELATIVE_SE_GOOD,
-    RELATIVE_SE_USABLE,
-)
 from server.db import repository
-from server.db.models import ModelIdentification, Subject, User
+from server.db.models import Subject
 from server.identification_output import held_out_traces
-from server.protocol_schemas import DEFAULT_PROCEDURE_TIMEOUT_S
-from server.security import Permission, has_permission, require_permission
-from server.services.identification import activate_identification
-from server.services.session_identification import (
-    IdentificationOptions,
-    SessionFit,
-    fit_session,
-    store_fit,
-)
+from server.protocol_schemas import Identification, identification_plan
+from server.services.identification_phase import PhaseOutcome, phase_outcome
+from server.services.session_identification import IdentificationOptions, fit_session
 from server.services.session_queries import get_session
-from web.panel_context import PanelContext, UiUser
+from web.panel_context import PanelContext
 from web.panels.no_data import no_data
 
-EXCITATION: dict[str, Any] = {
-    "kind": "angle_control",
-    "duration_s": 40.0,
-    "reference": {
-        "shape": "steps",
-        "levels_rad": [
-            *(0.0, 0.2, -0.2, 0.15, -0.25, 0.25, 0.0, -0.2, 0.1, 0.2),
-            *(-0.1, 0.05, -0.25, 0.2, 0.0, 0.1, -0.2, 0.25, -0.15, 0.0),
-        ],
-        "step_duration_s": 2.0,
-    },
-    "Tcc_d": {"shape": "steps", "levels": [0.0, 0.3, 0.1, 0.5], "step_duration_s": 7.1},
-}
-"""Angle steps to both sides every 2 s with co-contraction steps (rad/s²) every 7.1 s: muscle 1
-pulls to positive angles, muscle 2 to negative ones, and the co-contraction drives both at once.
-Steps to one side only leave the other muscle's torque factor undetermined."""
+DEFAULT_SEGMENT_S: float = Identification.model_fields["segment_s"].default
+"""The segment length the step proposes: the phase's default (six segments, 60 s)."""
 
 OPTIONS = IdentificationOptions()
-"""How the step identifies: the REST route's defaults (the first 70 % of the closed-loop ticks
-fitted, the rest held out; the continuous arm)."""
-
-STORE = Permission.IDENTIFY_MODEL
-"""What saving a fit needs, as ``POST /sessions/{id}/identification``."""
-ACTIVATE = Permission.ACTIVATE_MODEL
-"""What activating a version needs, as ``POST /subjects/{code}/identifications/{v}/activate``
-(a clinician: a researcher's accepted fit is saved inactive and waits for one)."""
+"""How the stored version was fitted (the identification phase's service uses the defaults): the
+step fits the same rows the same way for the figure's traces."""
 
 VERDICT_WORDS = {
     Verdict.GOOD: "use it: the model predicts the held-out angle closely and every parameter "
@@ -98,6 +69,8 @@ PARAMETER_LABELS = {
 }
 """Each identified field (a parameter file's name) in the therapist's words, with its unit."""
 
+_DRIVEN = {"1": "muscle 1", "2": "muscle 2", "both": "both muscles"}
+
 _SERIES: tuple[viser.uplot.Series, ...] = (
     {"label": "Time (s)"},
     {"label": "Measured θ (rad)", "stroke": "steelblue"},
@@ -105,119 +78,142 @@ _SERIES: tuple[viser.uplot.Series, ...] = (
 )
 
 
-def identification_protocol() -> dict[str, Any]:
-    """The protocol of the step's session (module docstring)."""
-    return {"phases": [EXCITATION]}
+def identification_protocol(segment_s: float = DEFAULT_SEGMENT_S, seed: int = 1) -> dict[str, Any]:
+    """The protocol of the step's session: one identification phase of six ``segment_s``
+    segments, its PRBS seeded with ``seed`` (a redo plays a new sequence)."""
+    return {"phases": [{"kind": "identification", "segment_s": segment_s, "seed": seed}]}
 
 
-def _phase_s(phase: Mapping[str, Any]) -> float:
-    """How long a phase runs (a timed one) or may run (a procedure, until its timeout)."""
-    return float(phase.get("duration_s", phase.get("timeout_s", DEFAULT_PROCEDURE_TIMEOUT_S)))
+def plan_of(protocol: Mapping[str, Any]) -> dict[str, Any]:
+    """The plan of the protocol's identification phase, as the session's snapshot will hold it
+    (a ParameterError names a field the phase does not accept)."""
+    (plan,) = identification_plan(protocol)
+    return plan
 
 
-def planned_s(protocol: Mapping[str, Any]) -> float:
-    """How long a session of ``protocol`` runs at most (its live progress is against it)."""
-    return sum(_phase_s(phase) for phase in protocol["phases"])
-
-
-def plan_words(protocol: Mapping[str, Any]) -> str:
-    """What the step's session will run and how its fit is judged, before it starts."""
-    phases = ", then ".join(
-        f"{phase['kind'].replace('_', ' ')} for {_phase_s(phase):.3f} s"
-        for phase in protocol["phases"]
+def plan_markdown(plan: Mapping[str, Any], source: str) -> str:
+    """The phase's plan in words: duration, segments, fit and held-out parts, expected verdict.
+    ``source``: where the plan comes from (the session's snapshot, or the phase if started)."""
+    segments = ", ".join(
+        f"{_DRIVEN[s['muscles']]} (floor {s['floor']:.2f})" for s in plan["segments"]
     )
-    fitted = 100.0 * OPTIONS.fit_fraction
+    verdict = Verdict(plan["expected_verdict"])
     return (
-        f"Runs one session: {phases}. The first {fitted:.0f} % of its closed-loop ticks are "
-        f"fitted, the rest judge the fit: good with an NRMSE of θ ≤ {NRMSE_GOOD:g} and every "
-        f"standard error ≤ {100 * RELATIVE_SE_GOOD:g} %; redo beyond {NRMSE_USABLE:g} or "
-        f"{100 * RELATIVE_SE_USABLE:g} %."
+        f"**Plan** ({source}): the PRBS runs **{plan['duration_s']:.1f} s** in "
+        f"{len(plan['segments'])} segments of {plan['segments'][0]['duration_s']:.1f} s: "
+        f"{segments}. The arm moves freely; a muscle that drives θ near the safe range's edge "
+        f"is dropped to its floor until θ is back. The first {plan['fit_s']:.1f} s are fitted, "
+        f"the last {plan['validation_s']:.1f} s judge the fit.\n\n"
+        f"**Expected verdict: {verdict.value}**, from the duration alone "
+        f"({plan['expected_reason']}): it promises a record long enough, not a subject that "
+        "matches the model."
+    )
+
+
+def segment_words(plan: Mapping[str, Any], elapsed_s: float) -> str:
+    """Which segment of the plan runs at ``elapsed_s`` into the phase, in words."""
+    segments = plan["segments"]
+    index = next(
+        (i for i, s in enumerate(segments) if elapsed_s < s["start_s"] + s["duration_s"]),
+        len(segments) - 1,
+    )
+    segment = segments[index]
+    return (
+        f" Segment {index + 1} of {len(segments)}: {_DRIVEN[segment['muscles']]} driven, "
+        f"floor {segment['floor']:.2f}."
     )
 
 
 @dataclass(frozen=True, slots=True)
-class ShownFit:
-    """A session's fit and the model that was in use when it was made."""
+class StoredVersion:
+    """The identification version a session's phase stored, the model in use when it was read
+    and the held-out traces of its fit (t, measured θ, simulated θ)."""
 
-    fit: SessionFit
+    subject_code: str
+    version: int
+    parameters: Mapping[str, Any]
+    quality: Mapping[str, Any]
     in_use_version: int | None
     in_use: Mapping[str, Any]
+    traces: tuple[np.ndarray, np.ndarray, np.ndarray]
 
     @property
     def verdict(self) -> Verdict:
-        return self.fit.result.quality.verdict
-
-    @property
-    def acceptable(self) -> bool:
-        """Whether accept may save it: a plausible model whose verdict is not ``redo``."""
-        return self.fit.result.parameters is not None and self.verdict is not Verdict.REDO
+        return Verdict(self.quality["verdict"])
 
 
-def fit_of(db: Session, session_id: int) -> ShownFit:
-    """The fit of session ``session_id``'s recording, nothing saved (the service's refusals)."""
-    fit = fit_session(db, session_id, OPTIONS)
+@dataclass(frozen=True, slots=True)
+class PhaseResult:
+    """What came of a session's identification phase and, if a version was stored, that
+    version."""
+
+    outcome: PhaseOutcome
+    stored: StoredVersion | None
+
+
+def phase_result(db: Session, session_id: int) -> PhaseResult | None:
+    """The result of ended session ``session_id``'s identification phase (None: still being
+    fitted). A stored version is shown with the traces of the same fit on the same rows
+    (seconds of work)."""
+    outcome = phase_outcome(db, session_id)
+    if outcome is None or outcome.version is None:
+        return None if outcome is None else PhaseResult(outcome, None)
     subject = db.get_one(Subject, get_session(db, session_id).subject_id)
+    row = repository.get_identification_version(db, subject, outcome.version)
+    fit = fit_session(db, session_id, OPTIONS)
     active = repository.get_active_identification(db, subject)
-    return ShownFit(fit, *((None, {}) if active is None else (active.version, active.parameters)))
+    stored = StoredVersion(
+        subject.code,
+        row.version,
+        row.parameters,
+        row.provenance["quality"],
+        None if active is None else active.version,
+        {} if active is None else active.parameters,
+        held_out_traces(fit.result, fit.rows.selected),
+    )
+    return PhaseResult(outcome, stored)
 
 
-def accept_fit(db: Session, shown: ShownFit, user: UiUser) -> tuple[ModelIdentification, bool]:
-    """Save ``shown`` as a new identification version and, if ``user`` may activate models,
-    make it the active one (the next session's linearizer and angle controller are designed
-    from it); returns the version and whether it is active. A researcher's accepted fit stays
-    inactive until a clinician activates it."""
-    require_permission(user.role, STORE)
-    actor = db.get_one(User, user.actor.id)
-    row = store_fit(db, shown.fit, actor)
-    if not has_permission(user.role, ACTIVATE):
-        return row, False
-    return activate_identification(db, db.get_one(Subject, row.subject_id), row, actor), True
+def _number(value: object) -> str:
+    return f"{value:.3f}" if isinstance(value, int | float) and math.isfinite(value) else "–"
 
 
-def _number(value: float | None) -> str:
-    return "–" if value is None or not math.isfinite(value) else f"{value:.3f}"
-
-
-def _error(name: str, value: float | None, shown: ShownFit) -> str:
-    quality = shown.fit.result.quality
-    if name in quality.loop_r_squared:
-        return f"loop fit r² {_number(quality.loop_r_squared[name])}"
-    error = quality.standard_errors.get(name)
-    if error is None or not math.isfinite(error):
+def _error(name: str, value: object, quality: Mapping[str, Any]) -> str:
+    if name in quality["loop_r_squared"]:
+        return f"loop fit r² {_number(quality['loop_r_squared'][name])}"
+    error = quality["standard_errors"].get(name)
+    if not isinstance(error, int | float):
         return "–"
-    relative = "" if not value else f" ({100.0 * abs(error / value):.0f} %)"
+    relative = (
+        f" ({100.0 * abs(error / value):.0f} %)" if isinstance(value, int | float) and value else ""
+    )
     return f"± {error:.3f}{relative}"
 
 
-def result_markdown(shown: ShownFit) -> str:
+def result_markdown(stored: StoredVersion) -> str:
     """The verdict with its reason in words, the fit's numbers and the parameter table."""
-    result = shown.fit.result
-    quality = result.quality
+    quality = stored.quality
+    angles = quality["angle_range_rad"]
+    visited = "" if angles is None else " with θ from {} to {} rad".format(*map(_number, angles))
     lines = [
-        f"**Verdict: {quality.verdict.value}**: {VERDICT_WORDS[quality.verdict]}.",
-        f"Reason: {quality.reason}.",
+        f"**Version v{stored.version}, verdict: {stored.verdict.value}**: "
+        f"{VERDICT_WORDS[stored.verdict]}.",
+        f"Reason: {quality['reason']}.",
         "",
-        f"Held-out NRMSE of θ {_number(quality.nrmse)} on {quality.n_validation} ticks, "
-        f"fitted on {quality.n_fit} ticks"
-        + (
-            ""
-            if quality.angle_range_rad is None
-            else " with θ from {} to {} rad".format(*map(_number, quality.angle_range_rad))
-        )
-        + ".",
+        f"Held-out NRMSE of θ {_number(quality['nrmse'])} on {quality['n_validation']} ticks, "
+        f"fitted on {quality['n_fit']} ticks{visited}.",
         "",
     ]
-    version = "none" if shown.in_use_version is None else f"v{shown.in_use_version}"
+    in_use = "none" if stored.in_use_version is None else f"v{stored.in_use_version}"
     lines += [
-        f"| Parameter | Identified | Standard error | In use ({version}) |",
+        f"| Parameter | Identified | Standard error | In use ({in_use}) |",
         "|---|---|---|---|",
     ]
     for name in PARAMETER_FIELDS:
-        value = result.estimates.get(name)
-        in_use = shown.in_use.get(name)
+        value = stored.parameters.get(name)
         lines.append(
-            f"| {PARAMETER_LABELS[name]} | {_number(value)} | {_error(name, value, shown)} | "
-            f"{_number(in_use if isinstance(in_use, int | float) else None)} |"
+            f"| {PARAMETER_LABELS[name]} | {_number(value)} | {_error(name, value, quality)} | "
+            f"{_number(stored.in_use.get(name))} |"
         )
     return "\n".join(lines)
 
@@ -233,11 +229,11 @@ class FitView:
         )  # fmt: skip
         self.numbers = gui.add_markdown("")
 
-    def show(self, shown: ShownFit | None) -> None:
-        """Show ``shown`` (None: clear)."""
-        if shown is None:
+    def show(self, stored: StoredVersion | None) -> None:
+        """Show ``stored`` (None: clear)."""
+        if stored is None:
             self.plot.data = no_data(3)
             self.numbers.content = ""
             return
-        self.plot.data = held_out_traces(shown.fit.result, shown.fit.rows.selected)
-        self.numbers.content = result_markdown(shown)
+        self.plot.data = stored.traces
+        self.numbers.content = result_markdown(stored)

@@ -7,9 +7,16 @@ narrows the range of motion is saved at once; one that raises anything opens a c
 listing every value old -> new, and nothing is saved unless it is confirmed. Who may act is the
 REST API's rule: registering needs ``edit_subjects``, limits need ``edit_limits`` (clinicians);
 a viewer's inputs are disabled, and the service refuses anyway.
+
+Below the record, every inactive identification version has an *activate* control: the REST
+route's activation (:func:`~web.panels.model_activation.activate_version`, a clinician's
+decision), which refuses a version whose parameters are not plausible with the field and the
+reason; for other roles the controls are disabled and say why.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import viser
 from pydantic import ValidationError
@@ -25,8 +32,16 @@ from server.security import Permission, has_permission, require_permission
 from web.panel_context import LiveFrame, PanelContext
 from web.panels.assign import assign
 from web.panels.limit_changes import ANGLE_MAX, ANGLE_MIN, LimitChange, channel_key, limit_changes
+from web.panels.model_activation import WAITS_FOR_A_CLINICIAN, activate_version, may_activate
 from web.panels.subject_choice import SubjectChoice
-from web.panels.subject_record import LIMIT_LABELS, record_markdown, setup_values, value_label
+from web.panels.subject_record import (
+    LIMIT_LABELS,
+    InactiveVersion,
+    inactive_identifications,
+    record_markdown,
+    setup_values,
+    value_label,
+)
 
 DEFAULT_CHANNELS = {1: "anterior_deltoid", 2: "posterior_deltoid"}
 """The channels of a subject's first set-up: muscle 1 and muscle 2 of the station."""
@@ -49,6 +64,7 @@ class SubjectPanel:
         role = context.user.role
         self.may_register = has_permission(role, Permission.EDIT_SUBJECTS)
         self.may_edit_limits = has_permission(role, Permission.EDIT_LIMITS)
+        self.may_activate = may_activate(role)
         gui = context.gui
         self.folder = gui.add_folder("Subject")
         with self.folder:
@@ -58,7 +74,12 @@ class SubjectPanel:
             )
             self.register = gui.add_button("Register subject", disabled=not self.may_register)
             self.record = gui.add_markdown("")
+            self.models_folder = gui.add_folder("Activate an identification")
             self.limits_folder = gui.add_folder("Set-up and limits")
+        with self.models_folder:
+            self.models_status = gui.add_markdown("")
+        self.activate: dict[int, viser.GuiButtonHandle] = {}
+        """Per inactive identification version, its activate control."""
         self.inputs: dict[str, viser.GuiNumberHandle[float]] = {}
         self.muscles: dict[int, str] = dict(DEFAULT_CHANNELS)
         self.own_range: viser.GuiCheckboxHandle | None = None
@@ -94,9 +115,12 @@ class SubjectPanel:
         if code is None:
             self.record.content = ""
             self._build_form(None)
+            self._build_activation([])
             return
 
-        def read(db: Session) -> tuple[str, dict[str, float | None], dict[int, str]]:
+        def read(
+            db: Session,
+        ) -> tuple[str, dict[str, float | None], dict[int, str], list[InactiveVersion]]:
             subject = repository.get_subject(db, code)
             setup = repository.get_active_setup(db, subject)
             muscles = (
@@ -104,13 +128,60 @@ class SubjectPanel:
                 if setup is None
                 else {row.channel: row.muscle for row in setup.channel_limits}
             )
-            return record_markdown(db, code, list(muscles.values())), setup_values(setup), muscles
+            record = record_markdown(db, code, list(muscles.values()))
+            return record, setup_values(setup), muscles, inactive_identifications(db, subject)
 
         shown = self.context.act("Subject record", read)
         if shown is None:
             return
-        self.record.content, saved, self.muscles = shown
+        self.record.content, saved, self.muscles, inactive = shown
         self._build_form(saved)
+        self._build_activation(inactive)
+
+    # -- identification versions ------------------------------------------------------------
+
+    def _build_activation(self, inactive: list[InactiveVersion]) -> None:
+        for handle in self.activate.values():
+            handle.remove()
+        self.activate = {}
+        if not inactive:
+            self.models_status.content = "No inactive identification version to activate."
+            return
+        self.models_status.content = (
+            "Activating a version makes it the model of every session created from then on."
+            if self.may_activate
+            else f"Only a clinician may activate one: {WAITS_FOR_A_CLINICIAN}."
+        )
+        with self.models_folder:
+            for version in inactive:
+                button = self.context.gui.add_button(
+                    f"Activate v{version.version} ({version.describe()})",
+                    disabled=not self.may_activate,
+                    hint=None if self.may_activate else WAITS_FOR_A_CLINICIAN,
+                )
+                button.on_click(self._activator(version.version))
+                self.activate[version.version] = button
+
+    def _activator(self, version: int) -> Callable[[viser.GuiEvent[viser.GuiButtonHandle]], None]:
+        return lambda _: self.activate_version(version)
+
+    def activate_version(self, version: int) -> None:
+        """Make identification ``version`` the active one (a clinician's; the service refuses
+        an implausible version and says why)."""
+        code = self.subject.code
+        if code is None:
+            return
+        user = self.context.user
+        activated = self.context.act(
+            f"Activate identification v{version}",
+            lambda db: activate_version(db, code, version, user).version,
+        )
+        if activated is not None:
+            self.context.notify(
+                f"Identification v{activated} active",
+                f"Version {activated} is the model of {code}: sessions created from now on use it.",
+            )
+            self.show()
 
     def _build_form(self, saved: dict[str, float | None] | None) -> None:
         for handle in [*self.inputs.values(), self.own_range, self.save]:

@@ -8,6 +8,7 @@ the session, its verdict and held-out NRMSE), and the subject's sessions.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
@@ -119,6 +120,33 @@ def _identified_from(provenance: dict[str, Any]) -> list[str]:
     sessions = provenance.get("source_session_ids") or []
     verdict = (provenance.get("quality") or {}).get("verdict")
     return [", ".join(map(str, sessions)) or "–", verdict or "–"]
+
+
+@dataclass(frozen=True, slots=True)
+class InactiveVersion:
+    """An identification version that is not the active one, as its activate control names it."""
+
+    version: int
+    method: str
+    sessions: str
+    verdict: str
+
+    def describe(self) -> str:
+        if self.sessions == "–":
+            return self.method
+        return f"session {self.sessions}, verdict {self.verdict}"
+
+
+def inactive_identifications(db: Session, subject: Subject) -> list[InactiveVersion]:
+    """The subject's identification versions but the active one, newest first."""
+    active = repository.get_active_identification(db, subject)
+    return [
+        InactiveVersion(
+            row.version, row.provenance.get("method", "–"), *_identified_from(row.provenance)
+        )
+        for row in reversed(repository.list_identification_versions(db, subject))
+        if active is None or row.id != active.id
+    ]
 
 
 def _identifications_part(db: Session, subject: Subject) -> str:
