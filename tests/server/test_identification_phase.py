@@ -14,11 +14,19 @@ import pytest
 from control_core.errors import ParameterError
 from control_core.pipeline import PHASE_CODES, PipelinePhase
 from control_core.signals import SAMPLE_PERIOD_S
+from server.db import repository
 from server.identification_output import REQUIRED_COLUMNS, read_recording_csv, select_rows
 from server.protocol_schemas import build_protocol
 from server.security import Role
-from server.services.identification_phase import METHOD
-from tests.server.station_api import PROTOCOL, StationApi
+from server.services import identification_phase
+from server.services.identification_phase import (
+    METHOD,
+    OUTCOME_EVENT,
+    PhaseOutcome,
+    phase_outcome,
+    store_phase_identification,
+)
+from tests.server.station_api import PROTOCOL, USERS, StationApi
 from tests.waiting import wait_until
 
 SEGMENT_S = 6.0
@@ -82,6 +90,53 @@ def test_the_ended_phase_is_stored_as_an_inactive_version(
     assert quality["verdict"] in ("good", "usable", "redo")
     assert quality["n_fit"] + quality["n_validation"] == ticks["count"]
     assert stored["fit_metrics"]["nrmse"] == quality["nrmse"]
+
+
+def _outcomes(api: StationApi, session_id: int) -> list[dict[str, Any]]:
+    events = api.ok(api.get(f"/sessions/{session_id}/events"))
+    return [event for event in events if event["kind"] == OUTCOME_EVENT]
+
+
+def test_the_outcome_is_one_event_of_the_session(
+    api: StationApi, identified: tuple[str, int, dict[str, Any]]
+) -> None:
+    code, session_id, stored = identified
+    (event,) = _outcomes(api, session_id)
+    verdict = stored["provenance"]["quality"]["verdict"]
+    assert event["data"] == {"version": stored["version"], "verdict": verdict}
+    assert event["message"] == (
+        f"identification v{stored['version']} stored, inactive until a clinician activates it; "
+        f"verdict {verdict}: {stored['provenance']['quality']['reason']}"
+    )
+    assert event["t_s"] == pytest.approx(api.recording(session_id)[-1, 0])  # the last tick
+    with api.app.state.session_factory() as db:
+        assert phase_outcome(db, session_id) == PhaseOutcome(stored["version"], event["message"])
+        other = api.session(code)  # no identification phase: no outcome, ever
+        assert phase_outcome(db, other) is None
+    api.end(other)
+
+
+def test_a_failing_fit_is_an_outcome_too(
+    api: StationApi,
+    identified: tuple[str, int, dict[str, Any]],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    code, session_id, _ = identified
+
+    def failing(*_args: object, **_kwargs: object) -> None:
+        raise RuntimeError("the disk is full")
+
+    monkeypatch.setattr(identification_phase, "identify_session", failing)
+    factory = api.app.state.session_factory
+    with factory() as db:
+        clinician_id = repository.get_user(db, USERS[Role.CLINICIAN]).id
+    assert store_phase_identification(factory, session_id, clinician_id) is None
+    latest = _outcomes(api, session_id)[-1]
+    assert latest["message"] == "no identification stored: it failed: the disk is full"
+    assert latest["data"] == {"version": None, "verdict": None}
+    with factory() as db:
+        assert phase_outcome(db, session_id) == PhaseOutcome(None, latest["message"])
+    assert len(_versions(api, code)) == 2  # nothing stored by the failed run
 
 
 def test_the_phase_is_built_with_its_stop_at_the_safe_range() -> None:
