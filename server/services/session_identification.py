@@ -7,7 +7,7 @@ the database recording instead. :func:`identify_session` fits the Table I model 
 identification version of the subject, **inactive**: the running or next session keeps the
 active model until a clinician activates the new version (the activation checks plausibility
 and the safe range again, as for any version). :func:`fit_session` and :func:`store_fit` are
-its two halves: the clinician UI shows the fit and saves it only once accepted.
+its two halves: the clinician UI fits a stored version's rows again for its figure's traces.
 
 A ``redo`` verdict is refused (a ParameterError on ``store_redo``, 422) unless the request sets
 ``store_redo``: by default nobody meets a version its own fit says not to use, yet a researcher
