@@ -416,8 +416,8 @@ class GuidedSessionPanel:
                 step.accept.disabled = True
             if step.key == IDENTIFY:
                 self.fit_view.show(None)
-                (plan,) = view.parameter_snapshot["identification_plan"]
-                self._session_plan = session_id, plan
+                plans = view.parameter_snapshot.get("identification_plan") or [None]
+                self._session_plan = None if plans[0] is None else (session_id, plans[0])
                 self._show_plan()
             return False
         ended = f"Session {session_id} {view.state.value}: {view.end_reason}."
