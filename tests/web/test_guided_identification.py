@@ -15,13 +15,17 @@ import viser
 from sqlalchemy.engine import URL
 
 from control_core.signals import SAMPLE_PERIOD_S
+from server.db import repository
 from server.security import Role
+from server.services.actor import Actor
 from server.services.identification_phase import OUTCOME_EVENT
-from tests.server.station_api import NOMINAL, StationApi, station_api
+from tests.server.api_settings import PASSWORD
+from tests.server.station_api import NOMINAL, USERS, StationApi, station_api
 from tests.waiting import wait_until
 from tests.web.app_context import RecordingContext, context_for
 from tests.web.guided_steps import click, run_created_session, start_created_session
 from tests.web.socket_tab import SocketTab
+from tests.web.ui_harness import FakeClock, log_in, open_tab, ui_on
 from web.panel_context import LiveFrame
 from web.panels import guided_session
 from web.panels.assign import assign
@@ -350,3 +354,43 @@ def test_a_tuning_run_in_the_tab_is_accepted_before_the_identification(
     assert panel.steps[IDENTIFY].start.disabled
     click(tuning.accept)
     assert panel.steps[IDENTIFY].needs == []
+
+
+def test_the_publishers_frames_bring_the_stored_version_to_the_tab(
+    api: StationApi, clock: FakeClock, sockets: list[SocketTab]
+) -> None:
+    """The UI with its live publisher: after the end, the tab's own frames (no refresh by the
+    test) show the plan's segments live, then the version once the station has stored it."""
+    code = api.calibrated_subject()
+    ui = ui_on(api, clock, live=True)
+    try:
+        tab = open_tab(ui, sockets)
+        log_in(tab, USERS[Role.CLINICIAN], PASSWORD)
+        [panel] = [p for p in tab.panels if isinstance(p, GuidedSessionPanel)]
+        panel.subject.reload(select=code)
+        step = panel.steps[IDENTIFY]
+        assign(panel.segment, SEGMENT_S)
+        click(step.start)
+        session_id = step.session_id
+        assert session_id is not None
+        with api.app.state.session_factory() as db:
+            actor = Actor.of(repository.get_user(db, USERS[Role.CLINICIAN]))
+        api.app.state.sessions.arm(session_id, actor)
+        api.app.state.sessions.start(session_id, actor)
+        api.station.run_virtual(max_ticks=300)  # 10.8 s: into the second segment
+        wait_until(
+            lambda: "Segment 2 of 6: muscle 2 driven" in step.status.content,
+            what="the segment playing in the tab",
+        )
+        api.station.run_virtual()
+        api.wait_for_end(session_id)
+        wait_until(
+            lambda: "Version v2 is stored, inactive." in step.status.content,
+            FIT_WAIT_S,
+            what="the stored version in the tab",
+        )
+        assert step.accept is not None
+        assert not step.accept.disabled
+        assert panel.fit_view.numbers.content.startswith("**Version v2, verdict: usable**")
+    finally:
+        ui.stop()
