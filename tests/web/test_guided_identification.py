@@ -2,7 +2,8 @@
 simulated station on the virtual clock: the plan shown before the phase starts (from the
 session's snapshot once created), the live segment, the version the phase stored shown with its
 figure and accepted by activating it (no second version), a researcher who cannot activate, a
-viewer who cannot act, a phase stopped early, and redo as a new phase."""
+viewer who cannot act, a phase stopped early, redo as a new phase, and the tab's own frames
+from the UI's live publisher bringing the result."""
 
 from __future__ import annotations
 
