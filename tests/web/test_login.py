@@ -11,6 +11,7 @@ from websockets.exceptions import ConnectionClosed
 
 from server.security import Role
 from server.services.live_window import LiveSnapshot
+from server.services.login_throttle import LoginThrottle
 from server.settings import Settings
 from tests.server.api_settings import PASSWORD
 from tests.server.station_api import USERS, StationApi
@@ -95,7 +96,13 @@ def test_repeated_failures_are_throttled_with_the_wait_shown(
     ui: ClinicianUi,
     sockets: list[SocketTab],
     monkeypatch: pytest.MonkeyPatch,
+    clock: FakeClock,
 ) -> None:
+    # One throttle for the UI and REST, on the test's clock: the waits cannot run out while a
+    # slow machine hashes the next password.
+    throttle = LoginThrottle(api.app.state.login_throttle.policy, clock)
+    monkeypatch.setattr(api.app.state, "login_throttle", throttle)
+    monkeypatch.setattr(ui, "throttle", throttle)
     tab = open_tab(ui, sockets)
     shown: list[tuple[str, str]] = []
     monkeypatch.setattr(tab, "notify", lambda title, body, error=False: shown.append((title, body)))
