@@ -71,37 +71,52 @@ class ContinuousArm(_ArmState):
     __slots__ = ()
 
     def step(self, sigma1: float, sigma2: float) -> None:
-        """Advance by Ta: the matrix exponential of the damped oscillator, in closed form.
-
-        With e = theta - theta_eq, A = [[0, 1], [-K, -Rm]], mu = -Rm/2 and
-        omega^2 = Rm^2/4 - K: exp(A t) = e^(mu t) [c(t) I + s(t) (A - mu I)], where
-        (c, s) = (cosh w t, sinh(w t)/w), (cos w t, sin(w t)/w) or (1, t) for omega^2 >, <, = 0.
-        """
+        """Advance by Ta with K = Km + sigma_1 ks_1 + sigma_2 ks_2 and the force
+        c = sigma_1 ks_1 theta_max1 + sigma_2 ks_2 theta_max2 held (:func:`oscillator_step`)."""
         p = self._p
-        t = p.Ta
         k1 = sigma1 * p.ks1_J
         k2 = sigma2 * p.ks2_J
-        stiffness = p.Km_J + k1 + k2
-        theta_eq = (k1 * p.theta_max1 + k2 * p.theta_max2) / stiffness
-        half_damping = 0.5 * p.Rm_J
-        omega_sq = half_damping * half_damping - stiffness
-        x = omega_sq * t * t
-        if abs(x) < _SERIES_LIMIT:
-            c = 1.0 + 0.5 * x
-            s = t * (1.0 + x / 6.0)
-        elif omega_sq > 0.0:
-            w = math.sqrt(omega_sq)
-            c = math.cosh(w * t)
-            s = math.sinh(w * t) / w
-        else:
-            w = math.sqrt(-omega_sq)
-            c = math.cos(w * t)
-            s = math.sin(w * t) / w
-        decay = math.exp(-half_damping * t)
-        e0 = self.theta - theta_eq
-        v0 = self.theta_dot
-        self.theta = theta_eq + decay * (c * e0 + s * (half_damping * e0 + v0))
-        self.theta_dot = decay * (c * v0 - s * (stiffness * e0 + half_damping * v0))
+        self.theta, self.theta_dot = oscillator_step(
+            self.theta,
+            self.theta_dot,
+            p.Km_J + k1 + k2,
+            p.Rm_J,
+            k1 * p.theta_max1 + k2 * p.theta_max2,
+            p.Ta,
+        )
+
+
+def oscillator_step(
+    theta: float, theta_dot: float, stiffness: float, damping: float, force: float, t: float
+) -> tuple[float, float]:
+    """(theta, theta') after t of theta'' = force - stiffness theta - damping theta', exactly.
+
+    The matrix exponential of the damped oscillator in closed form: with e = theta - theta_eq
+    (theta_eq = force / stiffness, stiffness > 0), A = [[0, 1], [-K, -Rm]], mu = -Rm/2 and
+    omega^2 = Rm^2/4 - K: exp(A t) = e^(mu t) [c(t) I + s(t) (A - mu I)], where
+    (c, s) = (cosh w t, sinh(w t)/w), (cos w t, sin(w t)/w) or (1, t) for omega^2 >, <, = 0.
+    """
+    theta_eq = force / stiffness
+    half_damping = 0.5 * damping
+    omega_sq = half_damping * half_damping - stiffness
+    x = omega_sq * t * t
+    if abs(x) < _SERIES_LIMIT:
+        c = 1.0 + 0.5 * x
+        s = t * (1.0 + x / 6.0)
+    elif omega_sq > 0.0:
+        w = math.sqrt(omega_sq)
+        c = math.cosh(w * t)
+        s = math.sinh(w * t) / w
+    else:
+        w = math.sqrt(-omega_sq)
+        c = math.cos(w * t)
+        s = math.sin(w * t) / w
+    decay = math.exp(-half_damping * t)
+    e0 = theta - theta_eq
+    return (
+        theta_eq + decay * (c * e0 + s * (half_damping * e0 + theta_dot)),
+        decay * (c * theta_dot - s * (stiffness * e0 + half_damping * theta_dot)),
+    )
 
 
 def make_arm(kind: str, params: PlantParameters) -> Arm:

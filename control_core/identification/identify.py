@@ -6,8 +6,10 @@ Steps, on the first ``fit_fraction`` of the rows (the fit part):
 
 1. b_i: the output-error first-order fit of each closed λ-loop (the gain tuning's, eq. 7);
    an invalid λ̂_i is replaced by that loop model's prediction from r_λi.
-2. a, Km/J, Rm/J, ks_i/J, θmax_i: the linear least squares of eq. (21) with a by a bounded
-   scalar search, then refined on the free-run simulation error (arm_fit).
+2. a, Km/J, Rm/J, ks_i/J, θmax_i: the linear least squares of eq. (6) discretised as the arm
+   is, with the terms beyond Table I (a constant torque, Coulomb friction, the co-contraction
+   stiffness and damping, the fatigue of each torque factor) estimated beside them, and a by
+   a bounded scalar search; optionally refined on the free-run simulation error (arm_fit).
 3. Quality on the remaining rows: the arm simulated from the measured state at their start,
    driven by σ_i of eq. (8), against the measured θ (NRMSE); standard errors from the final
    fit's covariance; the verdict (quality).
@@ -27,7 +29,6 @@ from control_core.identification.arm_fit import (
     ARM_FIELDS,
     ArmFit,
     activation,
-    arm_parameters,
     fit_equation_error,
     refine_output_error,
     simulate_angle,
@@ -41,7 +42,7 @@ from control_core.identification.quality import (
 from control_core.identification.record import IdentificationRecord
 from control_core.mechanics import make_arm
 from control_core.parameters import PRESETS, PlantParameters
-from control_core.plausible_ranges import calcium_pole_range, check_plausible_plant
+from control_core.plausible_ranges import PLANT_RANGES, calcium_pole_range, check_plausible_plant
 from control_core.validation import within
 
 PARAMETER_FIELDS = ("Km_J", "Rm_J", "theta_max1", "theta_max2", "ks1_J", "ks2_J", "a", "b1", "b2")
@@ -51,11 +52,12 @@ DEFAULT_FIT_FRACTION = 0.7
 
 DEFAULT_ARM_MODEL = "continuous"
 
-JUDGED_FIELDS = ("Km_J", "Rm_J", "ks1_J", "ks2_J", "a")
+JUDGED_FIELDS = ("Km_J", "Rm_J", "a")
 """Estimates whose standard error the verdict judges, with the torque factors at rest
-ks_i·θmax_i. θmax_i is reported but not judged: it lies far outside the angles an excitation
-can safely reach, and its error follows from those of ks_i (the change of f_i with θ) and of
-the product, which are judged."""
+ks_i·θmax_i. ks_i and θmax_i one by one are reported but not judged: θmax_i lies far outside
+the angles an excitation can safely reach, so only the change of f_i with θ over the visited
+angles separates them, and that change is shared with the co-contraction stiffness; their
+errors are large and correlated while the torque over the visited angles is sharp."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,12 +103,15 @@ class IdentificationResult:
     estimates: dict[str, float]
     parameters: PlantParameters | None
     quality: IdentificationQuality
+    unmodelled: dict[str, float] = field(default_factory=dict)
+    """The terms beyond Table I estimated beside it (arm_fit.UNMODELLED_FIELDS)."""
     validation_start: int = 0
     validation_theta: np.ndarray = field(default_factory=lambda: np.empty(0))
     validation_simulated: np.ndarray = field(default_factory=lambda: np.empty(0))
 
     def to_dict(self) -> dict[str, Any]:
-        """The parameter-file fields (None where not estimated) plus ``quality``."""
+        """The parameter-file fields (None where not estimated) plus ``quality`` and
+        ``unmodelled``."""
         out: dict[str, Any] = {
             name: self.estimates[name]
             if math.isfinite(self.estimates.get(name, math.nan))
@@ -114,6 +119,9 @@ class IdentificationResult:
             for name in PARAMETER_FIELDS
         }
         out["quality"] = self.quality.to_dict()
+        out["unmodelled"] = {
+            name: value if math.isfinite(value) else None for name, value in self.unmodelled.items()
+        }
         return out
 
 
@@ -138,7 +146,7 @@ def identify_model(
     record: IdentificationRecord,
     *,
     fit_fraction: float = DEFAULT_FIT_FRACTION,
-    refine: bool = True,
+    refine: bool = False,
     arm_model: str = DEFAULT_ARM_MODEL,
 ) -> IdentificationResult:
     """Estimate the Table I parameters from ``record`` (module docstring); never raises for a
@@ -146,7 +154,10 @@ def identify_model(
 
     ``arm_model``: the arm the refinement and the validation simulate, ``"continuous"`` (eq. 6
     solved exactly between samples: a subject's arm) or ``"euler"`` (eqs. 20-21: a record of the
-    Euler nominal plant). ``refine=False`` stops after the linear least squares.
+    Euler nominal plant). ``refine=True`` refines the Table I values on the free-run
+    simulation error after the linear least squares, the other terms held: with the
+    regression discretised as the arm is and a found on the simulation error it gained nothing
+    on the virtual subjects, so it is off by default.
     """
     make_arm(arm_model, PRESETS["table-1b"].plant)  # an unknown model fails before any fit
     within("fit_fraction", fit_fraction, 0.0, 1.0, low_open=True, high_open=True)
@@ -184,6 +195,10 @@ def identify_model(
     ]
     theta, theta_dot = record.theta, record.velocity()
     a_range = calcium_pole_range(record.Ta)
+    theta_max_bounds = (
+        (PLANT_RANGES["theta_max1"].low, PLANT_RANGES["theta_max1"].high),
+        (PLANT_RANGES["theta_max2"].low, PLANT_RANGES["theta_max2"].high),
+    )
     arm: ArmFit = fit_equation_error(
         theta[fit],
         theta_dot[fit],
@@ -191,6 +206,8 @@ def identify_model(
         recruitment[1][fit],
         record.Ta,
         (a_range.low, a_range.high),
+        arm_model,
+        theta_max_bounds,
     )
     if refine:
         arm = refine_output_error(
@@ -201,6 +218,7 @@ def identify_model(
             recruitment[1][fit],
             record.Ta,
             arm_model,
+            theta_max_bounds,
         )
     estimates = {name: arm.value(name) for name in ARM_FIELDS} | b
     errors = {name: arm.standard_error(name) for name in ARM_FIELDS}
@@ -220,16 +238,19 @@ def identify_model(
             n_validation,
             angles,
         )
-        return IdentificationResult(estimates, None, quality)
+        return IdentificationResult(estimates, None, quality, arm.unmodelled)
     a = plant.a
-    sigma1, sigma2 = (activation(lam, a)[n_fit:] for lam in recruitment)
+    sigma1, sigma2 = (activation(lam, a) for lam in recruitment)
+    before = (record.Ta * float(np.sum(sigma1[:n_fit])), record.Ta * float(np.sum(sigma2[:n_fit])))
     simulated = simulate_angle(
-        arm_parameters(arm.values, record.Ta),
+        arm.coefficients,
+        record.Ta,
         float(theta[n_fit]),
         float(theta_dot[n_fit]),
-        sigma1,
-        sigma2,
+        sigma1[n_fit:],
+        sigma2[n_fit:],
         arm_model,
+        before,
     )
     measured = theta[n_fit:]
     spread = float(np.std(measured))
@@ -244,4 +265,6 @@ def identify_model(
     quality = IdentificationQuality(
         verdict, reason, nrmse, errors, r_squared, n_fit, n_validation, angles
     )
-    return IdentificationResult(estimates, plant, quality, n_fit, measured, simulated)
+    return IdentificationResult(
+        estimates, plant, quality, arm.unmodelled, n_fit, measured, simulated
+    )

@@ -17,6 +17,7 @@ from control_core.identification import (
     identify_model,
     velocity_from_angle,
 )
+from control_core.identification.arm_fit import UNMODELLED_FIELDS
 from control_core.identification.quality import NRMSE_GOOD, judge
 from control_core.parameters import PRESETS, PlantParameters
 from control_core.plant import NominalPlant
@@ -105,7 +106,8 @@ def test_the_held_out_traces_are_the_last_rows(table_1b_result: IdentificationRe
 
 def test_the_document_has_the_parameter_file_fields(table_1b_result: IdentificationResult) -> None:
     document = table_1b_result.to_dict()
-    assert list(document) == [*PARAMETER_FIELDS, "quality"]
+    assert list(document) == [*PARAMETER_FIELDS, "quality", "unmodelled"]
+    assert list(document["unmodelled"]) == list(UNMODELLED_FIELDS)
     assert document["Km_J"] == table_1b_result.estimates["Km_J"]
     assert document["quality"]["verdict"] == "good"
     assert 0.0 < document["quality"]["nrmse"] < NRMSE_GOOD
