@@ -96,6 +96,8 @@ class ArmFit:
     rmse: float
     """RMS of the residual the fit minimised (rad/s² equation error or rad output error)."""
     coefficients: tuple[float, ...] = (0.0,) * _N_COEFFICIENTS
+    held: tuple[str, ...] = ()
+    """The θmax_i fields the fit held on a bound of their range (:func:`_bounded_fit`)."""
 
     def value(self, name: str) -> float:
         return self.values[ARM_FIELDS.index(name)]
@@ -307,7 +309,7 @@ def _bounded_fit(
     target: np.ndarray,
     regressors: np.ndarray,
     theta_max_bounds: tuple[tuple[float, float], tuple[float, float]] | None,
-) -> tuple[np.ndarray, np.ndarray, float]:
+) -> tuple[np.ndarray, np.ndarray, float, tuple[str, ...]]:
     """:func:`_linear_fit` under the physical constraints, by active sets: a coefficient of
     :data:`_NON_NEGATIVE_COLUMNS` that comes out negative is held at 0, and a muscle whose
     θmax_i = c_i/ks_i lies outside ``theta_max_bounds`` is fitted again with θmax_i at the
@@ -316,7 +318,7 @@ def _bounded_fit(
     free θmax_i can land far beyond any joint's range while the torque it predicts there is
     right, and the record's noise can make k_cc, which shares its column's shape with the
     −ks_iσ_iθ terms, negative (−0.7 1/rad on a noisy record of a subject without it, ks₁
-    then 10 % low)."""
+    then 10 % low). Also returns the θmax_i fields held on a bound."""
     mapping = np.eye(regressors.shape[1])
     while True:
         free = [j for j in range(mapping.shape[0]) if mapping[:, j].any()]
@@ -340,7 +342,12 @@ def _bounded_fit(
                 mapping[c_col, ks_col] = high if nearer_high else low
                 changed = True
         if not changed:
-            return p, covariance, cost
+            held = tuple(
+                f"theta_max{i}"
+                for i, (_, c_col) in enumerate(_TORQUE_COLUMNS, start=1)
+                if mapping[c_col, c_col] == 0.0
+            )
+            return p, covariance, cost, held
 
 
 def _to_table_form(
@@ -383,14 +390,14 @@ def fit_equation_error(
 
     recruitment = (recruitment1, recruitment2)
 
-    def solve(a: float) -> tuple[np.ndarray, np.ndarray, float, int]:
+    def solve(a: float) -> tuple[np.ndarray, np.ndarray, float, int, tuple[str, ...]]:
         sigma1, sigma2 = activation(recruitment1, a), activation(recruitment2, a)
         p: np.ndarray | None = None
         for _ in range(1 + CO_CONTRACTION_PASSES):
             target, regressors = _regression(theta, theta_dot, sigma1, sigma2, Ta, arm_model, p)
-            p, covariance, cost = _bounded_fit(target, regressors, theta_max_bounds)
+            p, covariance, cost, held = _bounded_fit(target, regressors, theta_max_bounds)
         assert p is not None  # at least one pass ran
-        return p, covariance, cost, target.size
+        return p, covariance, cost, target.size, held
 
     def simulation_error(a: float) -> np.ndarray:
         coefficients = tuple(float(v) for v in solve(a)[0])
@@ -407,12 +414,12 @@ def fit_equation_error(
     hi = float(grid[min(j + 1, grid.size - 1)])
     refined = minimize_scalar(cost, bounds=(lo, hi), method="bounded")
     a = float(refined.x) if refined.fun <= costs[j] else float(grid[j])
-    p, covariance, rss, rows = solve(a)
+    p, covariance, rss, rows, held = solve(a)
     values, table_cov = _to_table_form(p, covariance, a)
     step = _A_SENSITIVITY_STEP
     sensitivity = (simulation_error(a + step) - simulation_error(a - step)) / (2.0 * step)
     table_cov[6, 6] = _covariance(sensitivity[:, np.newaxis], simulation_error(a))[0, 0]
-    return ArmFit(values, table_cov, math.sqrt(rss / rows), tuple(float(v) for v in p))
+    return ArmFit(values, table_cov, math.sqrt(rss / rows), tuple(float(v) for v in p), held)
 
 
 _A_SENSITIVITY_STEP = 1e-3
@@ -475,4 +482,5 @@ def refine_output_error(
         covariance,
         math.sqrt(2.0 * solution.cost / theta.size),
         _with_table_values(start.coefficients, solution.x),
+        start.held,
     )

@@ -261,7 +261,7 @@ def identify_model(
         torque = abs(estimates[f"ks{i}_J"] * estimates[f"theta_max{i}"])
         torque_error = arm.product_standard_error(f"ks{i}_J", f"theta_max{i}")
         relative[f"ks{i}_J·theta_max{i}"] = torque_error / torque
-    verdict, reason = judge(nrmse, relative, r_squared)
+    verdict, reason = judge(nrmse, relative, r_squared, arm.held)
     quality = IdentificationQuality(
         verdict, reason, nrmse, errors, r_squared, n_fit, n_validation, angles
     )

@@ -46,8 +46,11 @@ def judge(
     nrmse: float,
     relative_errors: dict[str, float],
     loop_r_squared: dict[str, float],
+    held: tuple[str, ...] = (),
 ) -> tuple[Verdict, str]:
-    """The verdict and its reason from a fit whose parameters are plausible."""
+    """The verdict and its reason from a fit whose parameters are plausible; ``held`` names
+    the θmax_i the fit held on a bound of the plausible range (at best ``usable``: the
+    excitation did not separate ks_i from θmax_i, and their standard errors understate it)."""
     worst_name, worst = max(relative_errors.items(), key=lambda item: item[1])
     loop_name, loop = min(loop_r_squared.items(), key=lambda item: item[1])
     if not nrmse <= NRMSE_USABLE:
@@ -74,6 +77,7 @@ def judge(
         )
     if loop < LOOP_R_SQUARED_GOOD:
         weaker.append(f"λ-loop of {loop_name} r² {loop:.2f} < {LOOP_R_SQUARED_GOOD:g}")
+    weaker.extend(f"{name} held at the bound of its plausible range" for name in held)
     if weaker:
         return Verdict.USABLE, "not good: " + "; ".join(weaker)
     return Verdict.GOOD, (

@@ -200,3 +200,9 @@ def test_the_verdict_thresholds(
     got, why = judge(nrmse, errors, loops)
     assert got is verdict
     assert reason in why
+
+
+def test_a_theta_max_held_on_its_bound_is_at_best_usable() -> None:
+    got, why = judge(0.05, GOOD_ERRORS, GOOD_LOOPS, ("theta_max2",))
+    assert got is Verdict.USABLE
+    assert why == "not good: theta_max2 held at the bound of its plausible range"

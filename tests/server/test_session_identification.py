@@ -57,8 +57,8 @@ ONE_SIDED = {
         {"kind": "angle_control", "duration_s": CONTROL_S, "reference": ONE_SIDED_STEPS},
     ]
 }
-"""Angles ≥ 0 only, without co-contraction: muscle 2 hardly works, its torque factor is
-undetermined."""
+"""Angles ≥ 0 only, without co-contraction: muscle 2 works little, its θmax₂ is held at the
+bound of its plausible range (the verdict is then at best usable)."""
 SHORT_CONTROL = {"phases": [PROTOCOL["phases"][3]]}
 OPEN_LOOP_ONLY = {"phases": [{"kind": "rest", "duration_s": 1.0}]}
 
@@ -188,20 +188,23 @@ def test_a_redo_is_refused_unless_asked_for_and_then_kept_inactive(api: StationA
     session_id = _recorded(api, code, ONE_SIDED)
     before = _versions(api, code)
 
-    refused = _identify(api, session_id)
+    # Fitted on 30 % of the rows, the model misses the held-out angle.
+    short_fit = {"fit_fraction": 0.3}
+    refused = _identify(api, session_id, short_fit)
     assert refused.status_code == 422
     (issue,) = refused.json()["detail"]
     assert issue["loc"] == ["body", "store_redo"]
-    assert "verdict is 'redo' (ks2_J is poorly determined" in issue["msg"]
-    # A fit on 30 % of the rows finds no plausible model at all: nothing to keep.
-    implausible = _identify(api, session_id, {"fit_fraction": 0.3, "store_redo": True})
-    assert implausible.status_code == 409
-    assert "gives no usable model: implausible estimate: ks2_J" in implausible.json()["detail"]
+    assert "verdict is 'redo' (the model misses the held-out angle" in issue["msg"]
+    # 20 s of rows are too few for any model: nothing to keep.
+    window = {"start_s": 20.0, "end_s": 40.0, "store_redo": True}
+    too_short = _identify(api, session_id, window)
+    assert too_short.status_code == 409
+    assert "gives no usable model: the record is too short" in too_short.json()["detail"]
     assert _versions(api, code) == before
 
-    kept = api.ok(_identify(api, session_id, {"store_redo": True}), 201)
+    kept = api.ok(_identify(api, session_id, {**short_fit, "store_redo": True}), 201)
     assert kept["provenance"]["quality"]["verdict"] == "redo"
-    assert kept["provenance"]["options"]["fit_fraction"] == 0.7
+    assert kept["provenance"]["options"]["fit_fraction"] == 0.3
     assert _versions(api, code)["active_version"] == before["active_version"]
 
 
