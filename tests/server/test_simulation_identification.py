@@ -1,20 +1,23 @@
 """No oracle: the default simulated session calibrates, tunes, identifies the subject's model
 in its identification phase (a PRBS on r_λ) and controls the angle with it.
 
-The truth an estimate is compared with is the subject's, in the units the station measures:
-the torque factors ks_i·θmax_i/J per unit of λ̂ (λ̂ is normalised to the most the calibration
-could recruit, lambda_max of the subject's recruitment), and b_i the first-order fit of the
-subject's noise-free λ, taken when λ̂ is (one tick after the pulse), on r_λi. Tolerances:
-Km/J and Rm/J 20 %, ks_i·θmax_i/J 15 %, a and b_i 0.1, angle control 0.02 rad RMS.
+The truth an estimate is compared with is the subject's at the start of the record (a muscle
+that fatigues is judged against its rested torque), in the units the station measures: the
+torque factors ks_i·θmax_i/J per unit of λ̂ (raw eEMG: λ̂ is normalised to the most the
+calibration could recruit, lambda_max of the subject's recruitment; feature-level λ̂ is the
+subject's λ itself), and b_i the first-order fit of the subject's noise-free λ, taken when λ̂
+is (one tick after the pulse), on r_λi. Tolerances: Km/J and Rm/J 20 %, ks_i·θmax_i/J 15 %, a
+and b_i 0.1, angle control 0.02 rad RMS, on every shipped preset with raw and feature-level
+eEMG and on subject files with fatigue off and on.
 
-Presets whose subject lies outside the model of eq. 6 (an eEMG whose gain drifts apart from the
-force, stiction and a tilted plane, fatigue within the phase: docs/identification.md) are held
-to the tolerances of b_i and of the angle control only: their arm estimates are biased (the
-measured errors are in docs/identification.md), and the verdict does not always say so.
+One combination is beyond reach (:data:`BEYOND_REACH`, docs/identification.md): the raw eEMG of
+``noisy_emg`` misreports the recruitment, and no fit on λ̂ recovers the torque per recruitment
+from it.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,7 +41,13 @@ from server.study_inputs import load_subject
 DURATION_S = 110.0
 """Procedures (about 14 s), the 60 s identification, rests and about 28 s of angle control."""
 TRACKING_RMS_BOUND_RAD = 0.02
-OUTSIDE_THE_MODEL = ("noisy_emg", "sticky_tilted", "strong_fatigue")
+EEMG_MODES = ("raw", "feature")
+BEYOND_REACH = {("noisy_emg", "raw"): ("Rm_J", "torque1", "torque2", "a")}
+"""Estimates a preset's record cannot give within the tolerances, and why: the raw eEMG's
+volitional bursts, mains and an M-wave gain drifting from the force make λ̂₁ err by 0.09 (SD)
+in a way that follows r_λ (λ̂₁ reads 0.10 where nothing is recruited, 15 % low at full
+recruitment). With the subject's true λ in its place the same fit is within 1 % (measured:
+docs/identification.md). Its Km/J, b_i and the angle control are held to the tolerances."""
 PERTURBED = """
 description = "Table I(b) with every gain moved by 25 %"
 [mechanics]
@@ -59,16 +68,17 @@ fatigue_time_s = 300.0
 
 @dataclass(frozen=True, slots=True)
 class Run:
-    subject: SubjectConfig
+    eemg_mode: str
     result: SessionResult
 
 
-def _run(subject: SubjectConfig, eemg_mode: str, model: str = "identified") -> SessionResult:
+def _run(subject: SubjectConfig, eemg_mode: str, model: str = "identified") -> Run:
     choice = model_choice(subject, model)
     protocol = session_protocol(subject, None, DURATION_S, model=choice.initial(), identify=True)
-    return run_session(
+    result = run_session(
         subject, seed=3, eemg_mode=eemg_mode, protocol=protocol, duration_s=DURATION_S, model=choice
     )
+    return Run(eemg_mode, result)
 
 
 def _subject_file(tmp_path: Path, text: str) -> SubjectConfig:
@@ -77,8 +87,9 @@ def _subject_file(tmp_path: Path, text: str) -> SubjectConfig:
     return load_subject(str(path))
 
 
-def _errors(run: SessionResult) -> dict[str, float]:
+def _errors(done: Run) -> dict[str, float]:
     """Relative errors of Km/J, Rm/J, the torque factors; absolute ones of a and b_i."""
+    run = done.result
     (found,) = run.identifications
     estimates = found.result.estimates
     truth = true_parameters(run.subject).plant
@@ -89,7 +100,7 @@ def _errors(run: SessionResult) -> dict[str, float]:
         "a": estimates["a"] - truth.a,
     }
     for i, muscle in ((1, run.subject.muscle1), (2, run.subject.muscle2)):
-        scale = muscle.recruitment.lambda_max
+        scale = muscle.recruitment.lambda_max if done.eemg_mode == "raw" else 1.0
         torque = getattr(truth, f"ks{i}_J") * getattr(truth, f"theta_max{i}") * scale
         errors[f"torque{i}"] = estimates[f"ks{i}_J"] * estimates[f"theta_max{i}"] / torque - 1.0
         lam = run.columns[f"true_lambda{i}"][rows] / scale
@@ -104,14 +115,15 @@ TOLERANCES = {
 }  # fmt: skip
 
 
-def _assert_within_tolerances(run: SessionResult, what: str, names: tuple[str, ...]) -> None:
+def _assert_within_tolerances(run: Run, what: str, names: tuple[str, ...]) -> None:
     errors = _errors(run)
     message = f"{what}: " + ", ".join(f"{k} {v:+.3f}" for k, v in errors.items())
     for name in names:
         assert abs(errors[name]) <= TOLERANCES[name], message
 
 
-def _assert_controlled_with_it(run: SessionResult, what: str) -> None:
+def _assert_controlled_with_it(done: Run, what: str) -> None:
+    run = done.result
     assert run.failure is None, what
     (found,) = run.identifications
     assert found.applied
@@ -122,29 +134,57 @@ def _assert_controlled_with_it(run: SessionResult, what: str) -> None:
     assert rms <= TRACKING_RMS_BOUND_RAD, f"{what}: RMS {rms:.4f} rad"
 
 
+@functools.cache
+def _preset_run(preset: str, eemg_mode: str) -> Run:
+    return _run(load_subject(preset), eemg_mode)
+
+
+@pytest.mark.parametrize("eemg_mode", EEMG_MODES)
 @pytest.mark.parametrize("preset", [name for name, _ in list_presets()])
-def test_every_preset_is_identified_and_controlled_with_its_model(preset: str) -> None:
-    run = _run(load_subject(preset), "raw")
-    _assert_controlled_with_it(run, preset)
-    checked = ("b1", "b2") if preset in OUTSIDE_THE_MODEL else tuple(TOLERANCES)
-    _assert_within_tolerances(run, preset, checked)
+def test_every_preset_is_identified_and_controlled_with_its_model(
+    preset: str, eemg_mode: str
+) -> None:
+    run = _preset_run(preset, eemg_mode)
+    what = f"{preset}, {eemg_mode}"
+    _assert_controlled_with_it(run, what)
+    beyond = BEYOND_REACH.get((preset, eemg_mode), ())
+    _assert_within_tolerances(run, what, tuple(n for n in TOLERANCES if n not in beyond))
 
 
-@pytest.mark.parametrize(
-    ("fatigue", "eemg_mode"), [(False, "raw"), (False, "feature"), (True, "raw")]
-)
+def test_the_effects_beyond_table_1_are_estimated_and_reported() -> None:
+    """The nominal subject's Coulomb friction (0.05 rad/s²) and co-contraction stiffness and
+    damping (2 1/rad, 0.5 s/rad); the tilted plane's constant torque (0.25 sin 0.3 = 0.074
+    rad/s² at θ = 0) and the sticky joint's friction (0.2); the fatigue of strong_fatigue."""
+    nominal = _preset_run("nominal", "raw").result.identifications[0].result.unmodelled
+    assert nominal["coulomb_friction"] == pytest.approx(0.05, rel=0.2)
+    assert nominal["co_contraction_stiffness"] == pytest.approx(2.0, rel=0.2)
+    assert nominal["co_contraction_damping"] == pytest.approx(0.5, rel=0.3)
+    assert abs(nominal["torque_offset"]) < 0.02
+    assert abs(nominal["fatigue1"]) < 0.01
+    sticky = _preset_run("sticky_tilted", "raw").result.identifications[0].result.unmodelled
+    assert sticky["torque_offset"] == pytest.approx(0.074, rel=0.2)
+    assert sticky["coulomb_friction"] == pytest.approx(0.2, rel=0.15)
+    tired = _preset_run("strong_fatigue", "raw").result.identifications[0].result.unmodelled
+    assert tired["fatigue1"] > 0.015
+    assert tired["fatigue2"] > 0.015
+    document = _preset_run("nominal", "raw").result.identifications[0].result.to_dict()
+    assert document["unmodelled"] == pytest.approx(nominal)
+
+
+@pytest.mark.parametrize("eemg_mode", EEMG_MODES)
+@pytest.mark.parametrize("fatigue", [False, True])
 def test_a_subject_file_is_identified(fatigue: bool, eemg_mode: str, tmp_path: Path) -> None:
     subject = _subject_file(tmp_path, PERTURBED + (MILD_FATIGUE if fatigue else ""))
     run = _run(subject, eemg_mode)
     what = f"perturbed, fatigue {fatigue}, {eemg_mode}"
     if fatigue:
-        assert run.columns["fitness1"].min() < 0.97  # fatigue was at work
+        assert run.result.columns["fitness1"].min() < 0.97  # fatigue was at work
     _assert_within_tolerances(run, what, tuple(TOLERANCES))
     _assert_controlled_with_it(run, what)
 
 
 def test_the_identification_phase_drives_the_lambda_loops_without_the_linearizer() -> None:
-    run = _run(load_subject("nominal"), "feature", model="truth")
+    run = _run(load_subject("nominal"), "feature", model="truth").result
     phases = np.asarray(run.phases)
     rows = phases == PipelinePhase.IDENTIFICATION.value
     assert rows.sum() == pytest.approx(60.0 / 0.036, abs=10)
