@@ -309,7 +309,7 @@ def _bounded_fit(
     target: np.ndarray,
     regressors: np.ndarray,
     theta_max_bounds: tuple[tuple[float, float], tuple[float, float]] | None,
-) -> tuple[np.ndarray, np.ndarray, float, tuple[str, ...]]:
+) -> tuple[np.ndarray, np.ndarray, float, dict[str, float]]:
     """:func:`_linear_fit` under the physical constraints, by active sets: a coefficient of
     :data:`_NON_NEGATIVE_COLUMNS` that comes out negative is held at 0, and a muscle whose
     θmax_i = c_i/ks_i lies outside ``theta_max_bounds`` is fitted again with θmax_i at the
@@ -318,7 +318,7 @@ def _bounded_fit(
     free θmax_i can land far beyond any joint's range while the torque it predicts there is
     right, and the record's noise can make k_cc, which shares its column's shape with the
     −ks_iσ_iθ terms, negative (−0.7 1/rad on a noisy record of a subject without it, ks₁
-    then 10 % low). Also returns the θmax_i fields held on a bound."""
+    then 10 % low). Also returns the θmax_i fields held on a bound, with the bound."""
     mapping = np.eye(regressors.shape[1])
     while True:
         free = [j for j in range(mapping.shape[0]) if mapping[:, j].any()]
@@ -342,11 +342,11 @@ def _bounded_fit(
                 mapping[c_col, ks_col] = high if nearer_high else low
                 changed = True
         if not changed:
-            held = tuple(
-                f"theta_max{i}"
-                for i, (_, c_col) in enumerate(_TORQUE_COLUMNS, start=1)
+            held = {
+                f"theta_max{i}": float(mapping[c_col, ks_col])
+                for i, (ks_col, c_col) in enumerate(_TORQUE_COLUMNS, start=1)
                 if mapping[c_col, c_col] == 0.0
-            )
+            }
             return p, covariance, cost, held
 
 
@@ -390,7 +390,7 @@ def fit_equation_error(
 
     recruitment = (recruitment1, recruitment2)
 
-    def solve(a: float) -> tuple[np.ndarray, np.ndarray, float, int, tuple[str, ...]]:
+    def solve(a: float) -> tuple[np.ndarray, np.ndarray, float, int, dict[str, float]]:
         sigma1, sigma2 = activation(recruitment1, a), activation(recruitment2, a)
         p: np.ndarray | None = None
         for _ in range(1 + CO_CONTRACTION_PASSES):
@@ -416,10 +416,13 @@ def fit_equation_error(
     a = float(refined.x) if refined.fun <= costs[j] else float(grid[j])
     p, covariance, rss, rows, held = solve(a)
     values, table_cov = _to_table_form(p, covariance, a)
+    # A held θmax_i is its bound exactly (c_i/ks_i may round past it).
+    values = tuple(held.get(name, value) for name, value in zip(ARM_FIELDS, values, strict=True))
     step = _A_SENSITIVITY_STEP
     sensitivity = (simulation_error(a + step) - simulation_error(a - step)) / (2.0 * step)
     table_cov[6, 6] = _covariance(sensitivity[:, np.newaxis], simulation_error(a))[0, 0]
-    return ArmFit(values, table_cov, math.sqrt(rss / rows), tuple(float(v) for v in p), held)
+    coefficients = tuple(float(v) for v in p)
+    return ArmFit(values, table_cov, math.sqrt(rss / rows), coefficients, tuple(held))
 
 
 _A_SENSITIVITY_STEP = 1e-3

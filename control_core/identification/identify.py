@@ -5,7 +5,8 @@ the discretised arm (eqs. 8, 9, 20-21), judged by the free-run θ on held-out ro
 Steps, on the first ``fit_fraction`` of the rows (the fit part):
 
 1. b_i: the output-error first-order fit of each closed λ-loop (the gain tuning's, eq. 7);
-   an invalid λ̂_i is replaced by that loop model's prediction from r_λi.
+   an invalid λ̂_i, and λ̂_i where r_λi = 0 (the eEMG's floor, no recruitment), is replaced
+   by that loop model's prediction from r_λi.
 2. a, Km/J, Rm/J, ks_i/J, θmax_i: the linear least squares of eq. (6) discretised as the arm
    is, with the terms beyond Table I (a constant torque, Coulomb friction, the co-contraction
    stiffness and damping, the fatigue of each torque factor) estimated beside them, and a by
@@ -131,8 +132,16 @@ def _redo(reason: str, n_fit: int, n_validation: int, **known: float) -> Identif
 
 
 def _filled_recruitment(lambda_hat: np.ndarray, r: np.ndarray, b: float) -> np.ndarray:
-    """λ̂ with each invalid row replaced by the loop model λ(k+1) = b λ(k) + (1 − b) r(k)."""
-    out = lambda_hat.tolist()
+    """λ̂ for the arm fit: each invalid row, and each row where no recruitment was demanded
+    (r_λ = 0), replaced by the loop model λ(k+1) = b λ(k) + (1 − b) r(k).
+
+    With r_λ = 0 the λ-loop stimulates below threshold, so the muscle recruits (almost)
+    nothing and λ̂ there is the eEMG's floor: volitional EMG, noise, mains. Taken as recruitment,
+    that floor is an activation that moves nothing, a bias of every arm estimate (raw eEMG of
+    ``noisy_emg``: λ̂₁ 0.10 where the subject recruited 0.01; Rm/J +44 % with it, +11 %
+    without it). On a clean eEMG the floor is near zero and the loop model agrees with λ̂.
+    """
+    out = np.where(r > 0.0, lambda_hat, math.nan).tolist()
     refs = r.tolist()
     if math.isnan(out[0]):
         out[0] = 0.0

@@ -11,8 +11,8 @@ and b_i 0.1, angle control 0.02 rad RMS, on every shipped preset with raw and fe
 eEMG and on subject files with fatigue off and on.
 
 One combination is beyond reach (:data:`BEYOND_REACH`, docs/identification.md): the raw eEMG of
-``noisy_emg`` misreports the recruitment, and no fit on λ̂ recovers the torque per recruitment
-from it.
+``noisy_emg`` misreports partial recruitment, and no fit on λ̂ recovers the torque per
+recruitment from it.
 """
 
 from __future__ import annotations
@@ -42,12 +42,13 @@ DURATION_S = 110.0
 """Procedures (about 14 s), the 60 s identification, rests and about 28 s of angle control."""
 TRACKING_RMS_BOUND_RAD = 0.02
 EEMG_MODES = ("raw", "feature")
-BEYOND_REACH = {("noisy_emg", "raw"): ("Rm_J", "torque1", "torque2", "a")}
+BEYOND_REACH = {("noisy_emg", "raw"): ("torque1", "torque2")}
 """Estimates a preset's record cannot give within the tolerances, and why: the raw eEMG's
-volitional bursts, mains and an M-wave gain drifting from the force make λ̂₁ err by 0.09 (SD)
-in a way that follows r_λ (λ̂₁ reads 0.10 where nothing is recruited, 15 % low at full
-recruitment). With the subject's true λ in its place the same fit is within 1 % (measured:
-docs/identification.md). Its Km/J, b_i and the angle control are held to the tolerances."""
+volitional bursts, mains and an M-wave gain drifting from the force make λ̂ under-read partial
+recruitment (muscle 2: 0.11 for a true 0.17, 0.39 for 0.44) and λ̂₁ 15 % low at full
+recruitment, so the torque per λ̂ comes out 17 % high. With the subject's true λ in its place
+the same fit is within 1 % (docs/identification.md). Its other estimates and the angle control
+are held to the tolerances."""
 PERTURBED = """
 description = "Table I(b) with every gain moved by 25 %"
 [mechanics]
