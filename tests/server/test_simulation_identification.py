@@ -234,5 +234,5 @@ def test_a_subject_off_table_1b_is_controlled_better_with_its_identified_model(
     subject = _subject_file(tmp_path, WEAKER)
     identified = _fast_steps_rms(subject, "identified")
     table = _fast_steps_rms(subject, "table-1b")
-    # Measured: 0.0153 rad against 0.0222 rad (31 % less; the subject's truth: 0.0156 rad).
+    # Measured: 0.0152 rad against 0.0222 rad (32 % less; the subject's truth: 0.0156 rad).
     assert identified < 0.8 * table, f"identified {identified:.4f} rad, Table I(b) {table:.4f} rad"
