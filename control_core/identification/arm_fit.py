@@ -21,9 +21,8 @@ Table I:
   Table I's torque factors are those at S_i = 0, the muscle as it was when the record began.
 
 σ_i follows from the recruitment by eq. (8) once a is chosen, so a is found by a bounded
-one-dimensional search of the least-squares residual (each trial solves the linear problem).
-Then the Table I values may be refined on the free-run simulation error of θ (output error,
-the other terms held), which the noise of θ̇ in the regressors does not bias.
+one-dimensional search of the free-run simulation error of θ (each trial solves the linear
+problem and simulates the fitted arm), which the noise of θ̇ in the regressors does not bias.
 
 The discretisation matches the arm: for the Euler arm (eqs. 20-21) the regressors are θ(k)
 and θ̇(k); for a continuous arm, whose θ̇(k+1) − θ̇(k) is the integral of θ̈ over the sample
@@ -40,7 +39,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from control_core.mechanics import oscillator_step
-from control_core.parameters import PlantParameters
 
 ARM_FIELDS = ("Km_J", "Rm_J", "ks1_J", "theta_max1", "ks2_J", "theta_max2", "a")
 """The Table I parameters this module estimates, in the order of :attr:`ArmFit.values`."""
@@ -94,7 +92,7 @@ class ArmFit:
     values: tuple[float, ...]
     covariance: np.ndarray
     rmse: float
-    """RMS of the residual the fit minimised (rad/s² equation error or rad output error)."""
+    """RMS of the equation error of the final least squares [rad/s²]."""
     coefficients: tuple[float, ...] = (0.0,) * _N_COEFFICIENTS
     held: tuple[str, ...] = ()
     """The θmax_i fields the fit held on a bound of their range (:func:`_bounded_fit`)."""
@@ -134,19 +132,6 @@ def delivered_activation(sigma: np.ndarray, Ta: float) -> np.ndarray:
     out = np.zeros_like(sigma)
     out[1:] = Ta * np.cumsum(sigma[:-1])
     return out
-
-
-def arm_parameters(values: tuple[float, ...] | np.ndarray, Ta: float) -> PlantParameters:
-    """A plant with the arm and torque values of :data:`ARM_FIELDS` (b_i play no part in the
-    arm and are set to 0 here). Raises a ParameterError naming an invalid field."""
-    named = dict(zip(ARM_FIELDS, (float(v) for v in values), strict=True))
-    return PlantParameters(**named, b1=0.0, b2=0.0, Ta=Ta)
-
-
-def _with_table_values(coefficients: tuple[float, ...], values: np.ndarray) -> tuple[float, ...]:
-    """``coefficients`` with (Km, Rm, ks_i, ks_iθmax_i) taken from :data:`ARM_FIELDS` values."""
-    km, rm, ks1, t1, ks2, t2 = (float(v) for v in values[:6])
-    return (km, rm, ks1, ks1 * t1, ks2, ks2 * t2, *coefficients[6:])
 
 
 def _friction_sign(speed: float) -> float:
@@ -427,63 +412,3 @@ def fit_equation_error(
 
 _A_SENSITIVITY_STEP = 1e-3
 """Step of the central difference of the simulated θ with respect to a."""
-
-
-_VALUE_BOUNDS = (
-    (1e-6, 1e-6, 1e-6, 1e-3, 1e-6, -10.0 * math.pi, 0.0),
-    (np.inf, np.inf, np.inf, 10.0 * math.pi, np.inf, -1e-3, 1.0 - 1e-6),
-)
-"""Where the refinement may search: the domain of PlantParameters (positive gains, θmax₁ > 0 >
-θmax₂, 0 ≤ a < 1), far wider than the plausible ranges (which judge the result, not bound it)."""
-
-
-_BOUND_SLACK = 1e-9
-
-
-def refine_output_error(
-    start: ArmFit,
-    theta: np.ndarray,
-    theta_dot: np.ndarray,
-    recruitment1: np.ndarray,
-    recruitment2: np.ndarray,
-    Ta: float,
-    arm_model: str,
-    theta_max_bounds: tuple[tuple[float, float], tuple[float, float]] | None = None,
-) -> ArmFit:
-    """Nonlinear least squares (scipy's trust-region reflective method) of the free-run θ error
-    (:func:`simulate_angle` of ``arm_model``, started at the measured θ(0), θ̇(0)) over every
-    :data:`ARM_FIELDS` value, from ``start``, the terms beyond Table I held at ``start``'s.
-    The covariance is that of :func:`_covariance` at the optimum. Returns ``start`` when the
-    refinement does not lower the simulation error (or ``start`` lies outside the domain);
-    θmax_i stays within ``theta_max_bounds`` as in :func:`fit_equation_error`."""
-    from scipy.optimize import least_squares  # noqa: PLC0415
-
-    recruitment = (recruitment1, recruitment2)
-    low, high = (np.array(b, dtype=np.float64) for b in _VALUE_BOUNDS)
-    if theta_max_bounds is not None:
-        # A start on a bound (the equation error held θmax_i there) stays inside.
-        (low[3], high[3]), (low[5], high[5]) = theta_max_bounds
-        low[[3, 5]] -= _BOUND_SLACK
-        high[[3, 5]] += _BOUND_SLACK
-    x0 = np.asarray(start.values, dtype=np.float64)
-    if not (np.all(np.isfinite(x0)) and np.all(x0 > low) and np.all(x0 < high)):
-        return start
-
-    def residual(x: np.ndarray) -> np.ndarray:
-        coefficients = _with_table_values(start.coefficients, x)
-        return _simulation_error(
-            coefficients, float(x[6]), theta, theta_dot, recruitment, Ta, arm_model
-        )
-
-    r0 = residual(x0)
-    solution = least_squares(residual, x0, bounds=(low, high), x_scale="jac", max_nfev=60)
-    if not solution.cost * 2.0 < float(r0 @ r0):
-        return start
-    covariance = _covariance(solution.jac, solution.fun)
-    return ArmFit(
-        tuple(float(v) for v in solution.x),
-        covariance,
-        math.sqrt(2.0 * solution.cost / theta.size),
-        _with_table_values(start.coefficients, solution.x),
-        start.held,
-    )

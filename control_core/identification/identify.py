@@ -10,7 +10,7 @@ Steps, on the first ``fit_fraction`` of the rows (the fit part):
 2. a, Km/J, Rm/J, ks_i/J, θmax_i: the linear least squares of eq. (6) discretised as the arm
    is, with the terms beyond Table I (a constant torque, Coulomb friction, the co-contraction
    stiffness and damping, the fatigue of each torque factor) estimated beside them, and a by
-   a bounded scalar search; optionally refined on the free-run simulation error (arm_fit).
+   a bounded scalar search of the free-run simulation error (arm_fit).
 3. Quality on the remaining rows: the arm simulated from the measured state at their start,
    driven by σ_i of eq. (8), against the measured θ (NRMSE); standard errors from the final
    fit's covariance; the verdict (quality).
@@ -31,7 +31,6 @@ from control_core.identification.arm_fit import (
     ArmFit,
     activation,
     fit_equation_error,
-    refine_output_error,
     simulate_angle,
 )
 from control_core.identification.quality import (
@@ -155,18 +154,14 @@ def identify_model(
     record: IdentificationRecord,
     *,
     fit_fraction: float = DEFAULT_FIT_FRACTION,
-    refine: bool = False,
     arm_model: str = DEFAULT_ARM_MODEL,
 ) -> IdentificationResult:
     """Estimate the Table I parameters from ``record`` (module docstring); never raises for a
     poor record: the verdict is then ``redo`` with the reason.
 
-    ``arm_model``: the arm the refinement and the validation simulate, ``"continuous"`` (eq. 6
+    ``arm_model``: the arm the fit and the validation simulate, ``"continuous"`` (eq. 6
     solved exactly between samples: a subject's arm) or ``"euler"`` (eqs. 20-21: a record of the
-    Euler nominal plant). ``refine=True`` refines the Table I values on the free-run
-    simulation error after the linear least squares, the other terms held: with the
-    regression discretised as the arm is and a found on the simulation error it gained nothing
-    on the virtual subjects, so it is off by default.
+    Euler nominal plant).
     """
     make_arm(arm_model, PRESETS["table-1b"].plant)  # an unknown model fails before any fit
     within("fit_fraction", fit_fraction, 0.0, 1.0, low_open=True, high_open=True)
@@ -218,17 +213,6 @@ def identify_model(
         arm_model,
         theta_max_bounds,
     )
-    if refine:
-        arm = refine_output_error(
-            arm,
-            theta[fit],
-            theta_dot[fit],
-            recruitment[0][fit],
-            recruitment[1][fit],
-            record.Ta,
-            arm_model,
-            theta_max_bounds,
-        )
     estimates = {name: arm.value(name) for name in ARM_FIELDS} | b
     errors = {name: arm.standard_error(name) for name in ARM_FIELDS}
     r_squared = {name: loop.r_squared for name, loop in loops.items()}
