@@ -146,11 +146,11 @@ def test_the_fit_shown_is_the_services_and_accepting_it_activates_it(
     body = {"store_redo": True}
     stored = api.ok(api.post(f"/sessions/{second}/identification", Role.CLINICIAN, body), 201)
     quality = stored["provenance"]["quality"]
-    assert quality["verdict"] == "usable"
+    assert quality["verdict"] == "good"
     numbers = panel.fit_view.numbers.content
     assert numbers.startswith(
-        "**Verdict: usable**: use it with care: the controller will work, but a longer or "
-        f"richer excitation would help.\nReason: {quality['reason']}.\n"
+        "**Verdict: good**: use it: the model predicts the held-out angle closely and every "
+        f"parameter is well determined.\nReason: {quality['reason']}.\n"
     )
     assert (
         f"Held-out NRMSE of θ {quality['nrmse']:.3f} on {quality['n_validation']} ticks, "
@@ -210,8 +210,8 @@ def test_the_fit_shown_is_the_services_and_accepting_it_activates_it(
     method, by = "station identification of a recorded session", "clin"
     nrmse = f"{quality['nrmse']:.3f}"
     assert [row[1:3] + row[4:] for row in listed] == [
-        [method, by, str(second), "usable", nrmse],
-        [method, by, str(second), "usable", nrmse],
+        [method, by, str(second), "good", nrmse],
+        [method, by, str(second), "good", nrmse],
         ["simulation", "clin", "–", "–", "–"],
     ]
 
@@ -236,7 +236,7 @@ def test_a_viewer_sees_a_fit_but_can_neither_start_nor_accept(
         assert step.start.disabled
         step.session_id = session_id  # as if this tab had run it
         panel.update()
-        assert panel.fit_view.numbers.content.startswith("**Verdict: usable**")
+        assert panel.fit_view.numbers.content.startswith("**Verdict: good**")
         assert step.accept is not None
         assert step.accept.disabled
         panel.accept(step)  # a forged click
@@ -280,16 +280,12 @@ ONE_SIDED = {
     "phases": [
         {
             **EXCITATION,
-            "reference": {
-                "shape": "steps",
-                "levels_rad": [0.0, 0.2, 0.05, 0.15, 0.0, 0.25, 0.1],
-                "step_duration_s": 6.0,
-            },
+            "reference": {"shape": "steps", "levels_rad": [0.1, 0.15], "step_duration_s": 20.0},
             "Tcc_d": 0.0,
         }
     ]
 }
-"""Angles ≥ 0 only, without co-contraction: muscle 2 hardly works (a ``redo``)."""
+"""Two holds at angles > 0, without co-contraction: muscle 2 never works (a ``redo``)."""
 
 
 def test_a_redo_verdict_cannot_be_accepted(api: StationApi, tab: Tab) -> None:
@@ -305,7 +301,7 @@ def test_a_redo_verdict_cannot_be_accepted(api: StationApi, tab: Tab) -> None:
     numbers = panel.fit_view.numbers.content
     assert numbers.startswith(
         "**Verdict: redo**: do not use it: run the identification again.\n"
-        "Reason: ks2_J is poorly determined (standard error "
+        "Reason: muscle 2 was not excited (r_λ2 standard deviation 0.000 < 0.03 in the fit part)."
     )
     assert step.status.content.endswith(" Its verdict says to redo it.")
     assert step.accept is not None
@@ -314,9 +310,7 @@ def test_a_redo_verdict_cannot_be_accepted(api: StationApi, tab: Tab) -> None:
     assert not step.redo.disabled
     panel.accept(step)  # a forged click: the service refuses it
     (error,) = context.errors
-    assert error.startswith(
-        "Accept the identification: refused: store_redo: the identification's verdict is "
-        "'redo' (ks2_J is poorly determined"
-    )
+    assert error.startswith("Accept the identification: refused: session ")
+    assert "gives no usable model: muscle 2 was not excited" in error
     assert [v["version"] for v in versions(api, code)["versions"]] == [1]
     assert panel.steps[CONTROL].needs == [PENDING]
