@@ -72,7 +72,8 @@ STUCK_SPEED_RAD_S = 0.005
 """Below this low-passed speed the arm is taken to stick (static friction) and, with
 :data:`STUCK_MARGIN_SAMPLES` either side (the filter spreads the stuck rows' error), the rows
 are left out; it is also the dead-band of sgn θ̇. On the sticky virtual subject (breakaway
-0.3 rad/s²) keeping those rows biased Km/J by −17 %, leaving them out by −7 %."""
+0.3 rad/s²) keeping those rows biased Km/J by −12 % and Rm/J by +9 %, leaving them out by
+−6 % and +5 %."""
 
 STUCK_MARGIN_SAMPLES = 6
 
