@@ -17,6 +17,7 @@ from control_core.identification import (
     identify_model,
     velocity_from_angle,
 )
+from control_core.identification.arm_fit import UNMODELLED_FIELDS
 from control_core.identification.quality import NRMSE_GOOD, judge
 from control_core.parameters import PRESETS, PlantParameters
 from control_core.plant import NominalPlant
@@ -105,7 +106,8 @@ def test_the_held_out_traces_are_the_last_rows(table_1b_result: IdentificationRe
 
 def test_the_document_has_the_parameter_file_fields(table_1b_result: IdentificationResult) -> None:
     document = table_1b_result.to_dict()
-    assert list(document) == [*PARAMETER_FIELDS, "quality"]
+    assert list(document) == [*PARAMETER_FIELDS, "quality", "unmodelled"]
+    assert list(document["unmodelled"]) == list(UNMODELLED_FIELDS)
     assert document["Km_J"] == table_1b_result.estimates["Km_J"]
     assert document["quality"]["verdict"] == "good"
     assert 0.0 < document["quality"]["nrmse"] < NRMSE_GOOD
@@ -198,3 +200,9 @@ def test_the_verdict_thresholds(
     got, why = judge(nrmse, errors, loops)
     assert got is verdict
     assert reason in why
+
+
+def test_a_theta_max_held_on_its_bound_is_at_best_usable() -> None:
+    got, why = judge(0.05, GOOD_ERRORS, GOOD_LOOPS, ("theta_max2",))
+    assert got is Verdict.USABLE
+    assert why == "not good: theta_max2 held at the bound of its plausible range"

@@ -36,7 +36,8 @@ from web.panels.identification_step import PARAMETER_LABELS, identification_prot
 Tab = tuple[GuidedSessionPanel, RecordingContext]
 PENDING = "needs the identification accepted (or redone, then accepted)"
 SEGMENT_S = 6.0
-"""Six segments of 6 s: a 36 s phase, enough for a ``usable`` fit, quick on the virtual clock."""
+"""Six segments of 6 s: a 36 s phase, quick on the virtual clock; its expected verdict is
+``usable`` (from the duration alone), and the simulated subject's fit is ``good``."""
 FIT_WAIT_S = 120.0
 """The station's fit takes seconds; on a loaded 2-core machine, tens of them."""
 
@@ -181,19 +182,19 @@ def test_accept_activates_the_version_the_phase_stored(api: StationApi, tab: Tab
 
     wait_until(shown, FIT_WAIT_S, what="the stored version in the step")
     quality = stored["provenance"]["quality"]
-    assert quality["verdict"] == "usable"
+    assert quality["verdict"] == "good"
     assert step.status.content == (
         f"Session {session_id} finished: the protocol completed. Version v2 is stored, "
         "inactive. Accept it (v2 becomes the active model) or redo it."
     )
     events = api.ok(api.get(f"/sessions/{session_id}/events"))
     (outcome,) = [event for event in events if event["kind"] == OUTCOME_EVENT]
-    assert outcome["data"] == {"version": 2, "verdict": "usable"}
+    assert outcome["data"] == {"version": 2, "verdict": "good"}
 
     numbers = panel.fit_view.numbers.content
     assert numbers.startswith(
-        "**Version v2, verdict: usable**: use it with care: the controller will work, but a "
-        f"longer or richer excitation would help.\nReason: {quality['reason']}.\n"
+        "**Version v2, verdict: good**: use it: the model predicts the held-out angle closely "
+        f"and every parameter is well determined.\nReason: {quality['reason']}.\n"
     )
     assert (
         f"Held-out NRMSE of θ {quality['nrmse']:.3f} on {quality['n_validation']} ticks, "
@@ -270,7 +271,7 @@ def test_a_researcher_sees_the_version_wait_for_a_clinician(
         step = panel.steps[IDENTIFY]
         step.session_id = session_id  # as if this tab had run it
         panel.update()
-        assert panel.fit_view.numbers.content.startswith("**Version v2, verdict: usable**")
+        assert panel.fit_view.numbers.content.startswith("**Version v2, verdict: good**")
         assert step.status.content.endswith(
             " Version v2 is stored, inactive: activating a model is a clinician's decision "
             "(it waits for one); a clinician accepts it here or activates it in the Subject "
@@ -301,7 +302,7 @@ def test_a_viewer_sees_the_result_but_can_neither_start_nor_accept(
         assert step.start.disabled
         step.session_id = session_id
         panel.update()
-        assert panel.fit_view.numbers.content.startswith("**Version v2, verdict: usable**")
+        assert panel.fit_view.numbers.content.startswith("**Version v2, verdict: good**")
         assert step.accept is not None
         assert step.accept.disabled
         panel.accept(step)
@@ -392,6 +393,6 @@ def test_the_publishers_frames_bring_the_stored_version_to_the_tab(
         )
         assert step.accept is not None
         assert not step.accept.disabled
-        assert panel.fit_view.numbers.content.startswith("**Version v2, verdict: usable**")
+        assert panel.fit_view.numbers.content.startswith("**Version v2, verdict: good**")
     finally:
         ui.stop()
