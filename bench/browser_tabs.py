@@ -18,8 +18,15 @@ import time
 from playwright.sync_api import Browser, Locator, Page
 
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_FLAGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader"]
-"""No sandbox (containers, root), and WebGL in software (no GPU)."""
+CHROMIUM_FLAGS = [
+    "--no-sandbox",
+    "--enable-unsafe-swiftshader",
+    "--use-angle=swiftshader",
+    "--disable-gpu-compositing",
+]
+"""No sandbox (containers, root), WebGL in software (no GPU), and the page composited in
+software, as chromium does on its own when it has no GPU (headless, it would composite with
+the software GL instead: about 65 ms of CPU per frame of a 1280 × 800 page, measured)."""
 PAGE_TIMEOUT_MS = 120_000
 """Bound on each wait for the page (viser's client decodes itself, then the socket connects)."""
 OFFSET_READINGS = 5
@@ -66,6 +73,23 @@ RECORD_CHANGES_JS = """
 (``painted``: the value on screen) and every :data:`SAMPLE_MS` (``in the page``)."""
 
 
+COUNT_3D_FRAMES_JS = """
+(() => {
+  window.__frames3d = [];
+  const clear = WebGL2RenderingContext.prototype.clear;
+  WebGL2RenderingContext.prototype.clear = function (mask) {
+    if (mask & this.COLOR_BUFFER_BIT) {
+      window.__frames3d.push(performance.timeOrigin + performance.now());
+    }
+    return clear.call(this, mask);
+  };
+})();
+"""
+"""Installed before the page's own scripts: records the page time of every clear of a WebGL2
+colour buffer, which three.js does once per frame it draws of the 3D view (and once per shadow
+map it renders), so their count tells how often the page redrew it. It only counts."""
+
+
 def labelled_input(scope: Page | Locator, label: str) -> Locator:
     """The input of the row labelled exactly ``label`` (in ``scope``: the page or a folder).
 
@@ -98,14 +122,19 @@ def enter(field: Locator, text: str) -> None:
 
 
 def logged_in_page(browser: Browser, port: int, username: str, password: str) -> Page:
-    """A new tab (a context of its own) of the UI on ``port``, logged in through the form."""
-    page = browser.new_context(viewport={"width": 1280, "height": 800}).new_page()
+    """A new tab (a context of its own) of the UI on ``port``, logged in through the form, once
+    it has drawn its 3D view (until chromium has compiled the view's shaders, in software here,
+    the page draws nothing: tens of seconds on a busy small machine)."""
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    context.add_init_script(COUNT_3D_FRAMES_JS)
+    page = context.new_page()
     page.set_default_timeout(PAGE_TIMEOUT_MS)
     page.goto(f"http://127.0.0.1:{port}/")
     enter(labelled_input(page, "Username"), username)
     enter(labelled_input(page, "Password"), password)
     page.get_by_role("button", name="Log in", exact=True).click()
     page.get_by_role("button", name="EMERGENCY STOP", exact=True).wait_for()
+    page.wait_for_function("window.__frames3d.length > 0", timeout=PAGE_TIMEOUT_MS)
     return page
 
 
@@ -123,6 +152,13 @@ def _page_clock_offset_s(page: Page) -> float:
         after = time.monotonic()
         readings.append((after - before, page_s - (before + after) / 2))
     return min(readings)[1]
+
+
+def frames_3d(page: Page) -> list[float]:
+    """When (monotonic s) the page drew a frame of its 3D view (:data:`COUNT_3D_FRAMES_JS`)."""
+    offset = _page_clock_offset_s(page)
+    times: list[float] = page.evaluate("window.__frames3d")
+    return [float(page_ms) / 1e3 - offset for page_ms in times]
 
 
 def shown_values(page: Page) -> dict[str, list[tuple[float, float]]]:

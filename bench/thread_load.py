@@ -75,3 +75,55 @@ class GcPauses:
 
     def within(self, window: tuple[float, float]) -> list[tuple[float, int, float]]:
         return [pause for pause in self.pauses if window[0] <= pause[0] < window[1]]
+
+
+def process_kind(pid: int) -> str:
+    """What a process is: chromium's ``--type=`` of it (``renderer``, ``gpu-process``, …),
+    ``browser`` for chromium's main process, else the program's name. (Chromium rewrites its
+    children's command lines into one string, so the flag is looked for in all of it.)"""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as cmdline:
+            command = cmdline.read().decode(errors="replace").replace("\0", " ")
+    except OSError:
+        return "gone"
+    found = re.search(r"--type=(\S+)", command)
+    if found:
+        return found.group(1)
+    program = os.path.basename(command.split(" ", 1)[0])
+    return "browser" if program.startswith("chrom") else program
+
+
+def process_tree_cpu_s(root: int) -> dict[int, tuple[str, float]]:
+    """Per process of ``root`` and its descendants: its kind (:func:`process_kind`) and CPU
+    seconds (user + system of all its threads) so far."""
+    parents: dict[int, int] = {}
+    cpu: dict[int, float] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as stat:
+                fields = stat.read().rsplit(")", 1)[1].split()
+        except OSError:  # ended meanwhile
+            continue
+        parents[int(entry)] = int(fields[1])
+        cpu[int(entry)] = (int(fields[11]) + int(fields[12])) / CLOCK_TICKS_PER_S
+    tree, frontier = {root}, [root]
+    while frontier:
+        parent = frontier.pop()
+        children = [pid for pid, ppid in parents.items() if ppid == parent and pid not in tree]
+        tree.update(children)
+        frontier += children
+    return {pid: (process_kind(pid), cpu[pid]) for pid in tree if pid in cpu}
+
+
+def process_cpu_share(
+    before: Mapping[int, tuple[str, float]], after: Mapping[int, tuple[str, float]], span_s: float
+) -> dict[str, float]:
+    """Per kind of process, the share of one core its processes used between two
+    :func:`process_tree_cpu_s` readings (a process started meanwhile counts from zero)."""
+    shares: dict[str, float] = {}
+    for pid, (kind, cpu_s) in after.items():
+        used = cpu_s - (before[pid][1] if pid in before else 0.0)
+        shares[kind] = shares.get(kind, 0.0) + used / span_s
+    return shares

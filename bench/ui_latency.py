@@ -54,11 +54,18 @@ from tqdm import tqdm
 from bench.browser_tabs import (
     CHROMIUM,
     CHROMIUM_FLAGS,
+    frames_3d,
     logged_in_page,
     record_changes,
     shown_values,
 )
-from bench.thread_load import GcPauses, cpu_share, thread_cpu_s
+from bench.thread_load import (
+    GcPauses,
+    cpu_share,
+    process_cpu_share,
+    process_tree_cpu_s,
+    thread_cpu_s,
+)
 from bench.viser_tab_client import TabClient
 from control_core.parameters import parameter_set_to_mapping
 from control_core.pipeline import PHASE_CODES, PipelinePhase
@@ -114,10 +121,11 @@ def _limits(channel: int, muscle: str) -> dict[str, Any]:
 
 
 def socket_tabs_process(
-    port: int, tabs: int, password: str, connected: Any, stop: Any, results: Any
+    port: int, tabs: int, password: str, connected: Any, stop: Any, results: Any, nice: int
 ) -> None:
-    """``tabs`` protocol clients until ``stop`` (manager proxies); puts each one's arrivals
-    (the series ``arrived``)."""
+    """``tabs`` protocol clients until ``stop`` (manager proxies), at niceness ``nice``; puts
+    each one's arrivals (the series ``arrived``)."""
+    os.nice(nice)
     clients = [
         TabClient(
             f"ws://127.0.0.1:{port}", f"http://127.0.0.1:{port}", USERNAME, password, THETA_LABEL
@@ -135,14 +143,16 @@ def socket_tabs_process(
     stop.wait()
     for client in clients:
         client.stop()
-        results.put({"arrived": client.arrivals})
+        results.put({"shown": {"arrived": client.arrivals}, "frames_3d": []})
 
 
 def browser_tabs_process(
-    port: int, tabs: int, password: str, connected: Any, stop: Any, results: Any
+    port: int, tabs: int, password: str, connected: Any, stop: Any, results: Any, nice: int
 ) -> None:
-    """``tabs`` chromium pages until ``stop``; puts each one's changes of the shown θ (the
-    series ``painted`` and ``in the page``: bench/browser_tabs.py)."""
+    """``tabs`` chromium pages until ``stop``, chromium's processes at niceness ``nice``; puts
+    each one's changes of the shown θ (the series ``painted`` and ``in the page``:
+    bench/browser_tabs.py)."""
+    os.nice(nice)  # chromium's processes inherit it
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
         try:
@@ -152,20 +162,22 @@ def browser_tabs_process(
             connected.set()
             stop.wait()
             for page in pages:
-                results.put(shown_values(page))
+                results.put({"shown": shown_values(page), "frames_3d": frames_3d(page)})
         finally:
             browser.close()
 
 
 @dataclass(frozen=True, slots=True)
 class Window:
-    """One measured window: its span (monotonic s), its ticks, its threads' CPU and gc."""
+    """One measured window: its span (monotonic s), its ticks, its threads' CPU and gc, and the
+    CPU of the tabs' processes per kind (share of one core)."""
 
     label: str
     span: tuple[float, float]
     ticks: np.ndarray
     cpu: dict[str, float]
     gc_pauses: list[tuple[float, int, float]]
+    tab_processes: dict[str, float]
 
     @property
     def seconds(self) -> float:
@@ -235,18 +247,22 @@ class Bench:
                 time.sleep(1.0)
                 progress.update()
 
-    def measure(self, label: str, seconds: float) -> Window:
-        """``seconds`` of the running session, with a progress bar."""
+    def measure(self, label: str, seconds: float, tabs_pid: int | None = None) -> Window:
+        """``seconds`` of the running session, with a progress bar; with ``tabs_pid``, also the
+        CPU of that process and its descendants (the tabs)."""
         before = thread_cpu_s(self.thread_names)
+        tabs_before = {} if tabs_pid is None else process_tree_cpu_s(tabs_pid)
         span = _wait(seconds, label)
         share = cpu_share(before, thread_cpu_s(self.thread_names), span[1] - span[0])
+        tabs_after = {} if tabs_pid is None else process_tree_cpu_s(tabs_pid)
+        tab_processes = process_cpu_share(tabs_before, tabs_after, span[1] - span[0])
         ring = self.ring
         rows = ring.read(max(ring.written - ring.capacity, 0)).rows
         wake = rows[:, ring.column("wake_s")]
         ticks = rows[(wake >= span[0]) & (wake < span[1])]
         if len(ticks) < MIN_TICKS_SHARE * (span[1] - span[0]) / SAMPLE_PERIOD_S:
             raise SystemExit(f"{label}: the loop ran only {len(ticks)} ticks; did it stop?")
-        return Window(label, span, ticks, share, self.gc.within(span))
+        return Window(label, span, ticks, share, self.gc.within(span), tab_processes)
 
 
 def _wait(seconds: float, label: str) -> tuple[float, float]:
@@ -293,6 +309,12 @@ def main() -> None:
         "--polls-out-of-step",
         action="store_true",
         help="the live publisher's polls not in step with the ticks (to compare the lateness)",
+    )
+    parser.add_argument(
+        "--tabs-nice",
+        type=int,
+        default=0,
+        help="niceness of the tabs' process and its children (19: below the station's server)",
     )
     parser.add_argument(
         "--connect-timeout",
@@ -344,7 +366,7 @@ def run(args: argparse.Namespace, bench: Bench) -> None:
         connected, stop, results = manager.Event(), manager.Event(), manager.Queue()
         tabs = context.Process(
             target=target,
-            args=(bench.ui.port, args.tabs, PASSWORD, connected, stop, results),
+            args=(bench.ui.port, args.tabs, PASSWORD, connected, stop, results, args.tabs_nice),
             daemon=True,  # ended with the bench, also when it gives up on them
         )
         tabs.start()
@@ -359,15 +381,16 @@ def run(args: argparse.Namespace, bench: Bench) -> None:
                     )
                 progress.update()
         _wait(SETTLE_S, "tabs settling")
-        loaded = bench.measure(f"{args.tabs} tabs", args.duration)
+        loaded = bench.measure(f"{args.tabs} tabs", args.duration, tabs.pid)
         stop.set()
-        shown = [results.get(timeout=60.0) for _ in range(args.tabs)]
+        per_tab = [results.get(timeout=60.0) for _ in range(args.tabs)]
         tabs.join(30.0)
     timing = bench.station.timing_statistics()  # while it runs: the mitigations in effect
     bench.post(f"/sessions/{session_id}/stop")
     kind = "chromium pages" if args.browser else "protocol clients (no browser)"
     print(
-        f"session {session_id}: {args.tabs} tabs ({kind}), {args.duration:.0f} s per window; "
+        f"session {session_id}: {args.tabs} tabs ({kind}, nice {args.tabs_nice}), "
+        f"{args.duration:.0f} s per window; "
         f"load average (1/5/15 min) {load_before} before, {_load()} after, "
         f"{os.cpu_count()} CPUs"
     )
@@ -377,7 +400,8 @@ def run(args: argparse.Namespace, bench: Bench) -> None:
         f"{'NOT in step' if args.polls_out_of_step else 'in step'} with the ticks; "
         f"WebSocket rows every {DECIMATION}rd tick"
     )
-    report(bench.ring, baseline, loaded, shown, timing)
+    shown = [tab["shown"] for tab in per_tab]
+    report(bench.ring, baseline, loaded, shown, [tab["frames_3d"] for tab in per_tab], timing)
 
 
 def report(
@@ -385,6 +409,7 @@ def report(
     baseline: Window,
     loaded: Window,
     shown: list[dict[str, list[tuple[float, float]]]],
+    frames: list[list[float]],
     timing: dict[str, float],
 ) -> None:
     """The figures and the goals; a tab's first series (``arrived``, or a browser's
@@ -408,6 +433,12 @@ def report(
                 f"{k:4d} {series:>12} {len(within):8d} {len(within) / loaded.seconds:8.2f} "
                 f"{len(found):8d} {_ms(found, 50):10.1f} {_ms(found, 95):8.1f}"
             )
+    if any(frames):
+        drawn = [sum(loaded.span[0] <= t < loaded.span[1] for t in tab) for tab in frames]
+        print(
+            "3D view drawn per tab (frames/s): "
+            + ", ".join(f"{count / loaded.seconds:.1f}" for count in drawn)
+        )
     rounded = np.round(loaded.ticks[:, theta], 3)
     still = float(np.mean(rounded[POLL_TICKS:] == rounded[:-POLL_TICKS]))
     print(
@@ -448,6 +479,14 @@ def report(
             f"gc, {window.label}: {len(pauses)} collections, {sum(pauses) * 1e3:.1f} ms in all, "
             f"longest {max(pauses, default=0.0) * 1e3:.2f} ms"
         )
+    tabs_cpu = sum(loaded.tab_processes.values())
+    print(
+        f"\nthe tabs' processes, {loaded.label}: CPU in % of one core "
+        f"({tabs_cpu:.1%} in all, {tabs_cpu / len(shown):.1%} per tab)"
+    )
+    for kind, share in sorted(loaded.tab_processes.items(), key=lambda item: -item[1]):
+        if share >= 0.001:
+            print(f"{kind:>22} {share:9.1%}")
     change = _ms(loaded.ticks[:, late], 99) - _ms(baseline.ticks[:, late], 99)
     delay_p95 = _ms(all_delays, 95)
     goals = [

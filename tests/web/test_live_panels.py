@@ -322,6 +322,30 @@ def test_the_arm_view_follows_theta_and_the_recruitment(
     np.testing.assert_allclose(arc.points[[0, -1]], arm_view.range_arc(low, high)[[0, -1]])  # type: ignore[attr-defined]
 
 
+def test_the_arm_view_moves_at_most_once_a_move_period(
+    api: StationApi, tab: OpenTab, running: int
+) -> None:
+    context, _ = tab(Role.VIEWER)
+    panel = arm_view.build(context)
+    frame = frame_of(api.station)
+    t = float(frame.window["t"][-1])
+
+    def at(seconds: float, theta: float) -> LiveFrame:
+        """The frame with its newest tick ``seconds`` after ``t``, at ``theta``."""
+        window = {name: column.copy() for name, column in frame.window.items()}
+        window["t"][-1], window["theta"][-1] = t + seconds, theta
+        return replace(frame, window=window)
+
+    panel.refresh(at(0.0, 0.1))
+    np.testing.assert_allclose(panel._arm.wxyz, yaw(0.1))
+    panel.refresh(at(arm_view.MOVE_PERIOD_S - 0.036, 0.2))  # a poll before the period ends
+    np.testing.assert_allclose(panel._arm.wxyz, yaw(0.1))
+    panel.refresh(at(arm_view.MOVE_PERIOD_S, 0.3))
+    np.testing.assert_allclose(panel._arm.wxyz, yaw(0.3))
+    panel.refresh(at(-t, 0.05))  # a new session's first tick (t = 0) moves it at once
+    np.testing.assert_allclose(panel._arm.wxyz, yaw(0.05))
+
+
 def test_before_any_session_the_panels_show_nothing_and_cannot_act(
     api: StationApi, tab: OpenTab
 ) -> None:

@@ -43,6 +43,13 @@ CAMERA_POSITION = (0.15, -0.05, 1.0)
 view's up direction (+z, viser's default) from being parallel to the line of sight."""
 CAMERA_LOOK_AT = (0.15, 0.0, 0.0)
 
+MOVE_PERIOD_S = 0.5
+"""The scene moves at most this often (the ticks' session time): twice a second, a choice.
+After every change of its scene viser's client redraws the 3D view continuously for 250 ms,
+and a browser without a GPU draws it in software: moved at every poll (13.9 Hz), the view was
+never idle and three such tabs took both of a 2-CPU machine's cores. The live plots and
+numbers show θ at every poll; the view shows where the arm is at a glance."""
+
 
 def arm_direction(theta_rad: float) -> tuple[float, float, float]:
     """The unit vector from the shoulder along the upper arm at ``theta_rad``."""
@@ -100,6 +107,10 @@ class ArmView:
         camera.position = CAMERA_POSITION
         camera.look_at = CAMERA_LOOK_AT
         scene = self._scene
+        # Lit by viser's default lights alone, with no shadows nor environment map: seen from
+        # above they add nothing, and a browser without a GPU spends most of a frame on them.
+        scene.configure_default_lights(cast_shadow=False)
+        scene.configure_environment_map(hdri=None)
         scene.add_icosphere(f"{ROOT}/shoulder", radius=0.04, color=ARM_COLOUR)
         self._arm = scene.add_frame(f"{ROOT}/arm", show_axes=False)
         self._ghost = scene.add_frame(f"{ROOT}/ghost", show_axes=False)
@@ -125,8 +136,17 @@ class ArmView:
         self._range_of: tuple[float, float] | None = None
         self._shown: dict[str, float] = {}
         self._colours = [RELAXED, RELAXED]
+        self._moved_at: float | None = None
 
     def refresh(self, frame: LiveFrame) -> None:
+        t = newest(frame.window, "t")
+        if (
+            t is not None
+            and self._moved_at is not None
+            and 0.0 <= t - self._moved_at < MOVE_PERIOD_S
+        ):
+            return  # moved less than a period ago (a new session's ticks start again from 0)
+        self._moved_at = t
         with self._client.atomic():  # the arm, its ghost and colours move together
             self._update(frame)
 
