@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 
-from playwright.sync_api import Browser, Locator, Page
+from playwright.sync_api import Browser, CDPSession, Locator, Page
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_FLAGS = [
@@ -152,6 +152,27 @@ def _page_clock_offset_s(page: Page) -> float:
         after = time.monotonic()
         readings.append((after - before, page_s - (before + after) / 2))
     return min(readings)[1]
+
+
+MAIN_THREAD_METRICS = ("TaskDuration", "ScriptDuration", "LayoutDuration", "RecalcStyleDuration")
+"""Chromium's running totals (s) of the page's main thread: all its tasks, and of them
+JavaScript, layout and style."""
+
+
+def main_thread_metrics(page: Page) -> CDPSession:
+    """A devtools session of ``page`` reporting its :data:`MAIN_THREAD_METRICS`."""
+    session = page.context.new_cdp_session(page)
+    session.send("Performance.enable")
+    return session
+
+
+def main_thread_seconds(session: CDPSession) -> dict[str, float]:
+    """The page's :data:`MAIN_THREAD_METRICS` so far (s), and its clock (``Timestamp``, s)."""
+    metrics = session.send("Performance.getMetrics")["metrics"]
+    wanted = (*MAIN_THREAD_METRICS, "Timestamp")
+    return {
+        metric["name"]: float(metric["value"]) for metric in metrics if metric["name"] in wanted
+    }
 
 
 def frames_3d(page: Page) -> list[float]:

@@ -54,8 +54,11 @@ from tqdm import tqdm
 from bench.browser_tabs import (
     CHROMIUM,
     CHROMIUM_FLAGS,
+    MAIN_THREAD_METRICS,
     frames_3d,
     logged_in_page,
+    main_thread_metrics,
+    main_thread_seconds,
     record_changes,
     shown_values,
 )
@@ -143,7 +146,7 @@ def socket_tabs_process(
     stop.wait()
     for client in clients:
         client.stop()
-        results.put({"shown": {"arrived": client.arrivals}, "frames_3d": []})
+        results.put({"shown": {"arrived": client.arrivals}, "frames_3d": [], "main_thread": {}})
 
 
 def browser_tabs_process(
@@ -159,10 +162,22 @@ def browser_tabs_process(
             pages = [logged_in_page(browser, port, USERNAME, password) for _ in range(tabs)]
             for page in pages:
                 record_changes(page, THETA_LABEL)
+            sessions = [main_thread_metrics(page) for page in pages]
+            before = [main_thread_seconds(session) for session in sessions]
             connected.set()
             stop.wait()
-            for page in pages:
-                results.put({"shown": shown_values(page), "frames_3d": frames_3d(page)})
+            for page, session, start in zip(pages, sessions, before, strict=True):
+                end = main_thread_seconds(session)
+                span = end["Timestamp"] - start["Timestamp"]
+                results.put(
+                    {
+                        "shown": shown_values(page),
+                        "frames_3d": frames_3d(page),
+                        "main_thread": {
+                            name: (end[name] - start[name]) / span for name in MAIN_THREAD_METRICS
+                        },
+                    }
+                )
         finally:
             browser.close()
 
@@ -402,6 +417,13 @@ def run(args: argparse.Namespace, bench: Bench) -> None:
     )
     shown = [tab["shown"] for tab in per_tab]
     report(bench.ring, baseline, loaded, shown, [tab["frames_3d"] for tab in per_tab], timing)
+    if args.browser:
+        print("\neach page's main thread from login to the end, in % of one core")
+        print(f"{'tab':>4} " + " ".join(f"{name:>20}" for name in MAIN_THREAD_METRICS))
+        for k, tab in enumerate(per_tab):
+            print(
+                f"{k:4d} " + " ".join(f"{tab['main_thread'][n]:20.1%}" for n in MAIN_THREAD_METRICS)
+            )
 
 
 def report(

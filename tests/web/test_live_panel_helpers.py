@@ -33,7 +33,7 @@ from web.panels.live_control import (
     slider_bounds,
     steering_refusal,
 )
-from web.panels.live_plots import uplot_data
+from web.panels.live_plots import Series, newest_values_html, uplot_data
 from web.panels.live_values import newest
 from web.panels.session_facts import SessionFact
 
@@ -59,6 +59,17 @@ def test_uplot_data_of_an_empty_window_is_one_point_that_draws_nothing() -> None
     assert [len(array) for array in data] == [1, 1, 1, 1]
     assert data[0][0] == 0.0
     assert all(math.isnan(array[0]) for array in data[1:])
+
+
+def test_the_newest_values_are_a_table_of_titles_and_three_decimals() -> None:
+    series = (Series("Td", "Td", "rad/s²", "#d62728"), Series("T_est", "T<est>", "1", "#1f77b4"))
+    table = newest_values_html(
+        series, {"Td": np.array([1.0, -0.12345]), "T_est": np.array([2.0, math.nan])}
+    )
+    assert table.count("<tr>") == 2
+    assert '<td>Td (rad/s²)</td><td style="text-align: right">-0.123</td>' in table
+    assert '<td>T&lt;est&gt; (1)</td><td style="text-align: right">—</td>' in table  # escaped, lost
+    assert newest_values_html(series, {}).count("—") == 2  # before any tick
 
 
 def test_newest_skips_lost_measurements() -> None:

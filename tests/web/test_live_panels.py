@@ -112,12 +112,19 @@ def test_live_plots_show_the_window_and_the_newest_numbers(
         assert {len(series) for series in chart.data} == {ticks}
         assert chart.data[0][-1] == 0.0
         np.testing.assert_array_equal(chart.data[1], frame.window[fields[0]])
-    numbers = {series.title: number for number, series in panel._numbers}
-    assert "θ (rad)" not in numbers  # the session-control panel's live number
-    assert numbers["θ_ref (rad)"].value == round(float(frame.window["theta_ref"][-1]), 3)
-    assert numbers["θ_ref (rad)"].step == 0.001  # three decimals
-    assert numbers["current ch 1 (mA)"].value == round(
-        float(frame.window["stim_current_mA1"][-1]), 3
+    tables = {
+        series.title: values.content for values, numbered in panel._values for series in numbered
+    }
+    assert "θ (rad)" not in tables  # the session-control panel's live number
+    theta_ref = float(frame.window["theta_ref"][-1])
+    assert (
+        f'<td>θ_ref (rad)</td><td style="text-align: right">{theta_ref:.3f}</td>'
+        in (tables["θ_ref (rad)"])
+    )
+    current = float(frame.window["stim_current_mA1"][-1])
+    assert (
+        f'<td>current ch 1 (mA)</td><td style="text-align: right">{current:.3f}</td>'
+        in (tables["current ch 1 (mA)"])
     )
     api.station.run_virtual(max_ticks=WINDOW_TICKS)
     later = frame_of(api.station)

@@ -43,12 +43,15 @@ CAMERA_POSITION = (0.15, -0.05, 1.0)
 view's up direction (+z, viser's default) from being parallel to the line of sight."""
 CAMERA_LOOK_AT = (0.15, 0.0, 0.0)
 
-MOVE_PERIOD_S = 0.5
-"""The scene moves at most this often (the ticks' session time): twice a second, a choice.
+MOVE_PERIOD_S = 1.0
+"""The scene moves at most this often (the ticks' session time): once a second, a choice.
 After every change of its scene viser's client redraws the 3D view continuously for 250 ms,
-and a browser without a GPU draws it in software: moved at every poll (13.9 Hz), the view was
-never idle and three such tabs took both of a 2-CPU machine's cores. The live plots and
-numbers show θ at every poll; the view shows where the arm is at a glance."""
+and a browser without a GPU draws it in software (about a quarter of a second of one core per
+change): moved at every poll (13.9 Hz), the view was never idle and three such tabs took both
+of a 2-CPU machine's cores. Moved twice a second, chromium's GPU process drew three tabs' views
+with 42-50 % of a core, once a second with 36-44 % (it also draws each view once a second
+unasked). The live plots and numbers show θ at every poll; the view shows where the arm is at
+a glance."""
 
 
 def arm_direction(theta_rad: float) -> tuple[float, float, float]:

@@ -1,14 +1,17 @@
 """Live plots: the last 10 s of the session's angle, torques, recruitment and stimulation.
 
 One uPlot chart per quantity group (:data:`PLOTS`), x = seconds before the newest tick, and
-under each chart the newest value of every series, a number labelled with its unit and shown
-with three decimals (its step, 0.001). uPlot has
-no append: each refresh resends the window (about 280 ticks per series), so a chart is only
-resent when a new tick arrived, and viser coalesces what a slow tab has not taken yet.
+under each chart the newest value of every series, labelled with its unit and shown with three
+decimals, in one small read-only table (one HTML element: a browser redraws it far more cheaply
+than one number input per value, which cost each tab about half its scripting time at every
+refresh). uPlot has no append: each refresh resends the window (about 280 ticks per series),
+so a chart is only resent when a new tick arrived, and viser coalesces what a slow tab has not
+taken yet.
 """
 
 from __future__ import annotations
 
+import html
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import cast
@@ -19,7 +22,6 @@ from viser import uplot
 from viser._messages import GuiUplotProps
 
 from web.panel_context import LiveFrame, PanelContext
-from web.panels.assign import assign
 from web.panels.live_values import newest
 from web.panels.no_data import no_data
 
@@ -36,7 +38,7 @@ class Series:
     unit: str
     colour: str
     has_number: bool = True
-    """Whether the newest value is also shown as a number below the chart."""
+    """Whether the newest value is also shown below the chart."""
 
     @property
     def title(self) -> str:
@@ -119,6 +121,19 @@ def uplot_data(
     return (x, *(np.ascontiguousarray(window[name][start:], dtype=np.float64) for name in fields))
 
 
+def newest_values_html(series: Sequence[Series], window: Mapping[str, np.ndarray]) -> str:
+    """A table of each series' title and newest value with three decimals (``—`` before any
+    tick or for a lost measurement), for below its chart."""
+    rows = []
+    for one in series:
+        value = newest(window, one.field)
+        shown = "—" if value is None else f"{value:.3f}"
+        rows.append(
+            f'<tr><td>{html.escape(one.title)}</td><td style="text-align: right">{shown}</td></tr>'
+        )
+    return f'<table style="width: 100%; font-size: 0.8em">{"".join(rows)}</table>'
+
+
 def send_data(chart: viser.GuiUplotHandle, data: tuple[np.ndarray, ...]) -> None:
     """``chart.data = data``, without the cast viser 1.1.1's setter makes of every array of every
     assignment (it rebuilds numpy's typing generics each time: a third of a refresh's cost).
@@ -137,7 +152,7 @@ class LivePlots:
         gui = context.gui
         self._client = context.client
         self._charts: list[tuple[viser.GuiUplotHandle, tuple[str, ...]]] = []
-        self._numbers: list[tuple[viser.GuiNumberHandle, Series]] = []
+        self._values: list[tuple[viser.GuiHtmlHandle, tuple[Series, ...]]] = []
         self._last_t: float | None = None
         with gui.add_folder("Live plots"):
             for plot in PLOTS:
@@ -157,11 +172,8 @@ class LivePlots:
                     aspect=2.0,
                 )
                 self._charts.append((chart, fields))
-                for series in (s for s in plot.series if s.has_number):
-                    number = gui.add_number(
-                        series.title, initial_value=0.0, step=0.001, disabled=True
-                    )
-                    self._numbers.append((number, series))
+                numbered = tuple(s for s in plot.series if s.has_number)
+                self._values.append((gui.add_html(newest_values_html(numbered, {})), numbered))
 
     def refresh(self, frame: LiveFrame) -> None:
         window = frame.window
@@ -172,10 +184,8 @@ class LivePlots:
         with self._client.atomic():  # one wake-up of viser's loop, one update in the tab
             for chart, fields in self._charts:
                 send_data(chart, uplot_data(window, fields))
-            for number, series in self._numbers:
-                value = newest(window, series.field)
-                if value is not None:
-                    assign(number, round(value, 3))
+            for values, numbered in self._values:  # viser sends only a changed table
+                values.content = newest_values_html(numbered, window)
 
 
 def build(context: PanelContext) -> LivePlots:
