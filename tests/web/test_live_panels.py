@@ -134,7 +134,7 @@ def test_live_plots_show_the_window_and_the_newest_numbers(
     assert -10.0 <= chart.data[0][0] < -10.0 + 0.036
 
 
-def test_each_chart_s_window_reaches_the_tab_s_socket_as_float64_arrays(
+def test_each_chart_s_window_and_values_reach_the_tab_s_socket(
     api: StationApi, tab: OpenTab, running: int
 ) -> None:
     context, socket = tab(Role.VIEWER)
@@ -159,6 +159,20 @@ def test_each_chart_s_window_reaches_the_tab_s_socket_as_float64_arrays(
         for received, series in zip(data, expected, strict=True):
             assert received.dtype == np.float64
             np.testing.assert_array_equal(received, series)
+    tables = {values._impl.uuid: numbered for values, numbered in panel._values}
+
+    def tables_sent() -> dict[str, str]:
+        return {
+            message["uuid"]: message["updates"]["content"]
+            for message in socket.received()
+            if message["type"] == "GuiUpdateMessage"
+            and message["uuid"] in tables
+            and "content" in message["updates"]
+        }
+
+    wait_until(lambda: len(tables_sent()) == len(tables), what="every values table on the socket")
+    for uuid, content in tables_sent().items():
+        assert content == live_plots.newest_values_html(tables[uuid], frame.window)
 
 
 def test_the_target_slider_holds_the_angle_along_the_nominal_response(
