@@ -21,25 +21,50 @@ def _group(name: str) -> str:
     return re.sub(r"[-_]?\d+", "", name.split(" (", maxsplit=1)[0]) or name
 
 
-def thread_cpu_s(names: Mapping[int, str] | None = None) -> dict[str, float]:
-    """CPU seconds (user + system) so far of this process's threads, summed per group;
-    ``names``: native thread id → the name to use instead of the thread's own."""
+def _task_groups(names: Mapping[int, str] | None) -> dict[int, str]:
+    """This process's threads (native id) and their groups; ``names``: native thread id → the
+    name to use instead of the thread's own."""
     own: dict[int, str] = {
         thread.native_id: thread.name
         for thread in threading.enumerate()
         if thread.native_id is not None
     }
     own.update(names or {})
+    return {
+        int(task): _group(own.get(int(task), "other")) for task in os.listdir("/proc/self/task")
+    }
+
+
+def thread_cpu_s(names: Mapping[int, str] | None = None) -> dict[str, float]:
+    """CPU seconds (user + system) so far of this process's threads, summed per group;
+    ``names``: native thread id → the name to use instead of the thread's own."""
     totals: dict[str, float] = {}
-    for task in os.listdir("/proc/self/task"):
+    for task, group in _task_groups(names).items():
         try:
             with open(f"/proc/self/task/{task}/stat") as stat:
                 fields = stat.read().rsplit(")", 1)[1].split()
         except OSError:  # the thread ended meanwhile
             continue
         cpu_s = (int(fields[11]) + int(fields[12])) / CLOCK_TICKS_PER_S  # utime, stime
-        group = _group(own.get(int(task), "other"))
         totals[group] = totals.get(group, 0.0) + cpu_s
+    return totals
+
+
+def thread_preemptions(names: Mapping[int, str] | None = None) -> dict[str, float]:
+    """How often so far the kernel took a core from this process's threads while they could
+    run (involuntary context switches), summed per group (``names`` as for
+    :func:`thread_cpu_s`). A thread holding the GIL when preempted keeps every other thread,
+    the control loop too, waiting until it runs again."""
+    totals: dict[str, float] = {}
+    for task, group in _task_groups(names).items():
+        try:
+            with open(f"/proc/self/task/{task}/status") as status:
+                lines = status.read().splitlines()
+        except OSError:  # the thread ended meanwhile
+            continue
+        for line in lines:
+            if line.startswith("nonvoluntary_ctxt_switches:"):
+                totals[group] = totals.get(group, 0.0) + int(line.split()[1])
     return totals
 
 

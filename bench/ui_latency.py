@@ -68,6 +68,7 @@ from bench.thread_load import (
     process_cpu_share,
     process_tree_cpu_s,
     thread_cpu_s,
+    thread_preemptions,
 )
 from bench.viser_tab_client import TabClient
 from control_core.parameters import parameter_set_to_mapping
@@ -193,6 +194,8 @@ class Window:
     cpu: dict[str, float]
     gc_pauses: list[tuple[float, int, float]]
     tab_processes: dict[str, float]
+    preempted: dict[str, float]
+    """Per thread group, involuntary context switches per second."""
 
     @property
     def seconds(self) -> float:
@@ -266,9 +269,13 @@ class Bench:
         """``seconds`` of the running session, with a progress bar; with ``tabs_pid``, also the
         CPU of that process and its descendants (the tabs)."""
         before = thread_cpu_s(self.thread_names)
+        preempted_before = thread_preemptions(self.thread_names)
         tabs_before = {} if tabs_pid is None else process_tree_cpu_s(tabs_pid)
         span = _wait(seconds, label)
         share = cpu_share(before, thread_cpu_s(self.thread_names), span[1] - span[0])
+        preempted = cpu_share(
+            preempted_before, thread_preemptions(self.thread_names), span[1] - span[0]
+        )
         tabs_after = {} if tabs_pid is None else process_tree_cpu_s(tabs_pid)
         tab_processes = process_cpu_share(tabs_before, tabs_after, span[1] - span[0])
         ring = self.ring
@@ -277,7 +284,7 @@ class Bench:
         ticks = rows[(wake >= span[0]) & (wake < span[1])]
         if len(ticks) < MIN_TICKS_SHARE * (span[1] - span[0]) / SAMPLE_PERIOD_S:
             raise SystemExit(f"{label}: the loop ran only {len(ticks)} ticks; did it stop?")
-        return Window(label, span, ticks, share, self.gc.within(span), tab_processes)
+        return Window(label, span, ticks, share, self.gc.within(span), tab_processes, preempted)
 
 
 def _wait(seconds: float, label: str) -> tuple[float, float]:
@@ -487,13 +494,21 @@ def report(
         f"{'granted' if timing.get('sched_fifo') else 'not granted'}, "
         f"{gc.get_freeze_count()} objects frozen out of gc (as `fes-station serve` runs it)"
     )
-    print("\nthis process's threads: CPU in % of one core; gc pauses (every thread waits)")
+    print(
+        "\nthis process's threads: CPU in % of one core, and preemptions per second (the kernel "
+        "took the core while the thread could run); gc pauses (every thread waits)"
+    )
     groups = sorted(set(baseline.cpu) | set(loaded.cpu), key=lambda g: -loaded.cpu.get(g, 0.0))
-    print(f"{'':>22} {baseline.label:>9} {loaded.label:>9}")
+    print(
+        f"{'':>22} {baseline.label:>9} {loaded.label:>9}  "
+        f"preempted/s {baseline.label} → {loaded.label}"
+    )
     for group in groups:
         if max(baseline.cpu.get(group, 0.0), loaded.cpu.get(group, 0.0)) >= 0.001:
+            before, after = baseline.preempted.get(group, 0.0), loaded.preempted.get(group, 0.0)
             print(
                 f"{group:>22} {baseline.cpu.get(group, 0.0):9.1%} {loaded.cpu.get(group, 0.0):9.1%}"
+                f"  {before:8.1f} → {after:.1f}"
             )
     for window in (baseline, loaded):
         pauses = [pause for _, _, pause in window.gc_pauses]
