@@ -9,7 +9,7 @@ station's ring (the last 10 s); events are the session's stored log, newest firs
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import replace
 from typing import Any
 
@@ -134,6 +134,17 @@ def test_live_plots_show_the_window_and_the_newest_numbers(
     assert -10.0 <= chart.data[0][0] < -10.0 + 0.036
 
 
+def updates_sent(socket: SocketTab, uuids: Collection[str], prop: str) -> dict[str, Any]:
+    """The latest update of ``prop`` the socket received for each of ``uuids`` (by uuid)."""
+    return {
+        message["uuid"]: message["updates"][prop]
+        for message in socket.received()
+        if message["type"] == "GuiUpdateMessage"
+        and message["uuid"] in uuids
+        and prop in message["updates"]
+    }
+
+
 def test_each_chart_s_window_and_values_reach_the_tab_s_socket(
     api: StationApi, tab: OpenTab, running: int
 ) -> None:
@@ -142,36 +153,21 @@ def test_each_chart_s_window_and_values_reach_the_tab_s_socket(
     frame = frame_of(api.station)
     panel.refresh(frame)
     charts = {chart._impl.uuid: fields for chart, fields in panel._charts}
-
-    def sent() -> dict[str, Any]:
-        return {
-            message["uuid"]: message["updates"]["data"]
-            for message in socket.received()
-            if message["type"] == "GuiUpdateMessage"
-            and message["uuid"] in charts
-            and "data" in message["updates"]
-        }
-
-    wait_until(lambda: len(sent()) == len(charts), what="every chart's data on the socket")
-    for uuid, data in sent().items():
+    tables = {values._impl.uuid: numbered for values, numbered in panel._values}
+    wait_until(
+        lambda: (
+            len(updates_sent(socket, charts, "data")) == len(charts)
+            and len(updates_sent(socket, tables, "content")) == len(tables)
+        ),
+        what="every chart's data and values table on the socket",
+    )
+    for uuid, data in updates_sent(socket, charts, "data").items():
         expected = live_plots.uplot_data(frame.window, charts[uuid])
         assert len(data) == len(expected) == len(charts[uuid]) + 1
         for received, series in zip(data, expected, strict=True):
             assert received.dtype == np.float64
             np.testing.assert_array_equal(received, series)
-    tables = {values._impl.uuid: numbered for values, numbered in panel._values}
-
-    def tables_sent() -> dict[str, str]:
-        return {
-            message["uuid"]: message["updates"]["content"]
-            for message in socket.received()
-            if message["type"] == "GuiUpdateMessage"
-            and message["uuid"] in tables
-            and "content" in message["updates"]
-        }
-
-    wait_until(lambda: len(tables_sent()) == len(tables), what="every values table on the socket")
-    for uuid, content in tables_sent().items():
+    for uuid, content in updates_sent(socket, tables, "content").items():
         assert content == live_plots.newest_values_html(tables[uuid], frame.window)
 
 
