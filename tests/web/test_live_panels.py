@@ -339,7 +339,7 @@ def test_the_arm_view_follows_theta_and_the_recruitment(
     np.testing.assert_allclose(arc.points[[0, -1]], arm_view.range_arc(low, high)[[0, -1]])  # type: ignore[attr-defined]
 
 
-def test_the_arm_view_moves_at_most_once_a_move_period(
+def test_the_arm_view_moves_at_most_once_a_period_and_by_a_visible_step(
     api: StationApi, tab: OpenTab, running: int
 ) -> None:
     context, _ = tab(Role.VIEWER)
@@ -361,6 +361,10 @@ def test_the_arm_view_moves_at_most_once_a_move_period(
     np.testing.assert_allclose(panel._arm.wxyz, yaw(0.3))
     panel.refresh(at(-t, 0.05))  # a new session's first tick (t = 0) moves it at once
     np.testing.assert_allclose(panel._arm.wxyz, yaw(0.05))
+    panel.refresh(at(-t + arm_view.MOVE_PERIOD_S, 0.052))  # less than a visible step
+    np.testing.assert_allclose(panel._arm.wxyz, yaw(0.05))
+    panel.refresh(at(-t + 2 * arm_view.MOVE_PERIOD_S, 0.05 + 2 * arm_view.VISIBLE_STEP_RAD))
+    np.testing.assert_allclose(panel._arm.wxyz, yaw(0.05 + 2 * arm_view.VISIBLE_STEP_RAD))
 
 
 def test_before_any_session_the_panels_show_nothing_and_cannot_act(

@@ -53,6 +53,10 @@ with 42-50 % of a core, once a second with 36-44 % (it also draws each view once
 unasked). The live plots and numbers show θ at every poll; the view shows where the arm is at
 a glance."""
 
+VISIBLE_STEP_RAD = 0.003
+"""The arm or its ghost moves only by this much or more: about a pixel at the elbow in a
+1280 × 800 page, so an arm held still does not redraw the view for changes no one sees."""
+
 
 def arm_direction(theta_rad: float) -> tuple[float, float, float]:
     """The unit vector from the shoulder along the upper arm at ``theta_rad``."""
@@ -171,9 +175,11 @@ class ArmView:
                 deltoid.color = colour
 
     def _changed(self, window: Mapping[str, np.ndarray], field: str) -> float | None:
-        """The newest value of ``field`` if it differs from the one shown (else None)."""
+        """The newest value of ``field`` if it differs from the one shown by
+        :data:`VISIBLE_STEP_RAD` or more (else None)."""
         value = newest(window, field)
-        if value is None or value == self._shown.get(field):
+        shown = self._shown.get(field)
+        if value is None or (shown is not None and abs(value - shown) < VISIBLE_STEP_RAD):
             return None
         self._shown[field] = value
         return value
