@@ -9,7 +9,7 @@ station's ring (the last 10 s); events are the session's stored log, newest firs
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import replace
 from typing import Any
 
@@ -112,12 +112,19 @@ def test_live_plots_show_the_window_and_the_newest_numbers(
         assert {len(series) for series in chart.data} == {ticks}
         assert chart.data[0][-1] == 0.0
         np.testing.assert_array_equal(chart.data[1], frame.window[fields[0]])
-    numbers = {series.title: number for number, series in panel._numbers}
-    assert "θ (rad)" not in numbers  # the session-control panel's live number
-    assert numbers["θ_ref (rad)"].value == round(float(frame.window["theta_ref"][-1]), 3)
-    assert numbers["θ_ref (rad)"].step == 0.001  # three decimals
-    assert numbers["current ch 1 (mA)"].value == round(
-        float(frame.window["stim_current_mA1"][-1]), 3
+    tables = {
+        series.title: values.content for values, numbered in panel._values for series in numbered
+    }
+    assert "θ (rad)" not in tables  # the session-control panel's live number
+    theta_ref = float(frame.window["theta_ref"][-1])
+    assert (
+        f'<td>θ_ref (rad)</td><td style="text-align: right">{theta_ref:.3f}</td>'
+        in (tables["θ_ref (rad)"])
+    )
+    current = float(frame.window["stim_current_mA1"][-1])
+    assert (
+        f'<td>current ch 1 (mA)</td><td style="text-align: right">{current:.3f}</td>'
+        in (tables["current ch 1 (mA)"])
     )
     api.station.run_virtual(max_ticks=WINDOW_TICKS)
     later = frame_of(api.station)
@@ -127,7 +134,18 @@ def test_live_plots_show_the_window_and_the_newest_numbers(
     assert -10.0 <= chart.data[0][0] < -10.0 + 0.036
 
 
-def test_each_chart_s_window_reaches_the_tab_s_socket_as_float64_arrays(
+def updates_sent(socket: SocketTab, uuids: Collection[str], prop: str) -> dict[str, Any]:
+    """The latest update of ``prop`` the socket received for each of ``uuids`` (by uuid)."""
+    return {
+        message["uuid"]: message["updates"][prop]
+        for message in socket.received()
+        if message["type"] == "GuiUpdateMessage"
+        and message["uuid"] in uuids
+        and prop in message["updates"]
+    }
+
+
+def test_each_chart_s_window_and_values_reach_the_tab_s_socket(
     api: StationApi, tab: OpenTab, running: int
 ) -> None:
     context, socket = tab(Role.VIEWER)
@@ -135,23 +153,22 @@ def test_each_chart_s_window_reaches_the_tab_s_socket_as_float64_arrays(
     frame = frame_of(api.station)
     panel.refresh(frame)
     charts = {chart._impl.uuid: fields for chart, fields in panel._charts}
-
-    def sent() -> dict[str, Any]:
-        return {
-            message["uuid"]: message["updates"]["data"]
-            for message in socket.received()
-            if message["type"] == "GuiUpdateMessage"
-            and message["uuid"] in charts
-            and "data" in message["updates"]
-        }
-
-    wait_until(lambda: len(sent()) == len(charts), what="every chart's data on the socket")
-    for uuid, data in sent().items():
+    tables = {values._impl.uuid: numbered for values, numbered in panel._values}
+    wait_until(
+        lambda: (
+            len(updates_sent(socket, charts, "data")) == len(charts)
+            and len(updates_sent(socket, tables, "content")) == len(tables)
+        ),
+        what="every chart's data and values table on the socket",
+    )
+    for uuid, data in updates_sent(socket, charts, "data").items():
         expected = live_plots.uplot_data(frame.window, charts[uuid])
         assert len(data) == len(expected) == len(charts[uuid]) + 1
         for received, series in zip(data, expected, strict=True):
             assert received.dtype == np.float64
             np.testing.assert_array_equal(received, series)
+    for uuid, content in updates_sent(socket, tables, "content").items():
+        assert content == live_plots.newest_values_html(tables[uuid], frame.window)
 
 
 def test_the_target_slider_holds_the_angle_along_the_nominal_response(
@@ -320,6 +337,34 @@ def test_the_arm_view_follows_theta_and_the_recruitment(
     arc = panel._range[0]
     low, high = snapshot["angle_range_rad"]
     np.testing.assert_allclose(arc.points[[0, -1]], arm_view.range_arc(low, high)[[0, -1]])  # type: ignore[attr-defined]
+
+
+def test_the_arm_view_moves_at_most_once_a_period_and_by_a_visible_step(
+    api: StationApi, tab: OpenTab, running: int
+) -> None:
+    context, _ = tab(Role.VIEWER)
+    panel = arm_view.build(context)
+    frame = frame_of(api.station)
+    t = float(frame.window["t"][-1])
+
+    def at(seconds: float, theta: float) -> LiveFrame:
+        """The frame with its newest tick ``seconds`` after ``t``, at ``theta``."""
+        window = {name: column.copy() for name, column in frame.window.items()}
+        window["t"][-1], window["theta"][-1] = t + seconds, theta
+        return replace(frame, window=window)
+
+    panel.refresh(at(0.0, 0.1))
+    np.testing.assert_allclose(panel._arm.wxyz, yaw(0.1))
+    panel.refresh(at(arm_view.MOVE_PERIOD_S - 0.036, 0.2))  # a poll before the period ends
+    np.testing.assert_allclose(panel._arm.wxyz, yaw(0.1))
+    panel.refresh(at(arm_view.MOVE_PERIOD_S, 0.3))
+    np.testing.assert_allclose(panel._arm.wxyz, yaw(0.3))
+    panel.refresh(at(-t, 0.05))  # a new session's first tick (t = 0) moves it at once
+    np.testing.assert_allclose(panel._arm.wxyz, yaw(0.05))
+    panel.refresh(at(-t + arm_view.MOVE_PERIOD_S, 0.052))  # less than a visible step
+    np.testing.assert_allclose(panel._arm.wxyz, yaw(0.05))
+    panel.refresh(at(-t + 2 * arm_view.MOVE_PERIOD_S, 0.05 + 2 * arm_view.VISIBLE_STEP_RAD))
+    np.testing.assert_allclose(panel._arm.wxyz, yaw(0.05 + 2 * arm_view.VISIBLE_STEP_RAD))
 
 
 def test_before_any_session_the_panels_show_nothing_and_cannot_act(

@@ -43,6 +43,20 @@ CAMERA_POSITION = (0.15, -0.05, 1.0)
 view's up direction (+z, viser's default) from being parallel to the line of sight."""
 CAMERA_LOOK_AT = (0.15, 0.0, 0.0)
 
+MOVE_PERIOD_S = 1.0
+"""The scene moves at most this often (the ticks' session time): once a second, a choice.
+After every change of its scene viser's client redraws the 3D view continuously for 250 ms,
+and a browser without a GPU draws it in software (about a quarter of a second of one core per
+change): moved at every poll (13.9 Hz), the view was never idle and three such tabs took both
+of a 2-CPU machine's cores. Moved twice a second, chromium's GPU process drew three tabs' views
+with 42-50 % of a core, once a second with 36-44 % (it also draws each view once a second
+unasked). The live plots and numbers show θ at every poll; the view shows where the arm is at
+a glance."""
+
+VISIBLE_STEP_RAD = 0.003
+"""The arm or its ghost moves only by this much or more: about a pixel at the elbow in a
+1280 × 800 page, so an arm held still does not redraw the view for changes no one sees."""
+
 
 def arm_direction(theta_rad: float) -> tuple[float, float, float]:
     """The unit vector from the shoulder along the upper arm at ``theta_rad``."""
@@ -100,6 +114,10 @@ class ArmView:
         camera.position = CAMERA_POSITION
         camera.look_at = CAMERA_LOOK_AT
         scene = self._scene
+        # Lit by viser's default lights alone, with no shadows nor environment map: seen from
+        # above they add nothing, and a browser without a GPU spends most of a frame on them.
+        scene.configure_default_lights(cast_shadow=False)
+        scene.configure_environment_map(hdri=None)
         scene.add_icosphere(f"{ROOT}/shoulder", radius=0.04, color=ARM_COLOUR)
         self._arm = scene.add_frame(f"{ROOT}/arm", show_axes=False)
         self._ghost = scene.add_frame(f"{ROOT}/ghost", show_axes=False)
@@ -125,8 +143,17 @@ class ArmView:
         self._range_of: tuple[float, float] | None = None
         self._shown: dict[str, float] = {}
         self._colours = [RELAXED, RELAXED]
+        self._moved_at: float | None = None
 
     def refresh(self, frame: LiveFrame) -> None:
+        t = newest(frame.window, "t")
+        if (
+            t is not None
+            and self._moved_at is not None
+            and 0.0 <= t - self._moved_at < MOVE_PERIOD_S
+        ):
+            return  # moved less than a period ago (a new session's ticks start again from 0)
+        self._moved_at = t
         with self._client.atomic():  # the arm, its ghost and colours move together
             self._update(frame)
 
@@ -148,9 +175,11 @@ class ArmView:
                 deltoid.color = colour
 
     def _changed(self, window: Mapping[str, np.ndarray], field: str) -> float | None:
-        """The newest value of ``field`` if it differs from the one shown (else None)."""
+        """The newest value of ``field`` if it differs from the one shown by
+        :data:`VISIBLE_STEP_RAD` or more (else None)."""
         value = newest(window, field)
-        if value is None or value == self._shown.get(field):
+        shown = self._shown.get(field)
+        if value is None or (shown is not None and abs(value - shown) < VISIBLE_STEP_RAD):
             return None
         self._shown[field] = value
         return value
