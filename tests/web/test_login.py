@@ -3,6 +3,7 @@ the Log out button and the idle logout; a page of another origin is refused."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -91,18 +92,24 @@ def test_a_wrong_password_is_refused_and_the_tab_stays_on_the_login_form(
     assert labels(tab) == LOGIN_FORM
 
 
+@pytest.fixture
+def still_throttle(api: StationApi, ui: ClinicianUi, clock: FakeClock) -> Iterator[None]:
+    """One throttle for the UI and REST on the test's clock: its waits cannot run out while a
+    slow machine hashes the next password."""
+    state = api.app.state
+    kept = state.login_throttle
+    state.login_throttle = ui.throttle = LoginThrottle(kept.policy, clock)
+    yield
+    state.login_throttle = ui.throttle = kept
+
+
+@pytest.mark.usefixtures("still_throttle")
 def test_repeated_failures_are_throttled_with_the_wait_shown(
     api: StationApi,
     ui: ClinicianUi,
     sockets: list[SocketTab],
     monkeypatch: pytest.MonkeyPatch,
-    clock: FakeClock,
 ) -> None:
-    # One throttle for the UI and REST, on the test's clock: the waits cannot run out while a
-    # slow machine hashes the next password.
-    throttle = LoginThrottle(api.app.state.login_throttle.policy, clock)
-    monkeypatch.setattr(api.app.state, "login_throttle", throttle)
-    monkeypatch.setattr(ui, "throttle", throttle)
     tab = open_tab(ui, sockets)
     shown: list[tuple[str, str]] = []
     monkeypatch.setattr(tab, "notify", lambda title, body, error=False: shown.append((title, body)))
