@@ -25,26 +25,60 @@ acknowledgement from the emulator process took up to 38 ms under the default pol
 6 ms under SCHED_FIFO (400 updates each)."""
 
 
+BACKGROUND_RR_PRIORITY = 1
+"""SCHED_RR priority of every other thread of a process that has real-time threads (the
+server's web server, request handlers, recorder, publisher and fit worker): the lowest
+real-time priority, below every device and control thread, above the host's ordinary processes.
+
+A Python thread runs only while it holds the interpreter lock, and a real-time priority does
+not pass to the lock's holder. A thread of the default policy that holds the lock when the host
+preempts it for another process keeps every real-time thread of its process waiting until the
+scheduler gives it the CPU back: on a 2-CPU host at load 6 to 9, serial readers (SCHED_FIFO) in
+a process with two such threads saw gaps of up to 650 ms in the angle encoder's and the Razor's
+streams, both at once, while the emulators sent every frame on time (at most 7 ms apart). With
+those threads under SCHED_RR here the holder is not preempted by other processes, and the gaps
+stayed within 9 ms (20 s each, ``bench/sensor_gaps.py``). The interpreter lock bounds what
+these threads take from the host: about one CPU, and the switch interval hands it to a device
+thread that asks for it."""
+
+
 def request_fifo(priority: int) -> bool:
     """Put the calling thread under SCHED_FIFO at ``priority``; whether it was granted.
 
     Threads it starts afterwards inherit the policy (Linux threads do by default).
     """
+    return _request("SCHED_FIFO", priority)
+
+
+def request_background_realtime() -> bool:
+    """Put the calling thread under SCHED_RR at :data:`BACKGROUND_RR_PRIORITY`; whether granted.
+
+    For the main thread of a process with real-time threads, before it starts any other: the
+    threads it starts inherit the policy, and those that answer on a deadline raise their own.
+    """
+    return _request("SCHED_RR", BACKGROUND_RR_PRIORITY)
+
+
+def lower_to_background() -> None:
+    """Put the calling thread at the background priority, or the default policy where the host
+    refuses real-time scheduling.
+
+    For a worker started from a higher real-time thread, whose priority it would otherwise
+    inherit: a long computation (a fit) at the control thread's priority starves the device
+    threads the ticks wait on; under the default policy it would hold the interpreter lock
+    while preempted (:data:`BACKGROUND_RR_PRIORITY`).
+    """
+    if not request_background_realtime() and hasattr(os, "sched_setscheduler"):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def _request(policy: str, priority: int) -> bool:
+    """The calling thread under ``os.<policy>`` at ``priority``; whether it was granted."""
     if not hasattr(os, "sched_setscheduler"):
-        return False
+        return False  # and the policies' constants may be missing too
     try:
         # pid 0 = the calling thread on Linux.
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(0, getattr(os, policy), os.sched_param(priority))
     except (PermissionError, OSError):
         return False  # needs CAP_SYS_NICE or RLIMIT_RTPRIO
     return True
-
-
-def drop_realtime() -> None:
-    """Put the calling thread back under the default policy (SCHED_OTHER).
-
-    For a worker started from a real-time thread, which it would otherwise inherit: a long
-    computation (a fit) at real-time priority starves the device threads the ticks wait on.
-    """
-    if hasattr(os, "sched_setscheduler"):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))

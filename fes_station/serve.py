@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, TextIO
 
 import uvicorn
 
+from devices.realtime import request_background_realtime
 from fes_station.late_api import LateApi
 from server.services.health import api_starting_report
 from server.settings import Settings
@@ -136,6 +137,10 @@ class LateClinicianUi:
 
 def serve(settings: Settings, devices: StationConfig, *, out: TextIO = sys.stdout) -> int:
     """Serve until SIGINT/SIGTERM; returns the exit status."""
+    # Before any thread starts, so that all inherit it: the threads that hold the interpreter
+    # lock between the device and control threads' turns are not put aside for the host's
+    # other processes while they hold it (devices.realtime.BACKGROUND_RR_PRIORITY).
+    request_background_realtime()
 
     def stop_server(_error: BaseException) -> None:
         server.should_exit = True

@@ -87,3 +87,12 @@ UI_LIVE_PLOTS_REFRESH_P95_S = 0.01
 """One tab's live plots refreshed with a new tick (six charts of a 10 s window and their
 numbers), p95: well inside the 27 ms between a poll of the UI publisher (9 ms after a tick's
 deadline) and the next tick."""
+
+EMULATED_STATION_SESSION_S = 240.0
+"""A session of the end-to-end test of the emulated station (``devices emulate`` and ``serve``
+as separate processes): its calibrations and tuning (about 20 s) and 30 s of angle control in
+real time, with every angle-encoder and Razor frame reaching the station within its 60 ms
+staleness limit, or the session aborts. On a host whose ordinary processes wait longer than
+that for a CPU the frames wait too, whatever the station's threads' priorities: the kernel
+hands a pty's bytes to its reader on a worker thread of the default policy
+(``bench/sensor_gaps.py``)."""

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from control_core.fitting import FitRequest
-from devices.realtime import drop_realtime
+from devices.realtime import lower_to_background
 
 VIRTUAL_FIT_DELAY_TICKS = 1
 """Virtual clock: tick boundaries between a request and its value: the next one, the earliest
@@ -50,9 +50,10 @@ class FitWorker:
             return
         if self._executor is None:
             # Started from the control thread, the worker would inherit its SCHED_FIFO: a
-            # fit of hundreds of milliseconds would then starve the device threads.
+            # fit of hundreds of milliseconds would then starve the device threads. It runs
+            # below them, at the background priority of the process's other threads.
             self._executor = ThreadPoolExecutor(
-                max_workers=1, thread_name_prefix="fes-fit", initializer=drop_realtime
+                max_workers=1, thread_name_prefix="fes-fit", initializer=lower_to_background
             )
         self._pending.append(_Pending(request, self._executor.submit(request.run), tick + 1))
 

@@ -17,7 +17,9 @@ from server.settings import DATABASE_FILENAME
 from tests.server.loopback import free_port
 from tests.waiting import wait_until
 
-START_DEADLINE_S = 30.0
+START_DEADLINE_S = 60.0
+"""Bound on serve printing its pages and answering its health check: a few seconds, tens on
+a loaded host (the e2e test of the emulated station saw more than 30 s at load 9)."""
 
 FES_STATION = [
     sys.executable, "-c", "import sys; from fes_station.cli import main; sys.exit(main())",

@@ -26,6 +26,7 @@ from server.runtime.tick import TICK_FIELDS, StationDevices
 from server.safety.events import EventKind
 from server.safety.supervisor import FaultKind, SupervisorState
 from server.simulation import run_session
+from tests.scheduling import policy_permitted
 from tests.server.device_wrappers import FaultyAngle, SpyStimulator
 
 SEED = 7
@@ -176,25 +177,6 @@ def test_run_until_done_without_a_protocol_runs_nothing() -> None:
     assert runtime.run_until_done() == 0
 
 
-def fifo_permitted(priority: int) -> bool:
-    """Whether a thread of this process may switch itself to SCHED_FIFO at ``priority`` (asked
-    by a probe thread that ends at once, so that nothing else is left real-time)."""
-    permitted: list[bool] = []
-
-    def probe() -> None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        except OSError:
-            permitted.append(False)
-        else:
-            permitted.append(True)
-
-    thread = threading.Thread(target=probe)
-    thread.start()
-    thread.join()
-    return permitted[0]
-
-
 def test_wall_clock_ticks_have_no_drift_and_an_emergency_stop_reaches_the_device_at_once() -> None:
     subject = load_subject_config("nominal")
     holder: dict[str, SpyStimulator] = {}
@@ -227,7 +209,7 @@ def test_wall_clock_ticks_have_no_drift_and_an_emergency_stop_reaches_the_device
         # is what the kernel says of the thread that runs the ticks.
         [control] = tick_threads
         policy = os.sched_getscheduler(control)
-        assert runtime.sched_fifo is fifo_permitted(FIFO_PRIORITY)
+        assert runtime.sched_fifo is policy_permitted(os.SCHED_FIFO, FIFO_PRIORITY)
         assert runtime.sched_fifo is (policy == os.SCHED_FIFO)
         if runtime.sched_fifo:
             assert os.sched_getparam(control).sched_priority == FIFO_PRIORITY

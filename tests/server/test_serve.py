@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import sqlite3
 import stat
@@ -18,12 +19,14 @@ from websockets.exceptions import ConnectionClosed
 from websockets.frames import CloseCode
 from websockets.sync.client import connect
 
+from devices.realtime import BACKGROUND_RR_PRIORITY
 from fes_station.cli import build_parser
 from server.db import make_engine, make_session_factory
 from server.db.models import Event, SessionState, StimulationSession
 from server.db.recording import read_recording
 from server.security import Role
 from server.settings import DATABASE_FILENAME, DEFAULT_MAX_BODY_BYTES, SECRET_KEY_FILENAME
+from tests.scheduling import policy_permitted
 from tests.server.http_api import HttpApi, create_users
 from tests.server.loopback import free_port
 from tests.server.serve_process import FES_STATION, START_DEADLINE_S, serving
@@ -31,6 +34,17 @@ from tests.server.station_api import USERS
 from tests.waiting import holds_within, wait_until
 
 STOP_DEADLINE_S = 15.0
+
+
+def thread_policies(pid: int) -> set[tuple[int, int]]:
+    """(policy, priority) of every thread of process ``pid``."""
+    policies = set()
+    for tid in (int(name) for name in os.listdir(f"/proc/{pid}/task")):
+        try:
+            policies.add((os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority))
+        except ProcessLookupError:
+            continue  # the thread ended meanwhile
+    return policies
 
 
 def test_serve_has_help() -> None:
@@ -51,6 +65,15 @@ def test_serve_answers_on_both_ports_and_stops_cleanly_on_sigterm(tmp_path: Path
         assert health.status_code == 200, health.text
         assert health.json()["station_id"] == "serve-test"
         assert health.json()["devices"]["stimulator"]["state"] == "ready"
+        # No thread of serve is left under the default policy where the host permits real-time
+        # scheduling: such a thread would hold the interpreter lock while the host runs other
+        # processes, and the device and control threads would wait for it.
+        policies = thread_policies(served.process.pid)
+        if policy_permitted(os.SCHED_RR, BACKGROUND_RR_PRIORITY):
+            assert (os.SCHED_RR, BACKGROUND_RR_PRIORITY) in policies
+            assert {policy for policy, _ in policies} <= {os.SCHED_RR, os.SCHED_FIFO}
+        else:
+            assert policies == {(os.SCHED_OTHER, 0)}
         # A WebSocket message is held to the body limit as a request body is.
         with connect(f"ws://127.0.0.1:{api_port}/api/v1/live", max_size=None) as socket:
             socket.send("x" * (DEFAULT_MAX_BODY_BYTES + 1))
