@@ -36,8 +36,9 @@ preempts it for another process keeps every real-time thread of its process wait
 scheduler gives it the CPU back: on a 2-CPU host at load 6 to 9, serial readers (SCHED_FIFO) in
 a process with two such threads saw gaps of up to 650 ms in the angle encoder's and the Razor's
 streams, both at once, while the emulators sent every frame on time (at most 7 ms apart). With
-those threads under SCHED_RR here the holder is not preempted by other processes, and the gaps
-stayed within 9 ms (20 s each, ``bench/sensor_gaps.py``). The interpreter lock bounds what
+those threads under SCHED_RR here the holder is not preempted by other processes, and in most
+runs the gaps stayed within 9 to 23 ms (20 s each, ``bench/sensor_gaps.py``; what is left is
+the kernel's hand-over of pty bytes, docs/decisions.md). The interpreter lock bounds what
 these threads take from the host: about one CPU, and the switch interval hands it to a device
 thread that asks for it."""
 

@@ -95,4 +95,4 @@ real time, with every angle-encoder and Razor frame reaching the station within 
 staleness limit, or the session aborts. On a host whose ordinary processes wait longer than
 that for a CPU the frames wait too, whatever the station's threads' priorities: the kernel
 hands a pty's bytes to its reader on a worker thread of the default policy
-(``bench/sensor_gaps.py``)."""
+(``bench/pty_handover.py``)."""
