@@ -24,6 +24,7 @@ no watchdog, so the host must stop it on every exit path).
 from __future__ import annotations
 
 import atexit
+import os
 import signal
 import sys
 import threading
@@ -141,6 +142,11 @@ def serve(settings: Settings, devices: StationConfig, *, out: TextIO = sys.stdou
     # lock between the device and control threads' turns are not put aside for the host's
     # other processes while they hold it (devices.realtime.BACKGROUND_RR_PRIORITY).
     request_background_realtime()
+    # Before numpy loads: OpenBLAS's worker threads would inherit that policy, and after each
+    # call they spin for about 0.1 s, which at a real-time priority keeps the kernel's workers
+    # of the default policy (the hand-over of serial bytes) off those CPUs. The station's
+    # matrices are small: one thread computes them.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
     def stop_server(_error: BaseException) -> None:
         server.should_exit = True
