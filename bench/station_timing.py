@@ -25,7 +25,9 @@ The figures come from the session's recording (its CSV export), one row per tick
   the timer; the frame's arrival when frame-locked) to the return of its stimulator update;
 * **missed updates**: periods without a tick, from the gaps of the ticks' wake-up times
   (``wake_s``; a gap of n periods misses n − 1), beside the runtime's own overrun count;
-* lateness (wake-up − deadline) and compute time, for reference;
+* lateness (wake-up − deadline) and compute time, for reference, and what the latency's p99
+  is limited by: waking late, or the tick's work up to the update's acknowledgement (its reads
+  and the stimulator's round trip through the ptys);
 * the host's share: meanwhile a probe process, a thread alone in its process waking every Ta
   as the control thread does (SCHED_FIFO where permitted), measures its own lateness: what the
   machine's scheduler costs without the server's other threads and their hold on Python's
@@ -378,6 +380,21 @@ def _goal(value: float, goal: float) -> str:
     return f"(goal ≤ {goal:g}: {'met' if value <= goal else 'NOT met'})"
 
 
+def limit(latency_p99_s: float, lateness_p99_s: float) -> str:
+    """What the latency's p99 is made of: waking late (the host's scheduler and the interpreter
+    lock), or the tick's own work up to the update's return (the measurement, the pipeline and
+    the devices' round trips)."""
+    woken = lateness_p99_s >= latency_p99_s / 2
+    cause = (
+        "waking late (the host's scheduler, the interpreter lock)"
+        if woken
+        else "the tick's work up to the update's acknowledgement (its reads and the "
+        "stimulator's round trip: serial bytes through the kernel and the device)"
+    )
+    share = f"lateness p99 {1e3 * lateness_p99_s:.3f} ms of {1e3 * latency_p99_s:.3f} ms"
+    return f"limited by {cause}: {share}"
+
+
 def report(columns: dict[str, np.ndarray], statistics: dict[str, Any], load: Load) -> None:
     armed = columns["armed"] == 1.0
     missed_before = missed_updates(columns["wake_s"])
@@ -399,6 +416,8 @@ def report(columns: dict[str, np.ndarray], statistics: dict[str, Any], load: Loa
                 f"max {_goal(1e3 * top, 1e3 * LATENCY_MAX_GOAL_S)}, "
                 f"missed {'(goal 0: met)' if missed == 0 else '(goal 0: NOT met)'}"
             )
+            lateness = columns["lateness_s"][chosen]
+            print(f"{'':28} {limit(p99, float(np.percentile(lateness, 99)))}")
     fifo, lateness = statistics["host_probe"]
     lateness = np.asarray(lateness)
     print(

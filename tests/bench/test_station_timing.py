@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.station_timing import PERIOD_S, missed_updates, station_file
+from bench.station_timing import PERIOD_S, limit, missed_updates, station_file
 from devices.station import EMG, IMU, STIMULATOR, load_station_config
 
 
@@ -27,3 +27,9 @@ def test_the_station_file_of_the_printed_ports_names_the_real_drivers(tmp_path: 
     assert config.role(EMG).port == "/dev/pts/6"
     assert config.role(IMU).driver == "razor"
     assert all(role.is_real for role in config.roles)
+
+
+def test_the_limit_is_the_wake_up_when_lateness_makes_most_of_the_latency() -> None:
+    assert limit(0.004, 0.003).startswith("limited by waking late")
+    assert limit(0.004, 0.003).endswith("lateness p99 3.000 ms of 4.000 ms")
+    assert limit(0.00327, 0.00003).startswith("limited by the tick's work up to the update's")
