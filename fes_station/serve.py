@@ -24,6 +24,7 @@ no watchdog, so the host must stop it on every exit path).
 from __future__ import annotations
 
 import atexit
+import os
 import signal
 import sys
 import threading
@@ -32,6 +33,7 @@ from typing import TYPE_CHECKING, TextIO
 
 import uvicorn
 
+from devices.realtime import request_background_realtime
 from fes_station.late_api import LateApi
 from server.services.health import api_starting_report
 from server.settings import Settings
@@ -136,6 +138,15 @@ class LateClinicianUi:
 
 def serve(settings: Settings, devices: StationConfig, *, out: TextIO = sys.stdout) -> int:
     """Serve until SIGINT/SIGTERM; returns the exit status."""
+    # Before any thread starts, so that all inherit it: the threads that hold the interpreter
+    # lock between the device and control threads' turns are not put aside for the host's
+    # other processes while they hold it (devices.realtime.BACKGROUND_RR_PRIORITY).
+    request_background_realtime()
+    # Before numpy loads: OpenBLAS's worker threads would inherit that policy, and after each
+    # call they spin for about 0.1 s, which at a real-time priority keeps the kernel's workers
+    # of the default policy (the hand-over of serial bytes) off those CPUs. The station's
+    # matrices are small: one thread computes them.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
     def stop_server(_error: BaseException) -> None:
         server.should_exit = True
