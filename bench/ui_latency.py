@@ -8,7 +8,9 @@ sine, armed and started over REST (and stopped at the end). The control loop is 
 connect and log in as a clinician through the login form, and it is measured again for
 ``--duration`` seconds.
 
-The tabs run in a process of their own, as browsers would:
+This process is scheduled as ``fes-station serve`` is: its threads under SCHED_RR at the lowest
+real-time priority (the device and control threads above it), where the host permits. The tabs
+run in a process of their own under the default policy, as browsers would:
 
 * by default, websocket clients that speak viser's protocol (bench/viser_tab_client.py): each
   records when an update of its ``θ (rad)`` number arrives; cheap, so the figures are the
@@ -74,6 +76,7 @@ from bench.viser_tab_client import TabClient
 from control_core.parameters import parameter_set_to_mapping
 from control_core.pipeline import PHASE_CODES, PipelinePhase
 from control_core.signals import SAMPLE_PERIOD_S
+from devices.realtime import request_background_realtime
 from devices.simulated import load_subject_config
 from server.api import create_app
 from server.runtime.ring_buffer import RingBuffer
@@ -124,12 +127,20 @@ def _limits(channel: int, muscle: str) -> dict[str, Any]:
     }
 
 
+def ordinary_process(nice: int) -> None:
+    """This process (a tab's, as a browser's would be) under the default policy at niceness
+    ``nice``: it was started from the bench's real-time main thread, whose policy it inherits."""
+    if hasattr(os, "sched_setscheduler"):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    os.nice(nice)
+
+
 def socket_tabs_process(
     port: int, tabs: int, password: str, connected: Any, stop: Any, results: Any, nice: int
 ) -> None:
     """``tabs`` protocol clients until ``stop`` (manager proxies), at niceness ``nice``; puts
     each one's arrivals (the series ``arrived``)."""
-    os.nice(nice)
+    ordinary_process(nice)
     clients = [
         TabClient(
             f"ws://127.0.0.1:{port}", f"http://127.0.0.1:{port}", USERNAME, password, THETA_LABEL
@@ -156,7 +167,7 @@ def browser_tabs_process(
     """``tabs`` chromium pages until ``stop``, chromium's processes at niceness ``nice``; puts
     each one's changes of the shown θ (the series ``painted`` and ``in the page``:
     bench/browser_tabs.py)."""
-    os.nice(nice)  # chromium's processes inherit it
+    ordinary_process(nice)  # chromium's processes inherit it
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
         try:
@@ -345,6 +356,8 @@ def main() -> None:
         help="seconds the tabs may take to start and log in",
     )
     args = parser.parse_args()
+    # As `fes-station serve` does before its first thread: the threads below inherit it.
+    request_background_realtime()
     with tempfile.TemporaryDirectory() as directory:
         settings = Settings(
             data_dir=Path(directory),
