@@ -26,8 +26,13 @@ frame s_k[n], n = 0 … 143 (4 kHz × 36 ms, sample 0 = stimulus onset):
    filter when there is no volitional activity.
 5. **Feature**: mean rectified value over the post-stimulus window W, in volts
    (the rectified integral of Klauer et al.).
-6. **Normalise** to the calibrated range (the λ-range calibration, docs/control-core.md):
-   λ̂ = clip((feature − λ_base) / (λ_max − λ_base), 0, 1).
+6. **Normalise** to the calibrated range (the λ-range calibration, docs/control-core.md),
+   taking the noise floor off in quadrature (:func:`wave_feature`):
+   λ̂ = clip(√(feature² − λ_base²) / √(λ_max² − λ_base²), 0, 1). Noise and volitional EMG
+   are independent of the M-wave, so they add to it in power, not in amplitude: a linear
+   (feature − λ_base) under-reads partial recruitment, where the wave is not far above the
+   floor (on a subject with volitional bursts 0.6 of the truth at λ ≈ 0.16), while it is
+   exact at λ_max and at the floor.
 
 The window timings and filter orders are typical surface-EMG values, not the authors';
 every one is a parameter. Pure: no I/O, no clocks; the only state is the
@@ -220,6 +225,18 @@ def frame_operator(params: EmgParams) -> np.ndarray:
     return np.ascontiguousarray((highpass @ blank)[start:end])
 
 
+def wave_feature(feature: float, floor: float) -> float:
+    """The M-wave's part of a feature over a noise ``floor`` (both mean rectified values):
+    √(feature² − floor²), 0 at or below the floor.
+
+    Independent noise adds to the wave in power; for the mean rectified value this holds
+    approximately (exactly for the root mean square): with white noise a tenth of the wave's
+    peak, 0.1, 0.2 and 0.5 of the wave read 0.10, 0.22 and 0.52 against 0.03, 0.11 and 0.42
+    for feature − floor.
+    """
+    return math.sqrt(max(feature * feature - floor * floor, 0.0))
+
+
 _INVALID_LAMBDA = math.nan
 
 
@@ -260,7 +277,7 @@ class EmgEstimator:
         """Use a new calibrated range from the next frame on (the predictor state is kept)."""
         self.calibration = calibration
         self._base = calibration.lambda_base_V
-        self._scale = 1.0 / (calibration.lambda_max_V - calibration.lambda_base_V)
+        self._scale = 1.0 / wave_feature(calibration.lambda_max_V, calibration.lambda_base_V)
 
     def reset(self) -> None:
         """Forget the predictor's history; weights restart as the plain average 1/M."""
@@ -296,7 +313,7 @@ class EmgEstimator:
         if self.params.pef_enabled:
             filtered = self._predict_m_wave(filtered)
         feature = float(np.add.reduce(np.abs(filtered))) * self._inv_width
-        lam = (feature - self._base) * self._scale
+        lam = wave_feature(feature, self._base) * self._scale
         return EmgEstimate(min(max(lam, 0.0), 1.0), feature, True, FrameStatus.OK)
 
     def _predict_m_wave(self, filtered: np.ndarray) -> np.ndarray:

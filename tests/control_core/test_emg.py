@@ -165,6 +165,28 @@ def test_normalisation_maps_the_calibrated_range_and_clips() -> None:
     assert estimator.step(frame(1e-3, rng, noise_V=0.0)).lambda_hat == 0.0
 
 
+def test_the_noise_floor_comes_off_in_quadrature_so_partial_recruitment_reads_true() -> None:
+    """Noise a tenth of the wave's peak: calibrated on its floor and at full recruitment, λ̂
+    reads 0.1, 0.2 and 0.5 of the wave within 0.03; the floor taken off linearly would read
+    0.03, 0.11 and 0.42 (the noise adds in power, not in amplitude)."""
+    rng = np.random.default_rng(7)
+    noise_V = 1e-4
+
+    def features(amplitude_V: float) -> np.ndarray:
+        estimator = EmgEstimator(EmgParams(), CALIBRATION)
+        frames = [frame(amplitude_V, rng, noise_V=noise_V) for _ in range(400)]
+        return np.array([estimator.step(f).feature for f in frames])
+
+    floor, full = float(np.mean(features(0.0))), float(np.mean(features(1e-3)))
+    estimator = EmgEstimator(EmgParams(), EmgCalibration(floor, full))
+    for fraction in (0.1, 0.2, 0.5):
+        frames = [frame(fraction * 1e-3, rng, noise_V=noise_V) for _ in range(400)]
+        read = np.mean([estimator.step(f).lambda_hat for f in frames])
+        assert read == pytest.approx(fraction, abs=0.03)
+        linear = (np.mean(features(fraction * 1e-3)) - floor) / (full - floor)
+        assert linear < fraction - 0.06
+
+
 # -- prediction-error filter -------------------------------------------------------------------
 
 

@@ -9,10 +9,6 @@ subject's λ itself), and b_i the first-order fit of the subject's noise-free λ
 is (one tick after the pulse), on r_λi. Tolerances: Km/J and Rm/J 20 %, ks_i·θmax_i/J 15 %, a
 and b_i 0.1, angle control 0.02 rad RMS, on every shipped preset with raw and feature-level
 eEMG and on subject files with fatigue off and on.
-
-One combination is beyond reach (:data:`BEYOND_REACH`, docs/identification.md): the raw eEMG of
-``noisy_emg`` misreports partial recruitment, and no fit on λ̂ recovers the torque per
-recruitment from it.
 """
 
 from __future__ import annotations
@@ -42,13 +38,6 @@ DURATION_S = 110.0
 """Procedures (about 14 s), the 60 s identification, rests and about 28 s of angle control."""
 TRACKING_RMS_BOUND_RAD = 0.02
 EEMG_MODES = ("raw", "feature")
-BEYOND_REACH = {("noisy_emg", "raw"): ("torque1", "torque2")}
-"""Estimates a preset's record cannot give within the tolerances, and why: the raw eEMG's
-volitional bursts, mains and an M-wave gain drifting from the force make λ̂ under-read partial
-recruitment (muscle 2: 0.11 for a true 0.17, 0.39 for 0.44) and λ̂₁ 15 % low at full
-recruitment, so the torque per λ̂ comes out 17 % high. With the subject's true λ in its place
-the same fit is within 1 % (docs/identification.md). Its other estimates and the angle control
-are held to the tolerances."""
 PERTURBED = """
 description = "Table I(b) with every gain moved by 25 %"
 [mechanics]
@@ -148,8 +137,7 @@ def test_every_preset_is_identified_and_controlled_with_its_model(
     run = _preset_run(preset, eemg_mode)
     what = f"{preset}, {eemg_mode}"
     _assert_controlled_with_it(run, what)
-    beyond = BEYOND_REACH.get((preset, eemg_mode), ())
-    _assert_within_tolerances(run, what, tuple(n for n in TOLERANCES if n not in beyond))
+    _assert_within_tolerances(run, what, tuple(TOLERANCES))
 
 
 def test_the_effects_beyond_table_1_are_estimated_and_reported() -> None:
