@@ -24,7 +24,6 @@ from control_core.calibration import (
     Phase,
     measured,
 )
-from control_core.emg import wave_feature
 from control_core.errors import ParameterError
 from control_core.fitting import FitRequest
 from control_core.recruitment import (
@@ -162,9 +161,8 @@ class LambdaRangeResult:
     params: LambdaRangeParams
 
     def normalise(self, feature: float) -> float:
-        """λ̃ as the eEMG pipeline reads it: √(feature² − λ_base²)/√(λ_max² − λ_base²)."""
-        top = wave_feature(self.lambda_max, self.lambda_base)
-        return wave_feature(feature, self.lambda_base) / top
+        """λ̃ = (feature − λ_base)/(λ_max − λ_base)."""
+        return (feature - self.lambda_base) / (self.lambda_max - self.lambda_base)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain, JSON-ready dict."""
