@@ -46,19 +46,6 @@ EXCITATION = {
         },
     ]
 }
-ONE_SIDED_STEPS = {
-    "shape": "steps",
-    "levels_rad": [0.0, 0.2, 0.05, 0.15, 0.0, 0.25, 0.1],
-    "step_duration_s": 6.0,
-}
-ONE_SIDED = {
-    "phases": [
-        *CALIBRATION,
-        {"kind": "angle_control", "duration_s": CONTROL_S, "reference": ONE_SIDED_STEPS},
-    ]
-}
-"""Angles ≥ 0 only, without co-contraction: muscle 2 works little, its θmax₂ is held at the
-bound of its plausible range (the verdict is then at best usable)."""
 SHORT_CONTROL = {"phases": [PROTOCOL["phases"][3]]}
 OPEN_LOOP_ONLY = {"phases": [{"kind": "rest", "duration_s": 1.0}]}
 
@@ -185,11 +172,11 @@ def test_activation_changes_the_next_session_and_not_the_running_one(
 
 def test_a_redo_is_refused_unless_asked_for_and_then_kept_inactive(api: StationApi) -> None:
     code = api.subject()
-    session_id = _recorded(api, code, ONE_SIDED)
+    session_id = _recorded(api, code, EXCITATION)
     before = _versions(api, code)
 
-    # Fitted on 30 % of the rows, the model misses the held-out angle.
-    short_fit = {"fit_fraction": 0.3}
+    # Fitted on the first 10 % of the rows, the model misses the held-out angle.
+    short_fit = {"fit_fraction": 0.1}
     refused = _identify(api, session_id, short_fit)
     assert refused.status_code == 422
     (issue,) = refused.json()["detail"]
@@ -204,7 +191,7 @@ def test_a_redo_is_refused_unless_asked_for_and_then_kept_inactive(api: StationA
 
     kept = api.ok(_identify(api, session_id, {**short_fit, "store_redo": True}), 201)
     assert kept["provenance"]["quality"]["verdict"] == "redo"
-    assert kept["provenance"]["options"]["fit_fraction"] == 0.3
+    assert kept["provenance"]["options"]["fit_fraction"] == 0.1
     assert _versions(api, code)["active_version"] == before["active_version"]
 
 
