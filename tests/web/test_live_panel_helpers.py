@@ -40,18 +40,41 @@ from web.panels.session_facts import SessionFact
 PERIOD_S = 0.036
 
 
-def test_uplot_data_keeps_the_last_ten_seconds_relative_to_the_newest_tick() -> None:
-    t = 100.0 + PERIOD_S * np.arange(500)  # 18 s of ticks
-    window = {"t": t, "theta": 0.001 * np.arange(500), "theta_ref": -np.ones(500)}
+def _ticks(count: int) -> dict[str, np.ndarray]:
+    """``count`` ticks from t = 100 s (tick numbers 2778 on), θ = 0.001 × index."""
+    return {"t": 100.0 + PERIOD_S * np.arange(count), "theta": 0.001 * np.arange(count)}
+
+
+def test_uplot_data_keeps_every_other_tick_of_the_last_ten_seconds_and_the_newest() -> None:
+    window = {**_ticks(500), "theta_ref": -np.ones(500)}  # 18 s of ticks
     data = uplot_data(window, ("theta_ref", "theta"))
     assert len(data) == 3
-    assert {len(array) for array in data} == {278}  # 10 s / 36 ms, both ends included
+    # 10 s / 36 ms = 278 ticks (indices 222..499): the 139 of even tick number, and the newest
+    assert {len(array) for array in data} == {140}
     x, theta_ref, theta = data
     assert x[-1] == 0.0
-    assert -10.0 <= x[0] < -10.0 + PERIOD_S
+    assert x[0] == pytest.approx(-277 * PERIOD_S)
+    np.testing.assert_allclose(np.diff(x[:-1]), 2 * PERIOD_S)
     assert theta[-1] == pytest.approx(0.499)  # the fields in the order asked for
     assert theta[0] == pytest.approx(0.001 * 222)
+    assert theta[-2] == pytest.approx(0.001 * 498)
     assert set(theta_ref) == {-1.0}
+
+
+def test_uplot_data_of_a_short_window_keeps_every_tick() -> None:
+    x, theta = uplot_data(_ticks(150), ("theta",))
+    assert len(x) == 150
+    np.testing.assert_allclose(theta, 0.001 * np.arange(150))
+
+
+def test_a_tick_drawn_stays_drawn_as_the_window_slides() -> None:
+    def drawn(count: int) -> set[int]:  # the index of each tick a chart gets
+        _, theta = uplot_data(_ticks(count), ("theta",))
+        return set(np.rint(theta * 1000).astype(int).tolist())
+
+    assert drawn(500) == {*range(222, 499, 2), 499}
+    assert drawn(501) == set(range(224, 501, 2))
+    assert drawn(502) == {*range(224, 501, 2), 501}
 
 
 def test_uplot_data_of_an_empty_window_is_one_point_that_draws_nothing() -> None:

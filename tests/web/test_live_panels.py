@@ -130,8 +130,10 @@ def test_live_plots_show_the_window_and_the_newest_numbers(
     later = frame_of(api.station)
     panel.refresh(later)
     chart, _ = panel._charts[0]
-    assert len(chart.data[0]) == WINDOW_TICKS
-    assert -10.0 <= chart.data[0][0] < -10.0 + 0.036
+    x = chart.data[0]  # every other tick of the full window, and the newest
+    assert len(x) in (WINDOW_TICKS // 2, WINDOW_TICKS // 2 + 1)
+    assert -10.0 <= x[0] < -10.0 + 2 * 0.036
+    np.testing.assert_allclose(np.diff(x[:-1]), 2 * 0.036)
 
 
 def updates_sent(socket: SocketTab, uuids: Collection[str], prop: str) -> dict[str, Any]:

@@ -4,9 +4,11 @@ One uPlot chart per quantity group (:data:`PLOTS`), x = seconds before the newes
 under each chart the newest value of every series, labelled with its unit and shown with three
 decimals, in one small read-only table (one HTML element: a browser redraws it far more cheaply
 than one number input per value, which cost each tab about half its scripting time at every
-refresh). uPlot has no append: each refresh resends the window (about 280 ticks per series),
-so a chart is only resent when a new tick arrived, and viser coalesces what a slow tab has not
-taken yet.
+refresh). uPlot has no append: each refresh resends the window, so a chart is only resent when a
+new tick arrived, and viser coalesces what a slow tab has not taken yet. A chart a few hundred
+pixels wide cannot show the window's 278 ticks per series apart, so it gets every other one
+(:data:`MAX_POINTS`): half the bytes to decode and the points to draw in every tab, at each
+refresh.
 """
 
 from __future__ import annotations
@@ -21,12 +23,17 @@ import viser
 from viser import uplot
 from viser._messages import GuiUplotProps
 
+from control_core.signals import SAMPLE_PERIOD_S
 from web.panel_context import LiveFrame, PanelContext
 from web.panels.live_values import newest
 from web.panels.no_data import no_data
 
 WINDOW_S = 10.0
 """The span the charts show, up to the newest tick."""
+MAX_POINTS = 150
+"""Points per series a chart gets at most: the window's ticks are thinned to every ``k``-th
+(the fewest ``k`` that fits), 72 ms apart for 10 s, about one point per two pixels of a chart
+in the control panel; the newest tick is always one of them."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,19 +113,35 @@ def window_start(t: np.ndarray, span_s: float = WINDOW_S) -> int:
     return int(np.searchsorted(t, t[-1] - span_s, side="left"))
 
 
+def shown_ticks(t: np.ndarray, start: int, max_points: int = MAX_POINTS) -> np.ndarray:
+    """The indices from ``start`` on of the ticks a chart draws: every tick if at most
+    ``max_points``, else those whose tick number (``t`` / period) is a multiple of the fewest
+    ``k`` that fits, and the newest. Chosen by tick number, not by position, so a tick drawn
+    stays drawn as the window slides (the line does not shimmer from one refresh to the next)."""
+    count = len(t) - start
+    stride = -(-count // max_points)
+    if stride <= 1:
+        return np.arange(start, len(t))
+    numbers = np.rint(t[start:] / SAMPLE_PERIOD_S).astype(np.int64)
+    kept = np.flatnonzero(numbers % stride == 0) + start
+    if len(kept) == 0 or kept[-1] != len(t) - 1:
+        kept = np.append(kept, len(t) - 1)
+    return kept
+
+
 def uplot_data(
     window: Mapping[str, np.ndarray], fields: Sequence[str], span_s: float = WINDOW_S
 ) -> tuple[np.ndarray, ...]:
     """uPlot's data tuple for ``fields``: seconds relative to the newest tick (<= 0), then each
-    field's values over the last ``span_s``, all of one length (before any tick, one point that
-    draws nothing: :func:`~web.panels.no_data.no_data`); each a contiguous float64 array of its
-    own, as viser sends it."""
+    field's values over the last ``span_s`` at the ticks :func:`shown_ticks` keeps, all of one
+    length (before any tick, one point that draws nothing: :func:`~web.panels.no_data.no_data`);
+    each a contiguous float64 array of its own, as viser sends it."""
     t = window.get("t")
     if t is None or len(t) == 0:
         return no_data(len(fields) + 1)
-    start = window_start(t, span_s)
-    x = t[start:] - t[-1]
-    return (x, *(np.ascontiguousarray(window[name][start:], dtype=np.float64) for name in fields))
+    kept = shown_ticks(t, window_start(t, span_s))
+    x = np.ascontiguousarray(t[kept] - t[-1], dtype=np.float64)
+    return (x, *(np.ascontiguousarray(window[name][kept], dtype=np.float64) for name in fields))
 
 
 def newest_values_html(series: Sequence[Series], window: Mapping[str, np.ndarray]) -> str:
