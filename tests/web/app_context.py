@@ -3,7 +3,9 @@ live frames of a simulated session as the UI's publisher builds them."""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import viser
 from fastapi import FastAPI
@@ -14,6 +16,7 @@ from server.services.actor import Actor
 from server.services.live_window import WINDOW_TICKS
 from server.station_service import Station
 from tests.server.station_api import USERS
+from tests.web.socket_tab import SocketTab
 from web.panel_context import LiveFrame, PanelContext, UiServices, UiUser
 
 
@@ -43,6 +46,22 @@ def context_for(app: FastAPI, client: viser.ClientHandle, role: Role) -> Recordi
     with app.state.session_factory() as db:
         actor = Actor.of(repository.get_user(db, USERS[role]))
     return RecordingContext(client, UiUser(actor, role), services_of(app))
+
+
+PanelT = TypeVar("PanelT")
+
+
+def panel_in_tab(
+    app: FastAPI,
+    server: viser.ViserServer,
+    role: Role,
+    build: Callable[[RecordingContext], PanelT],
+) -> Iterator[tuple[PanelT, RecordingContext]]:
+    """The panel ``build`` makes in a new socket tab of ``server`` whose user has ``role``,
+    with its context; the tab closes when the iteration ends."""
+    with SocketTab(server) as tab:
+        context = context_for(app, tab.client, role)
+        yield build(context), context
 
 
 def frame_of(station: Station) -> LiveFrame:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
+import viser
 from sqlalchemy.engine import URL
 
 from tests.server.station_api import StationApi, station_api
@@ -38,3 +39,11 @@ def sockets() -> Iterator[list[SocketTab]]:
     yield opened
     for socket in opened:
         socket.close()
+
+
+@pytest.fixture
+def server() -> Iterator[viser.ViserServer]:
+    """A bare viser server on a free loopback port, for panels built without the UI."""
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield server
+    server.stop()

@@ -23,7 +23,7 @@ from server.services.identification_phase import OUTCOME_EVENT
 from tests.server.api_settings import PASSWORD
 from tests.server.station_api import NOMINAL, USERS, StationApi, station_api
 from tests.waiting import wait_until
-from tests.web.app_context import RecordingContext, context_for
+from tests.web.app_context import RecordingContext, panel_in_tab
 from tests.web.guided_steps import click, run_created_session, start_created_session
 from tests.web.socket_tab import SocketTab
 from tests.web.ui_harness import FakeClock, log_in, open_tab, ui_on
@@ -48,17 +48,8 @@ def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[StationApi]:
     yield from station_api(url, tmp_path_factory.mktemp("data"), "station-ui")
 
 
-@pytest.fixture
-def server() -> Iterator[viser.ViserServer]:
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    yield server
-    server.stop()
-
-
 def tab_of(api: StationApi, server: viser.ViserServer, role: Role) -> Iterator[Tab]:
-    with SocketTab(server) as socket:
-        context = context_for(api.app, socket.client, role)
-        yield guided_session.build(context), context
+    return panel_in_tab(api.app, server, role, guided_session.build)
 
 
 @pytest.fixture

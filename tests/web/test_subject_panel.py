@@ -13,8 +13,7 @@ from sqlalchemy.engine import URL
 from server.db import repository
 from server.security import Role
 from tests.server.station_api import StationApi, station_api
-from tests.web.app_context import RecordingContext, context_for
-from tests.web.socket_tab import SocketTab
+from tests.web.app_context import RecordingContext, panel_in_tab
 from web.panels import subject
 from web.panels.assign import assign
 from web.panels.limit_changes import ANGLE_MAX, ANGLE_MIN, channel_key
@@ -28,19 +27,10 @@ def api(tmp_path: Path) -> Iterator[StationApi]:
     )
 
 
-@pytest.fixture
-def server() -> Iterator[viser.ViserServer]:
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    yield server
-    server.stop()
-
-
 def panel_as(
     api: StationApi, server: viser.ViserServer, role: Role
 ) -> Iterator[tuple[subject.SubjectPanel, RecordingContext]]:
-    with SocketTab(server) as tab:
-        context = context_for(api.app, tab.client, role)
-        yield subject.build(context), context
+    return panel_in_tab(api.app, server, role, subject.build)
 
 
 @pytest.fixture
