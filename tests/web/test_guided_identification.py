@@ -48,6 +48,16 @@ def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[StationApi]:
     yield from station_api(url, tmp_path_factory.mktemp("data"), "station-ui")
 
 
+def create_phase_session(panel: GuidedSessionPanel) -> int:
+    """Set the step's segment length to :data:`SEGMENT_S` and press Start: the id of the
+    identification session it created (not armed yet)."""
+    step = panel.steps[IDENTIFY]
+    assign(panel.segment, SEGMENT_S)
+    click(step.start)
+    assert step.session_id is not None
+    return step.session_id
+
+
 def tab_of(api: StationApi, server: viser.ViserServer, role: Role) -> Iterator[Tab]:
     return panel_in_tab(api.app, server, role, guided_session.build)
 
@@ -115,10 +125,7 @@ def test_the_plan_is_shown_before_the_phase_starts(api: StationApi, tab: Tab) ->
         "The phase refuses this segment length: phases[0].segment_s: "
     )
 
-    assign(panel.segment, SEGMENT_S)
-    click(step.start)
-    session_id = step.session_id
-    assert session_id is not None
+    session_id = create_phase_session(panel)
     session = api.ok(api.get(f"/sessions/{session_id}"))
     assert session["state"] == "created"  # not started: the plan is what the therapist sees
     assert session["protocol"] == identification_protocol(SEGMENT_S, seed=1)
@@ -150,10 +157,7 @@ def test_accept_activates_the_version_the_phase_stored(api: StationApi, tab: Tab
     code = api.calibrated_subject()
     panel.subject.reload(select=code)
     step = panel.steps[IDENTIFY]
-    assign(panel.segment, SEGMENT_S)
-    click(step.start)
-    session_id = step.session_id
-    assert session_id is not None
+    session_id = create_phase_session(panel)
 
     # Live: the progress against the plan's 36 s and the segment playing.
     start_created_session(api, session_id, panel)
@@ -309,10 +313,7 @@ def test_a_phase_stopped_early_stores_nothing_and_says_why(api: StationApi, tab:
     code = api.calibrated_subject()
     panel.subject.reload(select=code)
     step = panel.steps[IDENTIFY]
-    assign(panel.segment, SEGMENT_S)
-    click(step.start)
-    session_id = step.session_id
-    assert session_id is not None
+    session_id = create_phase_session(panel)
     start_created_session(api, session_id, panel)
     ended = api.end(session_id)
     planned = round(6 * SEGMENT_S / SAMPLE_PERIOD_S)
@@ -362,10 +363,7 @@ def test_the_publishers_frames_bring_the_stored_version_to_the_tab(
         [panel] = [p for p in tab.panels if isinstance(p, GuidedSessionPanel)]
         panel.subject.reload(select=code)
         step = panel.steps[IDENTIFY]
-        assign(panel.segment, SEGMENT_S)
-        click(step.start)
-        session_id = step.session_id
-        assert session_id is not None
+        session_id = create_phase_session(panel)
         with api.app.state.session_factory() as db:
             actor = Actor.of(repository.get_user(db, USERS[Role.CLINICIAN]))
         api.app.state.sessions.arm(session_id, actor)
